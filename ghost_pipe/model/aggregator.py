@@ -1,0 +1,71 @@
+"""Alternating-attention aggregator, streaming form (MODEL.md s.2): one frame per call."""
+
+from __future__ import annotations
+
+import torch
+from torch import nn
+
+from ghost_pipe.model.config import ModelConfig
+from ghost_pipe.model.dinov2 import DinoV2
+from ghost_pipe.model.kv_cache import LayerKVCache
+from ghost_pipe.model.layers.block import Block
+from ghost_pipe.model.layers.rope import RotaryTables, patch_positions
+
+_IMAGENET_MEAN = (0.485, 0.456, 0.406)
+_IMAGENET_STD = (0.229, 0.224, 0.225)
+
+
+class Aggregator(nn.Module):
+    def __init__(self, cfg: ModelConfig) -> None:
+        super().__init__()
+        self.cfg = cfg
+        d = cfg.embed_dim
+        # Slot 0 is for the first frame only, slot 1 for every later frame.
+        self.camera_token = nn.Parameter(torch.zeros(1, 2, 1, d))
+        self.register_token = nn.Parameter(torch.zeros(1, 2, cfg.num_registers, d))
+        self.patch_embed = DinoV2(d, cfg.dino_depth, cfg.dino_heads, cfg.patch_size, cfg.img_size,
+                                  cfg.mlp_ratio, num_registers=4)
+        self.frame_blocks = nn.ModuleList(
+            Block(d, cfg.num_heads, cfg.mlp_ratio, qk_norm=True, init_values=0.01) for _ in range(cfg.depth))
+        self.global_blocks = nn.ModuleList(
+            Block(d, cfg.num_heads, cfg.mlp_ratio, qk_norm=True, init_values=0.01) for _ in range(cfg.depth))
+        self.register_buffer("_resnet_mean", torch.zeros(1, 3, 1, 1), persistent=False)
+        self.register_buffer("_resnet_std", torch.ones(1, 3, 1, 1), persistent=False)
+        self.reset_buffers()
+
+    def reset_buffers(self) -> None:
+        """Fill the non-persistent normalisation constants (also after building on the meta device)."""
+        with torch.no_grad():
+            self._resnet_mean.copy_(torch.tensor(_IMAGENET_MEAN).view(1, 3, 1, 1))
+            self._resnet_std.copy_(torch.tensor(_IMAGENET_STD).view(1, 3, 1, 1))
+
+    def step(
+        self,
+        image: torch.Tensor,
+        global_caches: list[LayerKVCache],
+        frame_index: int,
+        first_frame: bool,
+        keep_layers: set[int] | None = None,
+    ) -> tuple[dict[int, torch.Tensor], torch.Tensor]:
+        """image [1, 3, H, W] in [0, 1] -> ({layer: tokens [1, P, 2*dim]}, dino patch tokens [1, N, dim]).
+
+        `keep_layers` limits which layers' outputs are returned (the heads need four); None keeps all.
+        """
+        cfg = self.cfg
+        _, _, H, W = image.shape
+        x = (image - self._resnet_mean) / self._resnet_std
+        patch_tokens = self.patch_embed(x)                                     # [1, N, d]
+        slot = 0 if first_frame else 1
+        special = torch.cat([self.camera_token[:, slot], self.register_token[:, slot]], dim=1)  # [1, 1+R, d]
+        tokens = torch.cat([special.to(patch_tokens.dtype), patch_tokens], dim=1)             # [1, P, d]
+        pos = patch_positions(H // cfg.patch_size, W // cfg.patch_size, cfg.patch_start_idx, image.device)
+        rope = RotaryTables(pos, cfg.head_dim, cfg.rope_freq, dtype=torch.float32)
+        outputs: dict[int, torch.Tensor] = {}
+        for i in range(cfg.depth):
+            tokens = self.frame_blocks[i](tokens, rope=rope)
+            frame_out = tokens
+            # Global attention: this frame's queries over every retained position of earlier frames and itself.
+            tokens = self.global_blocks[i](tokens, rope=rope, kv_cache=global_caches[i], frame_index=frame_index)
+            if keep_layers is None or i in keep_layers:
+                outputs[i] = torch.cat([frame_out, tokens], dim=-1)             # [1, P, 2d]
+        return outputs, patch_tokens

@@ -1,0 +1,136 @@
+"""Building the model and loading official checkpoints unchanged (DESIGN.md: flat state dict, strict keys)."""
+
+from __future__ import annotations
+
+import math
+from pathlib import Path
+from typing import Iterable
+
+import torch
+
+from ghost_pipe.model.config import ModelConfig, get_config
+from ghost_pipe.model.streamvggt import StreamVGGT
+
+DROPPED_PREFIXES = ("track_head.",)   # accepted in a checkpoint, not built: streaming never uses it (MODEL.md s.7)
+
+
+class CheckpointError(ValueError):
+    """A checkpoint that cannot be loaded: unreadable, or its keys/shapes do not match the model."""
+
+
+def build_model(preset: str | ModelConfig = "vggt-1b", device: str | torch.device = "cpu") -> StreamVGGT:
+    """The architecture with uninitialised weights, built without running any default initialiser (the
+    full-size model has 1.19 B parameters; kaiming init of them would take minutes on a CPU)."""
+    cfg = get_config(preset)
+    with torch.device("meta"):
+        model = StreamVGGT(cfg)
+    model = model.to_empty(device=device)
+    model.aggregator.reset_buffers()
+    return model.eval()
+
+
+def _init_value(name: str, z: torch.Tensor) -> torch.Tensor:
+    """Rule "parity init v1" (fixtures/README.md): a deterministic scale for each kind of tensor."""
+    leaf = name.rsplit(".", 1)[-1]
+    if leaf == "gamma":
+        return 0.2 + 0.02 * z
+    if leaf == "bias":
+        return 0.02 * z
+    if leaf == "weight" and z.ndim == 1:
+        return 1.0 + 0.1 * z
+    if leaf == "pos_embed":
+        return 0.1 * z
+    if leaf.endswith("token") or leaf.endswith("tokens"):
+        return z
+    return z / math.sqrt(math.prod(z.shape[1:]))
+
+
+def parity_init(model: StreamVGGT, seed: int = 0, schema: Iterable[tuple[str, tuple[int, ...]]] | None = None) -> None:
+    """Fill every weight by rule "parity init v1" with one generator, drawing in `schema` order.
+
+    `schema` is the official state-dict order (name, shape), track head included: every row draws, so the
+    numbers match the official fixture. Without it the model's own state-dict order is used.
+    """
+    params = model.state_dict()
+    rows = list(schema) if schema is not None else [(n, tuple(t.shape)) for n, t in params.items()]
+    g = torch.Generator().manual_seed(seed)
+    with torch.no_grad():
+        for name, shape in rows:
+            value = _init_value(name, torch.randn(shape, generator=g, dtype=torch.float32))
+            if name in params:
+                params[name].copy_(value)
+            elif not name.startswith(DROPPED_PREFIXES):
+                raise CheckpointError(f"schema entry {name} has no parameter in the model")
+
+
+def read_state_dict(path: str | Path) -> dict[str, torch.Tensor]:
+    """A flat state dict from .pth/.pt (flat, or nested under "model"/"state_dict") or .safetensors."""
+    path = Path(path)
+    if not path.is_file():
+        raise CheckpointError(f"{path}: checkpoint file not found")
+    try:
+        if path.suffix == ".safetensors":
+            from safetensors.torch import load_file
+            sd = load_file(str(path))
+        else:
+            try:
+                sd = torch.load(path, map_location="cpu", weights_only=True, mmap=True)
+            except RuntimeError:
+                sd = torch.load(path, map_location="cpu", weights_only=True)   # legacy (non-zip) format
+    except CheckpointError:
+        raise
+    except Exception as exc:  # noqa: BLE001 - any reader failure is a bad file for the user
+        raise CheckpointError(f"{path}: not a readable checkpoint ({type(exc).__name__}: {exc})") from exc
+    for key in ("model", "state_dict"):
+        if isinstance(sd, dict) and key in sd and isinstance(sd[key], dict):
+            sd = sd[key]
+            break
+    if not isinstance(sd, dict) or not all(isinstance(v, torch.Tensor) for v in sd.values()):
+        raise CheckpointError(f"{path}: expected a state dict of tensors, found {type(sd).__name__}")
+    if sd and all(k.startswith("module.") for k in sd):
+        sd = {k[len("module."):]: v for k, v in sd.items()}   # saved from DistributedDataParallel
+    return sd
+
+
+def check_and_load(model: StreamVGGT, sd: dict[str, torch.Tensor], source: str = "checkpoint") -> None:
+    """Strict key and shape check (track-head keys dropped), then copy into the model."""
+    sd = {k: v for k, v in sd.items() if not k.startswith(DROPPED_PREFIXES)}
+    expected = model.state_dict()
+    missing = [k for k in expected if k not in sd]
+    unexpected = [k for k in sd if k not in expected]
+    if missing or unexpected:
+        def first(keys: list[str]) -> str:
+            return ", ".join(keys[:5]) + (" ..." if len(keys) > 5 else "")
+        parts = []
+        if missing:
+            parts.append(f"{len(missing)} missing key(s) ({first(missing)})")
+        if unexpected:
+            parts.append(f"{len(unexpected)} unexpected key(s) ({first(unexpected)})")
+        raise CheckpointError(f"{source}: does not match model preset: " + "; ".join(parts)
+                              + ". Is it a StreamVGGT/VGGT checkpoint of the same preset?")
+    wrong = [f"{k} {tuple(sd[k].shape)} != {tuple(t.shape)}" for k, t in expected.items() if sd[k].shape != t.shape]
+    if wrong:
+        raise CheckpointError(f"{source}: {len(wrong)} tensor(s) have the wrong shape ({'; '.join(wrong[:3])})")
+    with torch.no_grad():
+        for k, t in expected.items():
+            t.copy_(sd[k])
+
+
+def load_streamvggt(
+    path: str | Path | None,
+    preset: str | ModelConfig = "vggt-1b",
+    device: str | torch.device = "cpu",
+    dtype: torch.dtype | None = None,
+    seed: int = 0,
+) -> StreamVGGT:
+    """The model with weights from `path` (official `checkpoints.pth`, VGGT-1B `model.pt`, or safetensors), or,
+    with `path=None`, a fixed random initialisation (rule "parity init v1" with `seed`). Weights are fp32 unless
+    `dtype` is given; on CUDA the step runs under bf16 autocast regardless."""
+    model = build_model(preset, device="cpu")
+    if path is None:
+        parity_init(model, seed)
+    else:
+        check_and_load(model, read_state_dict(path), source=str(path))
+    if dtype is not None:
+        model = model.to(dtype)
+    return model.to(device).eval()

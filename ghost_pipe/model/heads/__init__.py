@@ -1,0 +1,1 @@
+"""Prediction heads: camera (pose encoding) and DPT (depth, points)."""

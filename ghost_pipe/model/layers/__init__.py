@@ -1,0 +1,1 @@
+"""Transformer building blocks shared by DINOv2, the aggregator and the camera head."""

@@ -1,0 +1,57 @@
+"""2D rotary position embedding of the aggregator (MODEL.md s.2, "Positions and 2D RoPE")."""
+
+from __future__ import annotations
+
+import torch
+
+
+def patch_positions(grid_h: int, grid_w: int, num_special: int, device: torch.device) -> torch.Tensor:
+    """Integer (row, col) per token: special tokens (0, 0), patch (y, x) at (y + 1, x + 1). -> [P, 2]."""
+    ys, xs = torch.meshgrid(torch.arange(grid_h, device=device), torch.arange(grid_w, device=device), indexing="ij")
+    patches = torch.stack([ys.reshape(-1), xs.reshape(-1)], dim=-1) + 1
+    special = torch.zeros(num_special, 2, dtype=patches.dtype, device=device)
+    return torch.cat([special, patches], dim=0)
+
+
+class RotaryTables:
+    """cos/sin tables for one frame's token positions, built once per step and shared by every block.
+
+    For a head vector of size D, the first D/2 channels rotate with the row, the last D/2 with the column;
+    inside each half, frequency f_i = freq^(-2i/(D/2)) for i < D/4, duplicated as [a, a] (rotate-half style).
+    """
+
+    def __init__(self, positions: torch.Tensor, head_dim: int, freq: float, dtype: torch.dtype) -> None:
+        half = head_dim // 2
+        exponents = torch.arange(0, half, 2, device=positions.device).float() / half
+        inv_freq = 1.0 / (freq ** exponents)
+        max_pos = int(positions.max()) + 1
+        angles = torch.outer(torch.arange(max_pos, device=positions.device, dtype=inv_freq.dtype), inv_freq)
+        angles = angles.to(dtype)
+        angles = torch.cat([angles, angles], dim=-1)
+        cos, sin = angles.cos().to(dtype), angles.sin().to(dtype)
+        # [P, half] per axis; broadcast over batch and heads at use.
+        self.cos_y, self.sin_y = cos[positions[:, 0]], sin[positions[:, 0]]
+        self.cos_x, self.sin_x = cos[positions[:, 1]], sin[positions[:, 1]]
+        self.dtype = dtype
+
+    def apply(self, t: torch.Tensor) -> torch.Tensor:
+        """t: [B, heads, P, D] -> rotated, same shape."""
+        if t.dtype != self.dtype:
+            # Tables follow the tensor's dtype, as the reference builds them per call.
+            return _with_dtype(self, t.dtype).apply(t)
+        ty, tx = t.chunk(2, dim=-1)
+        return torch.cat([_rotate(ty, self.cos_y, self.sin_y), _rotate(tx, self.cos_x, self.sin_x)], dim=-1)
+
+
+def _rotate(t: torch.Tensor, cos: torch.Tensor, sin: torch.Tensor) -> torch.Tensor:
+    half = t.shape[-1] // 2
+    rotated = torch.cat([-t[..., half:], t[..., :half]], dim=-1)
+    return t * cos + rotated * sin
+
+
+def _with_dtype(tables: RotaryTables, dtype: torch.dtype) -> RotaryTables:
+    other = object.__new__(RotaryTables)
+    for name in ("cos_y", "sin_y", "cos_x", "sin_x"):
+        setattr(other, name, getattr(tables, name).to(dtype))
+    other.dtype = dtype
+    return other

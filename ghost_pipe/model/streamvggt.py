@@ -1,0 +1,98 @@
+"""StreamVGGT: the streaming (frame-causal) VGGT, driven one frame per `step` call."""
+
+from __future__ import annotations
+
+import contextlib
+from dataclasses import dataclass
+
+import torch
+from torch import nn
+
+from ghost_pipe.model.aggregator import Aggregator
+from ghost_pipe.model.config import ModelConfig
+from ghost_pipe.model.heads.camera_head import CameraHead
+from ghost_pipe.model.heads.dpt_head import DPTHead
+from ghost_pipe.model.kv_cache import LayerKVCache
+from ghost_pipe.model.pose_encoding import pose_encoding_to_extri_intri
+from ghost_pipe.model.state import StreamState
+
+
+@dataclass
+class StepOutput:
+    """One frame's predictions (network-input resolution; world = the first frame's camera)."""
+
+    depth: torch.Tensor          # [H, W] camera z-depth
+    depth_conf: torch.Tensor     # [H, W] >= 1
+    points: torch.Tensor         # [H, W, 3] world points (the point head's pts3d_in_other_view)
+    points_conf: torch.Tensor    # [H, W] >= 1
+    pose_enc: torch.Tensor       # [9] absT_quaR_FoV of the last camera iteration
+    extrinsic: torch.Tensor      # [3, 4] camera-from-world
+    intrinsic: torch.Tensor      # [3, 3] pixels
+    patch_tokens: torch.Tensor   # [N, dim] DINOv2 patch tokens (eviction signals use them; N = (H/14)(W/14))
+    frame_index: int
+
+
+class StreamVGGT(nn.Module):
+    def __init__(self, cfg: ModelConfig) -> None:
+        super().__init__()
+        self.cfg = cfg
+        self.aggregator = Aggregator(cfg)
+        dim2 = 2 * cfg.embed_dim
+        self.camera_head = CameraHead(dim2, cfg.camera_trunk_depth, cfg.camera_heads, cfg.camera_iterations, cfg.mlp_ratio)
+        dpt = dict(layers=cfg.head_layers, features=cfg.dpt_features, out_channels=cfg.dpt_out_channels,
+                   patch_size=cfg.patch_size)
+        self.point_head = DPTHead(dim2, 4, "inv_log", **dpt)
+        self.depth_head = DPTHead(dim2, 2, "exp", **dpt)
+
+    @property
+    def device(self) -> torch.device:
+        return self.aggregator.camera_token.device
+
+    def new_state(self) -> StreamState:
+        """An empty streaming state: no frames seen, empty caches (full cache, no eviction)."""
+        cfg = self.cfg
+        return StreamState(
+            global_caches=[LayerKVCache(cfg.num_heads, cfg.head_dim) for _ in range(cfg.depth)],
+            camera_caches=[LayerKVCache(cfg.camera_heads, 2 * cfg.embed_dim // cfg.camera_heads)
+                           for _ in range(cfg.camera_trunk_depth)],
+            device=str(self.device),
+        )
+
+    def _autocast(self) -> contextlib.AbstractContextManager:
+        # As the official inference: bf16 autocast on CUDA where supported (fp16 below sm80), fp32 elsewhere.
+        dev = self.device
+        if dev.type == "cuda":
+            dt = torch.bfloat16 if torch.cuda.is_bf16_supported() else torch.float16
+            return torch.autocast("cuda", dtype=dt)
+        return contextlib.nullcontext()
+
+    @torch.no_grad()
+    def step(self, image: torch.Tensor, state: StreamState) -> StepOutput:
+        """Process one frame. image: float [3, H, W] in [0, 1], H and W multiples of the patch size."""
+        cfg = self.cfg
+        if image.ndim != 3 or image.shape[0] != 3:
+            raise ValueError(f"expected an image [3, H, W], got shape {tuple(image.shape)}")
+        _, H, W = image.shape
+        if H % cfg.patch_size or W % cfg.patch_size:
+            raise ValueError(f"image size {H}x{W} is not a multiple of the patch size {cfg.patch_size}")
+        param_dtype = self.aggregator.camera_token.dtype
+        img = image.to(self.device, param_dtype)[None]
+        t = state.frames_seen
+        keep = set(cfg.head_layers) | {cfg.depth - 1}
+        with self._autocast():
+            tokens, patch_tokens = self.aggregator.step(
+                img, state.global_caches, frame_index=t, first_frame=(t == 0), keep_layers=keep)
+            # Heads in full precision, as the official inference (autocast disabled around them).
+            with torch.autocast(self.device.type, enabled=False) if self.device.type == "cuda" else contextlib.nullcontext():
+                tokens = {k: v.to(param_dtype) for k, v in tokens.items()}
+                pose_enc = self.camera_head.step(tokens[cfg.depth - 1][:, :1], state.camera_caches, frame_index=t)
+                pose_enc = pose_enc.reshape(9)
+                depth, depth_conf = self.depth_head(tokens, H, W, cfg.patch_start_idx)
+                points, points_conf = self.point_head(tokens, H, W, cfg.patch_start_idx)
+        state.frames_seen = t + 1
+        extrinsic, intrinsic = pose_encoding_to_extri_intri(pose_enc.float(), H, W)
+        return StepOutput(
+            depth=depth[0, ..., 0], depth_conf=depth_conf[0], points=points[0], points_conf=points_conf[0],
+            pose_enc=pose_enc, extrinsic=extrinsic, intrinsic=intrinsic, patch_tokens=patch_tokens[0],
+            frame_index=t,
+        )
