@@ -1,0 +1,74 @@
+"""The KV store: streamed attention equals block-causal attention over all frames; keep() compacts exactly."""
+
+from __future__ import annotations
+
+import torch
+import torch.nn.functional as F
+
+from ghost_pipe.model.kv_cache import LayerKVCache
+from ghost_pipe.model.layers.rope import RotaryTables, patch_positions
+from tests.conftest import random_frames
+
+
+def _masked_block(block, x, rope, frame_of_token):
+    """A global block over all frames at once with an explicit frame-causal mask (VGGT's non-cached forward)."""
+    attn = block.attn
+    h = block.norm1(x)
+    B, N, C = h.shape
+    q, k, v = attn.qkv(h).reshape(B, N, 3, attn.num_heads, attn.head_dim).permute(2, 0, 3, 1, 4).unbind(0)
+    q, k = rope.apply(attn.q_norm(q)), rope.apply(attn.k_norm(k))
+    allowed = frame_of_token[None, :] <= frame_of_token[:, None]      # key frame <= query frame
+    o = F.scaled_dot_product_attention(q, k, v, attn_mask=allowed)
+    x = x + block.ls1(attn.proj(o.transpose(1, 2).reshape(B, N, C)))
+    return x + block.ls2(block.mlp(block.norm2(x)))
+
+
+def test_streaming_equals_block_causal_forward(tiny_model):
+    agg = tiny_model.aggregator
+    cfg = tiny_model.cfg
+    frames = random_frames(3, seed=7)
+    S, H, W = frames.shape[0], frames.shape[2], frames.shape[3]
+
+    state = tiny_model.new_state()
+    streamed = [agg.step(f[None], state.global_caches, t, t == 0)[0][cfg.depth - 1] for t, f in enumerate(frames)]
+
+    with torch.no_grad():
+        pos = patch_positions(H // 14, W // 14, cfg.patch_start_idx, frames.device)
+        P = pos.shape[0]
+        rope1 = RotaryTables(pos, cfg.head_dim, cfg.rope_freq, torch.float32)
+        ropeS = RotaryTables(pos.repeat(S, 1), cfg.head_dim, cfg.rope_freq, torch.float32)
+        x = agg.patch_embed((frames - agg._resnet_mean) / agg._resnet_std)
+        special = torch.cat([torch.cat([agg.camera_token[:, s], agg.register_token[:, s]], 1)
+                             for s in [0] + [1] * (S - 1)], 0)
+        tokens = torch.cat([special, x], 1)                                  # [S, P, d]
+        frame_of_token = torch.arange(S).repeat_interleave(P)
+        for i in range(cfg.depth):
+            tokens = agg.frame_blocks[i](tokens, rope=rope1)
+            frame_out = tokens
+            tokens = _masked_block(agg.global_blocks[i], tokens.reshape(1, S * P, -1), ropeS, frame_of_token).reshape(S, P, -1)
+        full = torch.cat([frame_out, tokens], -1)
+    for t in range(S):
+        torch.testing.assert_close(streamed[t][0], full[t], rtol=1e-5, atol=1e-5)
+
+
+def test_append_grows_without_losing_data_and_keep_compacts():
+    cache = LayerKVCache(num_heads=2, head_dim=4)
+    ks, vs = [], []
+    for f in range(5):
+        k, v = torch.randn(1, 2, 3, 4), torch.randn(1, 2, 3, 4)
+        cache.append(k, v, frame_index=f)
+        ks.append(k)
+        vs.append(v)
+    K, V = torch.cat(ks, 2), torch.cat(vs, 2)
+    assert torch.equal(cache.keys, K) and torch.equal(cache.values, V)
+    assert cache.capacity >= 15 and cache.nbytes() == 2 * 15 * 2 * 4 * 4
+    keep = torch.tensor([14, 0, 1, 2, 7])          # any order in, ascending order kept
+    buffer = cache._k
+    cache.keep(keep)
+    assert cache._k is buffer                       # in place, no reallocation
+    order = torch.sort(keep).values
+    assert torch.equal(cache.keys, K[:, :, order]) and torch.equal(cache.values, V[:, :, order])
+    assert cache.frame_ids.tolist() == [0, 0, 0, 2, 4]
+    assert cache.token_ids.tolist() == [0, 1, 2, 1, 2]
+    cache.append(torch.ones(1, 2, 1, 4), torch.ones(1, 2, 1, 4), frame_index=5)
+    assert cache.length == 6 and cache.frame_ids[-1] == 5
