@@ -30,7 +30,7 @@ def test_streaming_equals_block_causal_forward(tiny_model):
     S, H, W = frames.shape[0], frames.shape[2], frames.shape[3]
 
     state = tiny_model.new_state()
-    streamed = [agg.step(f[None], state.global_caches, t, t == 0)[0][cfg.depth - 1] for t, f in enumerate(frames)]
+    streamed = [agg.step(f[None], state.cache.layers, t, t == 0)[0][cfg.depth - 1] for t, f in enumerate(frames)]
 
     with torch.no_grad():
         pos = patch_positions(H // 14, W // 14, cfg.patch_start_idx, frames.device)
@@ -61,14 +61,14 @@ def test_append_grows_without_losing_data_and_keep_compacts():
         vs.append(v)
     K, V = torch.cat(ks, 2), torch.cat(vs, 2)
     assert torch.equal(cache.keys, K) and torch.equal(cache.values, V)
-    assert cache.capacity >= 15 and cache.nbytes() == 2 * 15 * 2 * 4 * 4
+    assert cache.capacity >= 15 and cache.nbytes == 2 * 15 * 2 * 4 * 4
     keep = torch.tensor([14, 0, 1, 2, 7])          # any order in, ascending order kept
     buffer = cache._k
     cache.keep(keep)
     assert cache._k is buffer                       # in place, no reallocation
     order = torch.sort(keep).values
     assert torch.equal(cache.keys, K[:, :, order]) and torch.equal(cache.values, V[:, :, order])
-    assert cache.frame_ids.tolist() == [0, 0, 0, 2, 4]
-    assert cache.token_ids.tolist() == [0, 1, 2, 1, 2]
+    assert cache.frame_index.tolist() == [0, 0, 0, 2, 4]
+    assert cache.token_index.tolist() == [0, 1, 2, 1, 2]
     cache.append(torch.ones(1, 2, 1, 4), torch.ones(1, 2, 1, 4), frame_index=5)
-    assert cache.length == 6 and cache.frame_ids[-1] == 5
+    assert cache.length == 6 and cache.frame_index[-1] == 5

@@ -43,6 +43,6 @@ def test_full_size_streaming_matches_official(fixture, data_dir):
             tol = 1e-4 * np.abs(ref[i]).max()
             assert np.abs(got - ref[i]).max() <= tol, f"frame {i} {name}: max diff {np.abs(got - ref[i]).max():.3g} > {tol:.3g}"
     # 24 global layers hold all four frames' tokens (P = 5 + 7*9 = 68); camera trunk 4 entries per frame.
-    assert [c.length for c in state.global_caches] == [4 * 68] * 24
-    assert [c.length for c in state.camera_caches] == [16] * 4
+    assert [c.length for c in state.cache.layers] == [4 * 68] * 24
+    assert [c.length for c in state.camera_cache.layers] == [16] * 4
     del model

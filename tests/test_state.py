@@ -51,9 +51,9 @@ def test_cache_grows_by_one_frame_per_step(tiny_model):
     for t, f in enumerate(random_frames(3)):
         tiny_model.step(f, state)
         P = 5 + (56 // 14) * (70 // 14)
-        for cache in state.global_caches:
+        for cache in state.cache.layers:
             assert cache.length == (t + 1) * P
-            assert torch.equal(cache.frame_ids, torch.arange(t + 1).repeat_interleave(P))
-        for cache in state.camera_caches:   # one entry per refinement iteration
+            assert torch.equal(cache.frame_index, torch.arange(t + 1).repeat_interleave(P))
+        for cache in state.camera_cache.layers:   # one entry per refinement iteration
             assert cache.length == 4 * (t + 1)
-            assert torch.equal(cache.token_ids[-4:], torch.arange(4))
+            assert torch.equal(cache.token_index[-4:], torch.arange(4))

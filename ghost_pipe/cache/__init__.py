@@ -1,1 +1,45 @@
+"""Eviction policies on the bounded KV cache, their signals, and layer budgets (GHOST.md)."""
 
+from __future__ import annotations
+
+from ghost_pipe.cache.budgets import BudgetError, layer_budgets
+from ghost_pipe.cache.camera import bound_camera_cache
+from ghost_pipe.cache.full import FullCache
+from ghost_pipe.cache.ghost import GhostCache, GhostWeights
+from ghost_pipe.cache.keysim import KeySimCache
+from ghost_pipe.cache.policy import EvictionPolicy
+from ghost_pipe.cache.recent import RecentCache
+
+POLICIES = ("full", "ghost", "keysim", "recent")
+
+
+def make_policy(name: str, budget: int | None, num_layers: int, allocation=None, **params) -> EvictionPolicy:
+    """The policy object for `model.new_state(policy=..., budget=..., allocation=..., **params)`."""
+    if name == "full":
+        if params:
+            raise BudgetError(f"policy 'full' takes no parameters (got {', '.join(params)})")
+        return FullCache()
+    if name not in POLICIES:
+        raise BudgetError(f"unknown eviction policy {name!r}; known: {', '.join(POLICIES)}")
+    if budget is None or int(budget) <= 0:
+        raise BudgetError(f"policy {name!r} needs a positive total KV budget (tokens over all layers)")
+    budget = int(budget)
+    if name == "keysim":
+        dynamic = allocation in (None, "dynamic")
+        budgets = layer_budgets("uniform" if dynamic else allocation, budget, num_layers)
+        return KeySimCache(budgets, total=budget, dynamic=dynamic, tau=float(params.pop("tau", 0.5)), **params)
+    tau = params.pop("tau", None)
+    budgets = layer_budgets(allocation, budget, num_layers, tau)
+    if name == "recent":
+        if params:
+            raise BudgetError(f"policy 'recent' takes no parameters (got {', '.join(params)})")
+        return RecentCache(budgets)
+    unknown = set(params) - set(GhostWeights.__dataclass_fields__)
+    if unknown:
+        raise BudgetError(f"unknown ghost parameter(s) {', '.join(sorted(unknown))}; "
+                          f"known: {', '.join(GhostWeights.__dataclass_fields__)}, tau")
+    return GhostCache(budgets, GhostWeights(**{k: float(v) for k, v in params.items()}))
+
+
+__all__ = ["BudgetError", "EvictionPolicy", "FullCache", "GhostCache", "GhostWeights", "KeySimCache", "POLICIES",
+           "RecentCache", "bound_camera_cache", "layer_budgets", "make_policy"]

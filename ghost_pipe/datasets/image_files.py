@@ -93,8 +93,12 @@ def looks_like_image(path: Path) -> bool:
 
 
 def timestamp_from_name(path: Path) -> float | None:
-    """Seconds from a file name that is a timestamp (TUM/Bonn: '1548266469.181412.png'), else None."""
+    """Seconds from a file name that is a Unix timestamp (TUM/Bonn: '1548266469.181412.png'), else None.
+
+    Names below 1e8 (before 1973) are taken for frame numbers ('000123.jpg'), not times.
+    """
     try:
-        return float(path.stem)
+        value = float(path.stem)
     except ValueError:
         return None
+    return value if value >= 1e8 else None

@@ -1,91 +1,134 @@
-"""Per-layer key/value store for streaming attention: the one interface the model has with eviction.
+"""Key/value stores for streaming attention: the one interface the model has with eviction.
 
 Keys are stored after k-norm and RoPE, once, when they are made (the official code re-normalises, re-rotates
 and re-concatenates the whole cache every step; MODEL.md s.2 shows the two are equal). Buffers are
-preallocated and grow geometrically, so an append copies only the new frame; `keep` compacts in place, which
-is all an eviction policy needs.
+preallocated (at the budget plus one frame when there is a budget) and grow geometrically otherwise, so an
+append copies only the new positions; `keep` compacts in place, which is all an eviction policy needs.
 
 Each retained position carries (frame index, token index within the frame), so a policy can reason in frames
-and tokens and a report can show which frames a layer still remembers.
+and tokens and a report can show which frames a layer still remembers. A per-head policy keeps a different
+set per head; its index tensors are then [heads, n] instead of [n].
 """
 
 from __future__ import annotations
 
+from typing import Callable, Protocol
+
 import torch
+
+
+class EvictionHook(Protocol):
+    def __call__(self, layer: "LayerKVCache", incoming: int, frame_index: int) -> torch.Tensor | None:
+        """Called before `incoming` positions of `frame_index` are appended. Returns the positions to keep
+        ([n], or [heads, n] for a per-head policy), or None to keep everything."""
 
 
 class LayerKVCache:
     """Retained keys/values of one attention layer: k, v [1, heads, length, head_dim], plus their positions."""
 
-    def __init__(self, num_heads: int, head_dim: int, capacity: int = 0) -> None:
+    def __init__(self, num_heads: int, head_dim: int, layer: int = 0, budget: int | None = None,
+                 per_head: bool = False, capacity: int = 0) -> None:
         self.num_heads = num_heads
         self.head_dim = head_dim
-        self.initial_capacity = capacity   # a budget-sized store asks for its size up front
+        self.layer = layer
+        self.budget = budget              # most positions held after a step; None = unbounded
+        self.per_head = per_head          # per-head index sets (keysim)
+        self.initial_capacity = capacity
+        self.evict: EvictionHook | None = None
         self.length = 0
         self._k: torch.Tensor | None = None
         self._v: torch.Tensor | None = None
-        self._frame: torch.Tensor | None = None   # [capacity] int64: source frame of each position
-        self._token: torch.Tensor | None = None   # [capacity] int64: token index inside its frame
+        self._frame: torch.Tensor | None = None   # [capacity] or [heads, capacity] int64
+        self._token: torch.Tensor | None = None
 
     # ---- reading -------------------------------------------------------------------------------------
     @property
     def keys(self) -> torch.Tensor:
         """[1, heads, length, head_dim] view of the retained keys (post k-norm, post RoPE)."""
-        return self._k[:, :, : self.length] if self._k is not None else torch.empty(1, self.num_heads, 0, self.head_dim)
+        if self._k is None:
+            return torch.empty(1, self.num_heads, 0, self.head_dim)
+        return self._k[:, :, : self.length]
 
     @property
     def values(self) -> torch.Tensor:
-        return self._v[:, :, : self.length] if self._v is not None else torch.empty(1, self.num_heads, 0, self.head_dim)
+        if self._v is None:
+            return torch.empty(1, self.num_heads, 0, self.head_dim)
+        return self._v[:, :, : self.length]
 
     @property
-    def frame_ids(self) -> torch.Tensor:
-        """[length] source frame index of each retained position."""
-        return self._frame[: self.length] if self._frame is not None else torch.empty(0, dtype=torch.long)
+    def frame_index(self) -> torch.Tensor:
+        """Source frame of each retained position, in storage order: [length] ([heads, length] per head)."""
+        if self._frame is None:
+            return torch.empty((self.num_heads, 0) if self.per_head else (0,), dtype=torch.long)
+        return self._frame[..., : self.length]
 
     @property
-    def token_ids(self) -> torch.Tensor:
-        """[length] token index (0 = camera token, then registers, then patches) within its frame."""
-        return self._token[: self.length] if self._token is not None else torch.empty(0, dtype=torch.long)
+    def token_index(self) -> torch.Tensor:
+        """Token within its frame (0 = camera, 1..4 = registers, 5.. = patches row-major), as `frame_index`."""
+        if self._token is None:
+            return torch.empty((self.num_heads, 0) if self.per_head else (0,), dtype=torch.long)
+        return self._token[..., : self.length]
 
     @property
     def capacity(self) -> int:
         return 0 if self._k is None else self._k.shape[2]
 
+    @property
     def nbytes(self) -> int:
-        """Bytes held by the retained K and V (not the spare capacity)."""
+        """Bytes of the retained K and V (numel x element size; spare capacity not counted)."""
         if self._k is None:
             return 0
         return 2 * self.length * self.num_heads * self.head_dim * self._k.element_size()
 
     # ---- writing -------------------------------------------------------------------------------------
     def append(self, k: torch.Tensor, v: torch.Tensor, frame_index: int) -> None:
-        """Add one frame's (or one iteration's) positions. k, v: [1, heads, n, head_dim]."""
+        """Add one frame's (or one camera iteration's) positions. k, v: [1, heads, n, head_dim].
+
+        With a budget, the eviction hook runs first so that the cache never holds more than the budget
+        after the append (GHOST.md "Step order").
+        """
         n = k.shape[2]
+        if self.evict is not None and self.budget is not None and self.length + n > self.budget and self.length:
+            kept = self.evict(self, n, frame_index)
+            if kept is not None:
+                self.keep(kept)
+        first = 0
+        if self.length and int(self._frame[..., self.length - 1].reshape(-1)[0]) == frame_index:
+            # Token indices continue across appends of the same frame (the camera head appends per iteration).
+            first = int(self._token[..., self.length - 1].reshape(-1)[0]) + 1
         self._reserve(self.length + n, k)
         end = self.length + n
         self._k[:, :, self.length:end].copy_(k)
         self._v[:, :, self.length:end].copy_(v)
-        self._frame[self.length:end] = frame_index
-        # Token indices continue across appends of the same frame (the camera head appends once per iteration).
-        first = 0
-        if self.length and int(self._frame[self.length - 1]) == frame_index:
-            first = int(self._token[self.length - 1]) + 1
-        self._token[self.length:end] = torch.arange(first, first + n, device=self._token.device)
+        self._frame[..., self.length:end] = frame_index
+        self._token[..., self.length:end] = torch.arange(first, first + n, device=self._token.device)
         self.length = end
 
     def keep(self, indices: torch.Tensor) -> None:
-        """Retain only `indices` (positions into the current cache, any order; kept in ascending order).
+        """Retain only `indices` (positions into the current cache; [n], or [heads, n] for a per-head cache).
 
-        Compacts in place into the front of the same buffers: no reallocation.
+        Kept in ascending (temporal) order, compacted in place into the front of the same buffers.
         """
-        idx = torch.sort(indices.to(device=self._k.device, dtype=torch.long)).values if self._k is not None else indices
-        n = int(idx.numel())
-        if self._k is None or n == self.length:
+        if self._k is None:
             return
-        self._k[:, :, :n] = self._k[:, :, : self.length].index_select(2, idx)
-        self._v[:, :, :n] = self._v[:, :, : self.length].index_select(2, idx)
-        self._frame[:n] = self._frame[: self.length].index_select(0, idx)
-        self._token[:n] = self._token[: self.length].index_select(0, idx)
+        idx = torch.sort(indices.to(device=self._k.device, dtype=torch.long), dim=-1).values
+        n = int(idx.shape[-1])
+        L = self.length
+        if idx.ndim == 1:
+            if n == L:
+                return
+            self._k[:, :, :n] = self._k[:, :, :L].index_select(2, idx)
+            self._v[:, :, :n] = self._v[:, :, :L].index_select(2, idx)
+            self._frame[..., :n] = self._frame[..., :L].index_select(-1, idx)
+            self._token[..., :n] = self._token[..., :L].index_select(-1, idx)
+        else:
+            if not self.per_head:
+                raise ValueError("per-head indices given to a cache whose positions are shared by all heads")
+            g = idx[None, :, :, None].expand(1, self.num_heads, n, self.head_dim)
+            self._k[:, :, :n] = torch.gather(self._k[:, :, :L], 2, g)
+            self._v[:, :, :n] = torch.gather(self._v[:, :, :L], 2, g)
+            self._frame[:, :n] = torch.gather(self._frame[:, :L], 1, idx)
+            self._token[:, :n] = torch.gather(self._token[:, :L], 1, idx)
         self.length = n
 
     def _reserve(self, needed: int, like: torch.Tensor) -> None:
@@ -94,15 +137,17 @@ class LayerKVCache:
         # Geometric growth: amortised O(1) per appended position, never a per-step copy of the whole cache.
         new_cap = max(needed, self.initial_capacity, 2 * self.capacity)
         shape = (1, self.num_heads, new_cap, self.head_dim)
+        idx_shape = (self.num_heads, new_cap) if self.per_head else (new_cap,)
         k = torch.empty(shape, dtype=like.dtype, device=like.device)
         v = torch.empty(shape, dtype=like.dtype, device=like.device)
-        frame = torch.empty(new_cap, dtype=torch.long, device=like.device)
-        token = torch.empty(new_cap, dtype=torch.long, device=like.device)
+        frame = torch.empty(idx_shape, dtype=torch.long, device=like.device)
+        token = torch.empty(idx_shape, dtype=torch.long, device=like.device)
         if self._k is not None:
-            k[:, :, : self.length] = self._k[:, :, : self.length]
-            v[:, :, : self.length] = self._v[:, :, : self.length]
-            frame[: self.length] = self._frame[: self.length]
-            token[: self.length] = self._token[: self.length]
+            L = self.length
+            k[:, :, :L] = self._k[:, :, :L]
+            v[:, :, :L] = self._v[:, :, :L]
+            frame[..., :L] = self._frame[..., :L]
+            token[..., :L] = self._token[..., :L]
         self._k, self._v, self._frame, self._token = k, v, frame, token
 
     # ---- persistence ---------------------------------------------------------------------------------
@@ -111,22 +156,65 @@ class LayerKVCache:
         return {
             "k": self.keys.detach().cpu().contiguous(),
             "v": self.values.detach().cpu().contiguous(),
-            "frame_ids": self.frame_ids.cpu().contiguous(),
-            "token_ids": self.token_ids.cpu().contiguous(),
+            "frame_index": self.frame_index.cpu().contiguous(),
+            "token_index": self.token_index.cpu().contiguous(),
             "capacity": self.capacity,
         }
 
     def load_state_dict(self, sd: dict, device: torch.device | str = "cpu") -> None:
         k, v = sd["k"].to(device), sd["v"].to(device)
         self.length = 0
-        self._k = None
-        if k.shape[2] == 0 and int(sd.get("capacity", 0)) == 0:
+        self._k = self._v = self._frame = self._token = None
+        capacity = int(sd.get("capacity", 0))
+        if capacity == 0 and k.shape[2] == 0:
             return
         # Same capacity as when saved, so later growth happens at the same step as in an uninterrupted run.
-        self._reserve(max(int(sd.get("capacity", 0)), k.shape[2]), k)
+        self._reserve(max(capacity, k.shape[2]), k)
         n = k.shape[2]
         self._k[:, :, :n] = k
         self._v[:, :, :n] = v
-        self._frame[:n] = sd["frame_ids"].to(device)
-        self._token[:n] = sd["token_ids"].to(device)
+        self._frame[..., :n] = sd["frame_index"].to(device)
+        self._token[..., :n] = sd["token_index"].to(device)
         self.length = n
+
+
+class KVCache:
+    """The per-layer stores of one attention stack (the 24 global layers, or the camera-head trunk)."""
+
+    def __init__(self, layers: list[LayerKVCache]) -> None:
+        self.layers = layers
+
+    def __len__(self) -> int:
+        return len(self.layers)
+
+    def __getitem__(self, i: int) -> LayerKVCache:
+        return self.layers[i]
+
+    def __iter__(self):
+        return iter(self.layers)
+
+    @property
+    def nbytes(self) -> int:
+        return sum(layer.nbytes for layer in self.layers)
+
+    def set_eviction(self, hook: Callable | None) -> None:
+        for layer in self.layers:
+            layer.evict = hook
+
+    def state_dict(self) -> dict:
+        sd: dict = {"num_layers": len(self.layers)}
+        for i, layer in enumerate(self.layers):
+            for key, value in layer.state_dict().items():
+                sd[f"{i}.{key}"] = value
+            sd[f"{i}.budget"] = -1 if layer.budget is None else int(layer.budget)
+        return sd
+
+    def load_state_dict(self, sd: dict, device: torch.device | str = "cpu") -> None:
+        if int(sd["num_layers"]) != len(self.layers):
+            raise ValueError(f"saved state has {sd['num_layers']} layers, this model {len(self.layers)}: "
+                             "it was saved by another model preset")
+        for i, layer in enumerate(self.layers):
+            layer.load_state_dict({k: sd[f"{i}.{k}"] for k in ("k", "v", "frame_index", "token_index", "capacity")},
+                                  device)
+            budget = int(sd[f"{i}.budget"])
+            layer.budget = None if budget < 0 else budget

@@ -3,52 +3,46 @@
 from __future__ import annotations
 
 from dataclasses import dataclass, field
+from typing import Any
 
 import torch
 
-from ghost_pipe.model.kv_cache import LayerKVCache
+from ghost_pipe.model.kv_cache import KVCache
 
 
 @dataclass
 class StreamState:
-    """Per-layer global-attention KV stores, the camera-head trunk caches and the frame counter.
+    """Global-attention KV stores (`cache.layers[l]`), camera-head trunk caches, frame counter, and the
+    per-frame metadata eviction policies keep (`signals[frame]`).
 
     `state_dict()` is exactly what a snapshot saves: a flat dict of CPU tensors and plain values.
-    `frame_signals` is per-frame metadata (small tensors) that eviction policies attach; empty by default.
     """
 
-    global_caches: list[LayerKVCache]
-    camera_caches: list[LayerKVCache]
+    cache: KVCache
+    camera_cache: KVCache
     frames_seen: int = 0
-    frame_signals: dict[str, torch.Tensor] = field(default_factory=dict)
+    signals: dict[int, Any] = field(default_factory=dict)
     device: str = "cpu"
+    policy: Any = None            # the eviction policy object (None = full cache); it owns its own state
 
     def kv_bytes(self) -> int:
-        """Bytes of retained global-attention K/V over all layers (the memory eviction bounds)."""
-        return sum(c.nbytes() for c in self.global_caches)
-
-    def camera_kv_bytes(self) -> int:
-        return sum(c.nbytes() for c in self.camera_caches)
+        """All KV bytes held: global layers plus the camera-head cache."""
+        return self.cache.nbytes + self.camera_cache.nbytes
 
     def state_dict(self) -> dict:
-        sd: dict = {"frames_seen": self.frames_seen,
-                    "num_global_layers": len(self.global_caches), "num_camera_layers": len(self.camera_caches)}
-        for prefix, caches in (("global", self.global_caches), ("camera", self.camera_caches)):
-            for i, cache in enumerate(caches):
-                for key, value in cache.state_dict().items():
-                    sd[f"{prefix}.{i}.{key}"] = value
-        for key, value in self.frame_signals.items():
-            sd[f"signals.{key}"] = value.detach().cpu().contiguous()
+        sd: dict = {"frames_seen": self.frames_seen}
+        for prefix, store in (("cache", self.cache), ("camera_cache", self.camera_cache)):
+            for key, value in store.state_dict().items():
+                sd[f"{prefix}.{key}"] = value
+        if self.policy is not None:
+            for key, value in self.policy.state_dict(self).items():
+                sd[f"policy.{key}"] = value
         return sd
 
     def load_state_dict(self, sd: dict) -> None:
-        if int(sd["num_global_layers"]) != len(self.global_caches) or int(sd["num_camera_layers"]) != len(self.camera_caches):
-            raise ValueError(
-                f"state has {sd['num_global_layers']} global / {sd['num_camera_layers']} camera layers; "
-                f"this model has {len(self.global_caches)} / {len(self.camera_caches)}: saved by another model preset")
         self.frames_seen = int(sd["frames_seen"])
-        for prefix, caches in (("global", self.global_caches), ("camera", self.camera_caches)):
-            for i, cache in enumerate(caches):
-                sub = {k: sd[f"{prefix}.{i}.{k}"] for k in ("k", "v", "frame_ids", "token_ids", "capacity")}
-                cache.load_state_dict(sub, self.device)
-        self.frame_signals = {k[len("signals."):]: v.to(self.device) for k, v in sd.items() if k.startswith("signals.")}
+        for prefix, store in (("cache", self.cache), ("camera_cache", self.camera_cache)):
+            sub = {k[len(prefix) + 1:]: v for k, v in sd.items() if k.startswith(prefix + ".")}
+            store.load_state_dict(sub, self.device)
+        if self.policy is not None:
+            self.policy.load_state_dict(self, {k[len("policy."):]: v for k, v in sd.items() if k.startswith("policy.")})

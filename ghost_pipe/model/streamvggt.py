@@ -12,7 +12,7 @@ from ghost_pipe.model.aggregator import Aggregator
 from ghost_pipe.model.config import ModelConfig
 from ghost_pipe.model.heads.camera_head import CameraHead
 from ghost_pipe.model.heads.dpt_head import DPTHead
-from ghost_pipe.model.kv_cache import LayerKVCache
+from ghost_pipe.model.kv_cache import KVCache, LayerKVCache
 from ghost_pipe.model.pose_encoding import pose_encoding_to_extri_intri
 from ghost_pipe.model.state import StreamState
 
@@ -48,13 +48,41 @@ class StreamVGGT(nn.Module):
     def device(self) -> torch.device:
         return self.aggregator.camera_token.device
 
-    def new_state(self) -> StreamState:
-        """An empty streaming state: no frames seen, empty caches (full cache, no eviction)."""
+    def new_state(
+        self,
+        policy: str = "full",
+        budget: int | None = None,
+        allocation: str | None = None,
+        camera_cache: str | int = "full",
+        image_size: tuple[int, int] | None = None,
+        **policy_params,
+    ) -> StreamState:
+        """An empty streaming state with its eviction policy bound to it.
+
+        policy: "full" (no eviction, the default), "ghost", "keysim", "recent"; budget: total KV tokens over all
+        global layers; allocation: "uniform", "cosine" (the shipped 24-layer profile), a profile path, or for
+        keysim "dynamic"; camera_cache: "full" or N (anchor + newest N frames); image_size (H, W) validates the
+        budget now rather than at the first frame. policy_params: policy weights (paper defaults otherwise).
+        """
+        # The policies live in ghost_pipe.cache, which builds on the model's types; imported here, at use,
+        # so the model package itself stays free of policy code.
+        from ghost_pipe.cache import bound_camera_cache, make_policy
+
+        state = self._empty_state()
+        state.policy = make_policy(policy, budget, self.cfg.depth, allocation, **policy_params)
+        state.policy.attach(state)
+        if image_size is not None:
+            state.policy.set_tokens_per_frame(self.cfg.tokens_per_frame(*image_size))
+        if camera_cache != "full":
+            bound_camera_cache(state.camera_cache, int(camera_cache), self.cfg.camera_iterations)
+        return state
+
+    def _empty_state(self) -> StreamState:
         cfg = self.cfg
         return StreamState(
-            global_caches=[LayerKVCache(cfg.num_heads, cfg.head_dim) for _ in range(cfg.depth)],
-            camera_caches=[LayerKVCache(cfg.camera_heads, 2 * cfg.embed_dim // cfg.camera_heads)
-                           for _ in range(cfg.camera_trunk_depth)],
+            cache=KVCache([LayerKVCache(cfg.num_heads, cfg.head_dim, layer=i) for i in range(cfg.depth)]),
+            camera_cache=KVCache([LayerKVCache(cfg.camera_heads, 2 * cfg.embed_dim // cfg.camera_heads, layer=i)
+                                  for i in range(cfg.camera_trunk_depth)]),
             device=str(self.device),
         )
 
@@ -79,20 +107,28 @@ class StreamVGGT(nn.Module):
         img = image.to(self.device, param_dtype)[None]
         t = state.frames_seen
         keep = set(cfg.head_layers) | {cfg.depth - 1}
+        policy = state.policy
+        if policy is not None:
+            if policy.tokens_per_frame is None:
+                policy.set_tokens_per_frame(cfg.tokens_per_frame(H, W))
+            policy.begin_frame(state, t)
         with self._autocast():
             tokens, patch_tokens = self.aggregator.step(
-                img, state.global_caches, frame_index=t, first_frame=(t == 0), keep_layers=keep)
+                img, state.cache.layers, frame_index=t, first_frame=(t == 0), keep_layers=keep)
             # Heads in full precision, as the official inference (autocast disabled around them).
             with torch.autocast(self.device.type, enabled=False) if self.device.type == "cuda" else contextlib.nullcontext():
                 tokens = {k: v.to(param_dtype) for k, v in tokens.items()}
-                pose_enc = self.camera_head.step(tokens[cfg.depth - 1][:, :1], state.camera_caches, frame_index=t)
+                pose_enc = self.camera_head.step(tokens[cfg.depth - 1][:, :1], state.camera_cache.layers, frame_index=t)
                 pose_enc = pose_enc.reshape(9)
                 depth, depth_conf = self.depth_head(tokens, H, W, cfg.patch_start_idx)
                 points, points_conf = self.point_head(tokens, H, W, cfg.patch_start_idx)
         state.frames_seen = t + 1
         extrinsic, intrinsic = pose_encoding_to_extri_intri(pose_enc.float(), H, W)
-        return StepOutput(
+        out = StepOutput(
             depth=depth[0, ..., 0], depth_conf=depth_conf[0], points=points[0], points_conf=points_conf[0],
             pose_enc=pose_enc, extrinsic=extrinsic, intrinsic=intrinsic, patch_tokens=patch_tokens[0],
             frame_index=t,
         )
+        if policy is not None:
+            policy.end_frame(state, out)
+        return out

@@ -1,0 +1,12 @@
+"""`full`: no eviction, as StreamVGGT. Memory grows with every frame."""
+
+from __future__ import annotations
+
+from ghost_pipe.cache.policy import EvictionPolicy
+
+
+class FullCache(EvictionPolicy):
+    name = "full"
+
+    def __init__(self) -> None:
+        super().__init__(budgets=None)

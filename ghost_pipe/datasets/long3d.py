@@ -1,0 +1,61 @@
+"""Long3D scenes as GHOST's evaluator reads them (EVALUATION.md sections 2b, 3, 4 and 7).
+
+    ROOT/<scene>/dense_cloud_map.pcd               global GT cloud (scanner / LiDAR map), metres
+    ROOT/<scene>/images/scan_images/*.jpg|jpeg|png  the image stream, frames in sorted-name order
+
+No per-frame depth, poses or intrinsics exist. The images ship as `images.7z` (GHOST) or `image.7z`
+(InfiniteVGGT README); this reader asks for them to be extracted rather than depending on py7zr.
+"""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import numpy as np
+
+from ghost_pipe.datasets.frame import DatasetError, Frame, IndexedFrameSource
+from ghost_pipe.datasets.image_files import looks_like_image, read_rgb, timestamp_from_name
+from ghost_pipe.datasets.point_cloud_files import read_pcd_points
+from ghost_pipe.datasets.sampling import select_frames
+
+LONG3D_SUFFIXES = (".jpg", ".jpeg", ".png")
+GT_CLOUD_NAME = "dense_cloud_map.pcd"
+
+
+class Long3DScene(IndexedFrameSource):
+    """One Long3D scene: all readable images in sorted-name order (section 4), and the GT map."""
+
+    def __init__(self, scene_dir: str | Path, *, sampling: str = "long3d", max_frames: int | None = None) -> None:
+        self.scene_dir = Path(scene_dir)
+        if not self.scene_dir.is_dir():
+            raise DatasetError(self.scene_dir, "Long3D scene folder does not exist")
+        self.name = self.scene_dir.name
+        image_dir = self.scene_dir / "images" / "scan_images"
+        if not image_dir.is_dir():
+            archives = [a for a in ("images.7z", "image.7z") if (self.scene_dir / a).exists()]
+            hint = f"; extract {archives[0]} there first (7z x {archives[0]})" if archives else ""
+            raise DatasetError(image_dir, f"Long3D image folder does not exist{hint}")
+        # GHOST skips empty and unreadable images; a header check keeps listing cheap (no decoding).
+        candidates = sorted(p for p in image_dir.iterdir() if p.suffix.lower() in LONG3D_SUFFIXES)
+        self.image_paths = [p for p in candidates if p.stat().st_size > 0 and looks_like_image(p)]
+        self.skipped_paths = [p for p in candidates if p not in set(self.image_paths)]
+        if not self.image_paths:
+            raise DatasetError(image_dir, "no readable images")
+        self.source_indices = select_frames(len(self.image_paths), sampling, max_frames)
+        self.gt_cloud_path = self.scene_dir / GT_CLOUD_NAME
+
+    def _load(self, index: int, source_index: int) -> Frame:
+        path = self.image_paths[source_index]
+        return Frame(index=index, source_index=source_index, timestamp=timestamp_from_name(path),
+                     rgb=read_rgb(path), path=path)
+
+    def gt_points(self) -> np.ndarray:
+        return read_pcd_points(self.gt_cloud_path)
+
+
+def long3d_scenes(root: str | Path) -> list[Path]:
+    """The sorted scene folders under ROOT (section 4)."""
+    root = Path(root)
+    if not root.is_dir():
+        raise DatasetError(root, "Long3D root folder does not exist")
+    return sorted(p for p in root.iterdir() if p.is_dir())
