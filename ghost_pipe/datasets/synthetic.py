@@ -179,6 +179,9 @@ class SyntheticScene:
         self.texture_scale = to_device(rng.uniform(0.6, 1.6, size=m))
         self.texture_offset = to_device(rng.uniform(-50.0, 50.0, size=(m, 3)))  # decorrelates surfaces
         self.checker_strength = to_device(rng.uniform(0.0, 0.6, size=m))
+        # Packed so that shading gathers each pixel's material once: M x 11.
+        self._materials = torch.cat([self.color_a, self.color_b, self.texture_scale[:, None], self.texture_offset,
+                                     self.checker_strength[:, None]], dim=1)
 
     def _make_lights(self, rng: np.random.Generator) -> None:
         lx, ly, lz = self.room_size
@@ -198,6 +201,7 @@ class SyntheticScene:
         self._room_normals = as_tensor([[0, 1, 0], [0, -1, 0], [1, 0, 0], [-1, 0, 0], [0, 0, 1], [0, 0, -1]])
         # d @ [R_0 | R_1 | ...] gives every box's local direction R_b^T d in one matmul.
         self._box_rotations_flat = self.box_rotations.permute(1, 0, 2).reshape(3, -1)
+        self._direction_norm2 = (self._pixel_directions**2).sum(-1, keepdim=True)
 
     def _camera_directions(self) -> torch.Tensor:
         k = self.intrinsic
@@ -315,8 +319,10 @@ class SyntheticScene:
         inverse = 1.0 / (d @ self._box_rotations_flat).reshape(*d.shape[:2], num_boxes, 3)  # T x N x B x 3
         t1 = (-self.box_half - o_local) * inverse
         t2 = (self.box_half - o_local) * inverse
-        t_near = torch.minimum(t1, t2).amax(dim=-1)
-        t_far = torch.maximum(t1, t2).amin(dim=-1)
+        near, far = torch.minimum(t1, t2), torch.maximum(t1, t2)
+        # Explicit over the three axes: reductions over a length-3 inner dimension are slow on CPUs.
+        t_near = torch.maximum(torch.maximum(near[..., 0], near[..., 1]), near[..., 2])
+        t_far = torch.minimum(torch.minimum(far[..., 0], far[..., 1]), far[..., 2])
         hit = (t_far >= t_near) & (t_near > NEAR)
         return torch.where(hit, t_near, float("inf"))
 
@@ -324,7 +330,7 @@ class SyntheticScene:
         if len(self.sphere_centers) == 0:
             return d.new_empty(*d.shape[:2], 0)
         oc = o[:, 0, None, :] - self.sphere_centers  # T x S x 3
-        a = (d * d).sum(-1, keepdim=True)  # T x N x 1
+        a = self._direction_norm2  # N x 1: rotations keep |d|, so it is the same in every frame
         b = torch.einsum("tni,tsi->tns", d, oc)  # half the linear coefficient
         c = ((oc * oc).sum(-1) - self.sphere_radii**2)[:, None]  # T x 1 x S
         disc = b * b - a * c
@@ -334,8 +340,8 @@ class SyntheticScene:
     def _hit_cylinders(self, o: torch.Tensor, d: torch.Tensor) -> torch.Tensor:
         if len(self.cylinder_centers) == 0:
             return d.new_empty(*d.shape[:2], 0)
-        oxz = o[:, 0, None, [0, 2]] - self.cylinder_centers  # T x C x 2
-        dxz = d[..., [0, 2]]  # T x N x 2
+        oxz = o[:, 0, None, 0::2] - self.cylinder_centers  # T x C x 2
+        dxz = d[..., 0::2]  # T x N x 2 (x and z, a view)
         a = (dxz * dxz).sum(-1, keepdim=True)  # T x N x 1
         b = torch.einsum("tni,tci->tnc", dxz, oxz)
         c = ((oxz * oxz).sum(-1) - self.cylinder_radii**2)[:, None]  # T x 1 x C
@@ -377,13 +383,14 @@ class SyntheticScene:
         if num_spheres:
             index = torch.nonzero((surface >= first) & (surface < first + num_spheres)).squeeze(1)
             k = surface[index] - first
-            normals[index] = (p[index] - self.sphere_centers[k]) / self.sphere_radii[k][:, None]
+            radial = p[index] - self.sphere_centers[k]
+            normals[index] = radial / radial.norm(dim=-1, keepdim=True)
         first += num_spheres
         if len(self.cylinder_centers):
             index = torch.nonzero(surface >= first).squeeze(1)
             k = surface[index] - first
             q = p[index]
-            radial = q[:, [0, 2]] - self.cylinder_centers[k]
+            radial = q[:, 0::2] - self.cylinder_centers[k]
             radius = self.cylinder_radii[k]
             y0, y1 = self.cylinder_spans[k, 0], self.cylinder_spans[k, 1]
             # Which part was hit: the one whose surface equation the point satisfies best.
@@ -391,12 +398,13 @@ class SyntheticScene:
             top_error, bottom_error = (q[:, 1] - y1).abs(), (q[:, 1] - y0).abs()
             on_side = side_error <= torch.minimum(top_error, bottom_error)
             zero = torch.zeros_like(radius)
-            side_normal = torch.stack([radial[:, 0] / radius, zero, radial[:, 1] / radius], -1)
+            radial = radial / radial.norm(dim=-1, keepdim=True)
+            side_normal = torch.stack([radial[:, 0], zero, radial[:, 1]], -1)
             cap_normal = torch.stack([zero, torch.where(top_error < bottom_error, 1.0, -1.0), zero], -1)
             normals[index] = torch.where(on_side[:, None], side_normal, cap_normal)
-        normals = normals / normals.norm(dim=-1, keepdim=True)
-        facing_away = (normals * d).sum(-1, keepdim=True) > 0
-        return torch.where(facing_away, -normals, normals).reshape(shape)
+        # No facing test is needed: the camera is always inside the room (inward normals) and outside
+        # every object (outward normals of convex solids), so every normal already faces it.
+        return normals.reshape(shape)
 
     def _shade(self, p: torch.Tensor, n: torch.Tensor, surface: torch.Tensor) -> torch.Tensor:
         """Display RGB in [0, 1]: textured albedo x (ambient + Lambertian point lights), gamma 2.2.
@@ -405,18 +413,20 @@ class SyntheticScene:
         surface sees the shared wave field through its own scale and offset, which makes surfaces look
         different while gathering only four numbers per pixel.
         """
-        texture_point = p * self.texture_scale[surface][..., None] + self.texture_offset[surface]
+        material = self._materials[surface]  # one gather: colour a, colour b, scale, offset, checker
+        color_a, color_b = material[..., 0:3], material[..., 3:6]
+        texture_point = p * material[..., 6:7] + material[..., 7:10]
         pattern = torch.sin(texture_point @ self.wave_vectors) @ self.wave_amplitudes  # about unit variance
         cells = torch.floor(texture_point * (1.0 / CHECKER_CELL)).sum(-1)
         checker = torch.remainder(cells, 2.0) - 0.5
-        mix = (0.5 + 0.3 * pattern + self.checker_strength[surface] * checker).clamp(0.0, 1.0)[..., None]
-        albedo = torch.lerp(self.color_a[surface], self.color_b[surface], mix)
-        irradiance = torch.full_like(mix, self.ambient)
-        for position, power in zip(self.light_positions, self.light_powers):
-            to_light = position - p
-            distance2 = (to_light * to_light).sum(-1, keepdim=True)
-            cosine = ((n * to_light).sum(-1, keepdim=True) * distance2.rsqrt()).clamp(min=0.0)
-            irradiance = irradiance + cosine * (power * 9.0 / (9.0 + distance2))  # falls to half at 3 m
+        mix = (0.5 + 0.3 * pattern + material[..., 10] * checker).clamp(0.0, 1.0)[..., None]
+        albedo = torch.lerp(color_a, color_b, mix)
+        # Point lights, all at once: |l - p|^2 = |l|^2 - 2 l.p + |p|^2 and n.(l - p) = n.l - n.p.
+        lights = self.light_positions  # L x 3
+        distance2 = (lights * lights).sum(-1) - 2 * (p @ lights.T) + (p * p).sum(-1, keepdim=True)
+        cosine = ((n @ lights.T - (n * p).sum(-1, keepdim=True)) * distance2.rsqrt()).clamp(min=0.0)
+        falloff = self.light_powers * 9.0 / (9.0 + distance2)  # half power at 3 m
+        irradiance = self.ambient + (cosine * falloff).sum(-1, keepdim=True)
         return (albedo * irradiance).clamp(0.0, 1.0) ** (1 / 2.2)
 
     # ------------------------------------------------------------------ ground truth

@@ -1,0 +1,64 @@
+"""Offline layer profiling for the cosine budget (GHOST.md "Per-layer budgets").
+
+rho_l = mean over tokens, frames and sequences of cos(x_l(token), y_l(token)): the cosine similarity, over
+channels, between each global block's input and output, measured without eviction. A layer that changes its
+tokens little (rho near 1) gets a small share of the budget: a_l = 1 - rho_l, pi = softmax(a / tau).
+"""
+
+from __future__ import annotations
+
+from typing import Iterable
+
+import torch
+import torch.nn.functional as F
+
+from ghost_pipe.cache.budgets import softmax_budgets
+
+
+def profile_layers(model, sequences: Iterable[Iterable[torch.Tensor]], total_budget: int = 1_200_000,
+                   tau: float = 0.5, progress=None) -> dict:
+    """Stream each sequence (images [3, H, W] in [0, 1]) with a full cache; return a profile dict in the schema
+    of the authors' `ghost_budget_cosine_24.json`."""
+    depth = model.cfg.depth
+    sums = torch.zeros(depth, dtype=torch.float64)
+    counts = torch.zeros(depth, dtype=torch.float64)
+
+    def hook(layer: int):
+        def fn(module, args, kwargs, output):
+            x = args[0]
+            cos = F.cosine_similarity(x.float(), output.float(), dim=-1)      # per token, over channels
+            sums[layer] += float(cos.double().sum())
+            counts[layer] += cos.numel()
+        return fn
+
+    handles = [blk.register_forward_hook(hook(i), with_kwargs=True)
+               for i, blk in enumerate(model.aggregator.global_blocks)]
+    frames = 0
+    try:
+        for seq in sequences:
+            state = model.new_state()
+            for image in seq:
+                model.step(image, state)
+                frames += 1
+                if progress is not None:
+                    progress(1)
+    finally:
+        for h in handles:
+            h.remove()
+    if frames == 0:
+        raise ValueError("no frames to profile")
+    rho = (sums / counts).tolist()
+    importance = [1.0 - r for r in rho]
+    pi = torch.softmax(torch.tensor(importance, dtype=torch.float64) / tau, dim=0).tolist()
+    return {
+        "strategy": "cosine",
+        "total_budget": int(total_budget),
+        "num_layers": depth,
+        "num_heads": model.cfg.num_heads,
+        "importance_per_layer": importance,
+        "proportions": pi,
+        "budgets_per_layer": softmax_budgets(importance, total_budget, tau),
+        "temperature": tau,
+        "cos_sim_per_layer": rho,
+        "frames_profiled": frames,
+    }
