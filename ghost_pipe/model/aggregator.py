@@ -51,17 +51,9 @@ class Aggregator(nn.Module):
 
         `keep_layers` limits which layers' outputs are returned (the heads need four); None keeps all.
         """
-        cfg = self.cfg
-        _, _, H, W = image.shape
-        x = (image - self._resnet_mean) / self._resnet_std
-        patch_tokens = self.patch_embed(x)                                     # [1, N, d]
-        slot = 0 if first_frame else 1
-        special = torch.cat([self.camera_token[:, slot], self.register_token[:, slot]], dim=1)  # [1, 1+R, d]
-        tokens = torch.cat([special.to(patch_tokens.dtype), patch_tokens], dim=1)             # [1, P, d]
-        pos = patch_positions(H // cfg.patch_size, W // cfg.patch_size, cfg.patch_start_idx, image.device)
-        rope = RotaryTables(pos, cfg.head_dim, cfg.rope_freq, dtype=torch.float32)
+        tokens, patch_tokens, rope, _ = self._embed(image, [0 if first_frame else 1])
         outputs: dict[int, torch.Tensor] = {}
-        for i in range(cfg.depth):
+        for i in range(self.cfg.depth):
             tokens = self.frame_blocks[i](tokens, rope=rope)
             frame_out = tokens
             # Global attention: this frame's queries over every retained position of earlier frames and itself.
@@ -69,3 +61,33 @@ class Aggregator(nn.Module):
             if keep_layers is None or i in keep_layers:
                 outputs[i] = torch.cat([frame_out, tokens], dim=-1)             # [1, P, 2d]
         return outputs, patch_tokens
+
+    def _embed(self, images: torch.Tensor, slots: list[int]):
+        """images [S, 3, H, W] -> tokens [S, P, d] ([camera, registers, patches]), DINO patch tokens [S, N, d],
+        the RoPE tables of one frame, and the per-token positions [P, 2]."""
+        cfg = self.cfg
+        _, _, H, W = images.shape
+        x = (images - self._resnet_mean) / self._resnet_std
+        patch_tokens = self.patch_embed(x)                                     # [S, N, d]
+        special = torch.cat([self.camera_token[0, slots], self.register_token[0, slots]], dim=1)  # [S, 1+R, d]
+        tokens = torch.cat([special.to(patch_tokens.dtype), patch_tokens], dim=1)
+        pos = patch_positions(H // cfg.patch_size, W // cfg.patch_size, cfg.patch_start_idx, images.device)
+        return tokens, patch_tokens, RotaryTables(pos, cfg.head_dim, cfg.rope_freq, dtype=torch.float32), pos
+
+    def forward_clip(self, images: torch.Tensor, keep_layers: set[int] | None = None) -> dict[int, torch.Tensor]:
+        """Whole clip at once, differentiable: global attention frame-causal by an explicit mask (VGGT's
+        non-cached forward), equal to streaming the frames one by one. images [S, 3, H, W] -> {layer: [S, P, 2d]}."""
+        S = images.shape[0]
+        tokens, _, rope, pos = self._embed(images, [0] + [1] * (S - 1))
+        P, d = tokens.shape[1], tokens.shape[2]
+        rope_clip = RotaryTables(pos.repeat(S, 1), self.cfg.head_dim, self.cfg.rope_freq, dtype=torch.float32)
+        frame_of = torch.arange(S, device=images.device).repeat_interleave(P)
+        mask = frame_of[None, :] <= frame_of[:, None]                          # key frame <= query frame
+        outputs: dict[int, torch.Tensor] = {}
+        for i in range(self.cfg.depth):
+            tokens = self.frame_blocks[i](tokens, rope=rope)
+            frame_out = tokens
+            tokens = self.global_blocks[i](tokens.reshape(1, S * P, d), rope=rope_clip, attn_mask=mask).reshape(S, P, d)
+            if keep_layers is None or i in keep_layers:
+                outputs[i] = torch.cat([frame_out, tokens], dim=-1)
+        return outputs

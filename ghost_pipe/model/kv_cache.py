@@ -218,3 +218,16 @@ class KVCache:
                                   device)
             budget = int(sd[f"{i}.budget"])
             layer.budget = None if budget < 0 else budget
+
+
+class ClipKVCache:
+    """Autograd-friendly stand-in for LayerKVCache in whole-clip training: appends by concatenation, so no
+    tensor that backward needs is written in place. Same `append` / `keys` / `values` interface."""
+
+    def __init__(self) -> None:
+        self.keys: torch.Tensor | None = None
+        self.values: torch.Tensor | None = None
+
+    def append(self, k: torch.Tensor, v: torch.Tensor, frame_index: int) -> None:
+        self.keys = k if self.keys is None else torch.cat([self.keys, k], dim=2)
+        self.values = v if self.values is None else torch.cat([self.values, v], dim=2)

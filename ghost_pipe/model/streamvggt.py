@@ -12,7 +12,7 @@ from ghost_pipe.model.aggregator import Aggregator
 from ghost_pipe.model.config import ModelConfig
 from ghost_pipe.model.heads.camera_head import CameraHead
 from ghost_pipe.model.heads.dpt_head import DPTHead
-from ghost_pipe.model.kv_cache import KVCache, LayerKVCache
+from ghost_pipe.model.kv_cache import ClipKVCache, KVCache, LayerKVCache
 from ghost_pipe.model.pose_encoding import pose_encoding_to_extri_intri
 from ghost_pipe.model.state import StreamState
 
@@ -132,3 +132,18 @@ class StreamVGGT(nn.Module):
         if policy is not None:
             policy.end_frame(state, out)
         return out
+
+    def forward_clip(self, images: torch.Tensor) -> dict[str, torch.Tensor]:
+        """Differentiable whole-clip pass for training, numerically the streaming path (the camera head runs
+        frame by frame with the same per-iteration cache as `step`). images [S, 3, H, W] in [0, 1] ->
+        depth [S, H, W], depth_conf [S, H, W], points [S, H, W, 3], points_conf [S, H, W], pose_enc [S, 9]."""
+        cfg = self.cfg
+        S, _, H, W = images.shape
+        tokens = self.aggregator.forward_clip(images, keep_layers=set(cfg.head_layers) | {cfg.depth - 1})
+        caches = [ClipKVCache() for _ in range(cfg.camera_trunk_depth)]
+        cam = tokens[cfg.depth - 1][:, :1]                                       # [S, 1, 2d]
+        pose_enc = torch.cat([self.camera_head.step(cam[t:t + 1], caches, frame_index=t) for t in range(S)])
+        depth, depth_conf = self.depth_head(tokens, H, W, cfg.patch_start_idx)
+        points, points_conf = self.point_head(tokens, H, W, cfg.patch_start_idx)
+        return {"depth": depth[..., 0], "depth_conf": depth_conf, "points": points, "points_conf": points_conf,
+                "pose_enc": pose_enc.reshape(S, 9)}

@@ -49,6 +49,7 @@ def main() -> None:
         model = load_streamvggt(None, preset=preset, device=args.device)
         image = torch.rand(3, h, w, device=args.device)
         P = model.cfg.tokens_per_frame(h, w)
+        model.step(image, model.new_state())   # warm-up: first-call allocations are not a per-frame cost
         for T in args.cached:
             state = model.new_state()
             fill_cache(model, state, T, P)

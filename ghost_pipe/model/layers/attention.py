@@ -32,7 +32,9 @@ class Attention(nn.Module):
         rope: RotaryTables | None = None,
         kv_cache: LayerKVCache | None = None,
         frame_index: int = 0,
+        attn_mask: torch.Tensor | None = None,
     ) -> torch.Tensor:
+        """attn_mask (bool, True = may attend) is for whole-clip training; streaming needs none."""
         B, N, C = x.shape
         qkv = self.qkv(x).reshape(B, N, 3, self.num_heads, self.head_dim).permute(2, 0, 3, 1, 4)
         q, k, v = qkv.unbind(0)                     # each [B, heads, N, head_dim]
@@ -46,5 +48,5 @@ class Attention(nn.Module):
                 k, v = k.to(dt), v.to(dt)
             kv_cache.append(k, v, frame_index)
             k, v = kv_cache.keys, kv_cache.values
-        out = F.scaled_dot_product_attention(q, k, v)   # scale 1/sqrt(head_dim); no mask (see class doc)
+        out = F.scaled_dot_product_attention(q, k, v, attn_mask=attn_mask)   # scale 1/sqrt(head_dim)
         return self.proj(out.transpose(1, 2).reshape(B, N, C))

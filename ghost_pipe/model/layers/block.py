@@ -35,6 +35,8 @@ class Block(nn.Module):
         rope: RotaryTables | None = None,
         kv_cache: LayerKVCache | None = None,
         frame_index: int = 0,
+        attn_mask: torch.Tensor | None = None,
     ) -> torch.Tensor:
-        x = x + self.ls1(self.attn(self.norm1(x), rope=rope, kv_cache=kv_cache, frame_index=frame_index))
+        x = x + self.ls1(self.attn(self.norm1(x), rope=rope, kv_cache=kv_cache, frame_index=frame_index,
+                                   attn_mask=attn_mask))
         return x + self.ls2(self.mlp(self.norm2(x)))
