@@ -125,3 +125,239 @@ def profile_layers_cmd(inputs, out_path, preset, checkpoint, total_budget, tau, 
     click.echo(f"profiled {profile['frames_profiled']} frames; wrote {out_path}")
     for l, (rho, b) in enumerate(zip(profile["cos_sim_per_layer"], profile["budgets_per_layer"])):
         click.echo(f"  layer {l:2d}  rho {rho:.4f}  budget {b}")
+
+
+@main.command("make-scene")
+@click.option("--frames", type=click.IntRange(min=1), required=True, help="Number of frames to render.")
+@click.option("--seed", type=int, default=0, show_default=True, help="Fixes the room, objects and camera path.")
+@click.option("--width", type=click.IntRange(min=8), default=640, show_default=True, help="Image width.")
+@click.option("--height", type=click.IntRange(min=8), default=480, show_default=True, help="Image height.")
+@click.option("--video/--no-video", default=False, show_default=True, help="Also write video.mp4 (mp4v).")
+@click.option("--gt-stride", type=click.IntRange(min=1), default=8, show_default=True,
+              help="GT cloud: keep every Nth pixel row and column of every frame (1 = all pixels).")
+@click.option("--device", default="cpu", show_default=True, help="Torch device to ray-cast on.")
+@click.argument("out", type=click.Path(file_okay=False))
+def make_scene_cmd(frames: int, seed: int, width: int, height: int, video: bool, gt_stride: int, device: str,
+                   out: str) -> None:
+    """Render a synthetic room with exact GT (RGB, depth, poses, intrinsics, GT cloud) into OUT/ in the
+    7-Scenes layout, so that it reads back as a 7-Scenes scene."""
+    import time
+
+    from tqdm import tqdm
+
+    from ghost_pipe.datasets.synthetic import write_scene
+
+    start = time.perf_counter()
+    with tqdm(total=frames, desc="make-scene", unit="frame", disable=None) as bar:
+        try:
+            written = write_scene(out, frames, seed=seed, width=width, height=height, video=video,
+                                  gt_stride=gt_stride, device=device, on_frame=lambda _: bar.update())
+        except (FileExistsError, OSError, ValueError, RuntimeError) as exc:
+            raise click.ClickException(str(exc)) from exc
+    click.echo(f"wrote {written.num_frames} frames ({width}x{height}, seed {seed}) to {written.sequence_dir} "
+               f"in 7-Scenes layout; GT cloud {written.gt_points:,} points"
+               + (f"; video {written.video}" if written.video else "")
+               + f" ({time.perf_counter() - start:.1f} s)")
+
+
+# ---- jobs: run / submit / worker / status / resume / cancel / export (issue 4) ----------------------------
+
+class ConfigError(click.ClickException):
+    """A job spec or input that cannot run: one line, exit code 2 (click's usage-error code)."""
+
+    exit_code = 2
+
+
+def _root_option(func):
+    return click.option("--root", type=click.Path(file_okay=False, path_type=str), default=None,
+                        help="Run root holding one folder per job [default: $GHOST_PIPE_ROOT or ./outputs].")(func)
+
+
+def _root(root: str | None):
+    from ghost_pipe.jobs.queue import default_root
+    from pathlib import Path
+    return Path(root) if root else default_root()
+
+
+def _job_errors(func):
+    """Map the jobs layer's expected errors onto one-line click errors (2: config, 1: failure)."""
+    import functools
+
+    @functools.wraps(func)
+    def wrapper(*args, **kwargs):
+        from ghost_pipe.jobs.lock import JobLockedError
+        from ghost_pipe.jobs.runner import JobCancelled, JobFailed
+        from ghost_pipe.jobs.spec import JobSpecError
+        from ghost_pipe.stages.context import StageError
+        import signal
+
+        # SIGTERM (kill, a scheduler's stop) ends a run like Ctrl-C: state "interrupted", resumable.
+        try:
+            previous = signal.signal(signal.SIGTERM, _interrupt)
+        except ValueError:          # not the main thread: leave signals alone
+            previous = None
+        try:
+            return func(*args, **kwargs)
+        except JobSpecError as exc:
+            raise ConfigError(str(exc)) from None
+        except (JobLockedError, JobFailed, JobCancelled, StageError) as exc:
+            raise click.ClickException(str(exc)) from None
+        except KeyboardInterrupt:
+            click.echo("interrupted; `ghost-pipe resume JOB` continues from the last snapshot", err=True)
+            raise SystemExit(130) from None
+        finally:
+            if previous is not None:
+                signal.signal(signal.SIGTERM, previous)
+    return wrapper
+
+
+def _interrupt(signum, frame) -> None:
+    raise KeyboardInterrupt()
+
+
+def _log(message: str) -> None:
+    click.echo(message, err=True)
+
+
+def _load(job_file: str):
+    from ghost_pipe.jobs.spec import load_job
+    return load_job(job_file)
+
+
+def _print_summary(run_dir, summaries: dict) -> None:
+    s = summaries.get("stream") or {}
+    f = summaries.get("fuse") or {}
+    m = summaries.get("mesh") or {}
+    e = summaries.get("evaluate") or {}
+    parts = [f"{s.get('frames', '?')} frames"]
+    if s.get("model_fps"):
+        parts.append(f"model {s['model_fps']} frames/s")
+    if f.get("points"):
+        parts.append(f"fused.ply {f['points']:,} points")
+    if m.get("faces"):
+        parts.append(f"mesh.ply {m['faces']:,} faces")
+    if e.get("reconstruction"):
+        parts.append("metrics.json acc {acc:.4f} comp {comp:.4f} nc {nc:.3f}".format(**e["reconstruction"]))
+    elif e.get("depth"):
+        parts.append("metrics.json abs_rel {abs_rel:.4f}".format(**e["depth"]))
+    click.echo(f"done: {run_dir} ({'; '.join(parts)})")
+
+
+@main.command("run")
+@click.argument("job_file", type=click.Path(dir_okay=False, path_type=str))
+@_root_option
+@click.option("--force", "force", multiple=True, metavar="STAGE",
+              help="Re-run this stage (and so the later ones) even if it is up to date. Repeatable.")
+@click.option("--until", "until", default=None, metavar="STAGE", help="Stop after this stage.")
+@click.option("--progress/--no-progress", default=None, help="tqdm bars [default: only on a terminal].")
+@_job_errors
+def run_cmd(job_file: str, root: str | None, force: tuple[str, ...], until: str | None, progress: bool | None) -> None:
+    """Run JOB_FILE (TOML) in the foreground: decode -> stream -> fuse -> mesh -> evaluate.
+
+    Stages already done with the same inputs and parameters are skipped; an interrupted stream resumes from
+    its last snapshot. Outputs go to ROOT/<job name>/.
+    """
+    from ghost_pipe.jobs.queue import run_job
+    run_dir, summaries = run_job(_root(root), _load(job_file), show_progress=progress, log=_log,
+                                 force=force, until=until)
+    _print_summary(run_dir, summaries)
+
+
+@main.command("submit")
+@click.argument("job_file", type=click.Path(dir_okay=False, path_type=str))
+@_root_option
+@_job_errors
+def submit_cmd(job_file: str, root: str | None) -> None:
+    """Validate JOB_FILE and queue it for `ghost-pipe worker`."""
+    from ghost_pipe.jobs.queue import submit
+    run_dir = submit(_root(root), _load(job_file))
+    click.echo(f"queued {run_dir.name} ({run_dir})")
+
+
+@main.command("worker")
+@_root_option
+@click.option("--watch", is_flag=True, help="Keep polling for new jobs instead of exiting when the queue is empty.")
+@click.option("--poll", "poll_s", type=click.FloatRange(min=0.1), default=10.0, show_default=True,
+              help="Seconds between polls with --watch.")
+@click.option("--max-jobs", type=click.IntRange(min=1), default=None, help="Exit after this many jobs.")
+@click.option("--progress/--no-progress", default=None, help="tqdm bars [default: only on a terminal].")
+@_job_errors
+def worker_cmd(root: str | None, watch: bool, poll_s: float, max_jobs: int | None, progress: bool | None) -> None:
+    """Run queued (and interrupted) jobs one after another. A failed job is marked failed with its error
+    and the worker goes on to the next (overnight mode)."""
+    from ghost_pipe.jobs.queue import run_worker
+    counts = run_worker(_root(root), watch=watch, poll_s=poll_s, log=_log, show_progress=progress, max_jobs=max_jobs)
+    click.echo(f"worker: {counts['done']} done, {counts['failed']} failed, {counts['cancelled']} cancelled")
+
+
+def _duration(seconds) -> str:
+    if seconds is None:
+        return "-"
+    seconds = int(seconds)
+    return f"{seconds // 3600}:{seconds % 3600 // 60:02d}:{seconds % 60:02d}"
+
+
+@main.command("status")
+@click.argument("job", required=False)
+@_root_option
+@click.option("--json", "as_json", is_flag=True, help="Machine-readable output.")
+@_job_errors
+def status_cmd(job: str | None, root: str | None, as_json: bool) -> None:
+    """Show every job (or JOB): state, stage, frames done / total, rate, ETA, last error."""
+    import json
+
+    from ghost_pipe.jobs.queue import job_status, list_jobs, run_dir_of
+    root_path = _root(root)
+    rows = [job_status(run_dir_of(root_path, job))] if job else list_jobs(root_path)
+    if as_json:
+        click.echo(json.dumps(rows, indent=2))
+        return
+    if not rows:
+        click.echo(f"no jobs under {root_path}")
+        return
+    click.echo(f"{'job':<24} {'state':<12} {'stage':<9} {'frames':>13} {'rate/s':>8} {'ETA':>9}  last error")
+    for r in rows:
+        frames = f"{r['frames_done'] or 0}/{r['frames_total']}" if r.get("frames_total") else "-"
+        rate = f"{r['rate_fps']:.2f}" if r.get("rate_fps") else "-"
+        error = (r.get("error") or "").splitlines()[0][:80] if r.get("error") else ""
+        click.echo(f"{r['job']:<24} {r['state']:<12} {r.get('stage') or '-':<9} {frames:>13} {rate:>8} "
+                   f"{_duration(r.get('eta_s')):>9}  {error}")
+
+
+@main.command("resume")
+@click.argument("job")
+@_root_option
+@click.option("--progress/--no-progress", default=None, help="tqdm bars [default: only on a terminal].")
+@_job_errors
+def resume_cmd(job: str, root: str | None, progress: bool | None) -> None:
+    """Continue JOB (a name under the root, or a run folder) from where it stopped, with its job.toml."""
+    from ghost_pipe.jobs.queue import resume_job
+    run_dir, summaries = resume_job(_root(root), job, show_progress=progress, log=_log)
+    _print_summary(run_dir, summaries)
+
+
+@main.command("cancel")
+@click.argument("job")
+@_root_option
+@_job_errors
+def cancel_cmd(job: str, root: str | None) -> None:
+    """Cancel JOB: a running job stops after its current frame (resume continues it); a queued one is dropped."""
+    from ghost_pipe.jobs.queue import cancel
+    click.echo(cancel(_root(root), job))
+
+
+@main.command("export")
+@click.argument("job")
+@click.option("--format", "fmt", type=click.Choice(["ply", "colmap", "nerfstudio"]), required=True,
+              help="ply: cloud, mesh and camera centres; colmap: text sparse model + images; "
+                   "nerfstudio: transforms.json + images + sparse_pc.ply.")
+@click.option("--out", "out_dir", type=click.Path(file_okay=False, path_type=str), default=None,
+              help="Output folder [default: <run>/export/<format>].")
+@_root_option
+@_job_errors
+def export_cmd(job: str, fmt: str, out_dir: str | None, root: str | None) -> None:
+    """Export a finished JOB for other tools."""
+    from ghost_pipe.jobs.queue import run_dir_of
+    from ghost_pipe.stages.export import run_export
+    out = run_export(run_dir_of(_root(root), job), fmt, out_dir)
+    click.echo(f"exported {job} as {fmt} to {out}")

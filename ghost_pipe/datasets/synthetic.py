@@ -76,6 +76,10 @@ class SyntheticScene:
         self.seed = seed
         self.width, self.height = width, height
         self.device = torch.device(device)
+        if self.device.type == "cuda" and not torch.cuda.is_available():
+            raise ValueError(f"device {device!r}: CUDA is not available in this torch build or machine")
+        if self.device.type == "mps" and not torch.backends.mps.is_available():
+            raise ValueError(f"device {device!r}: MPS is not available on this machine")
         # Default: 7-Scenes' field of view (f = 525 at 640 px wide), so 640 x 480 matches it exactly.
         focal = 525.0 * width / 640.0 if focal is None else focal
         self.intrinsic = intrinsic_matrix(focal, focal, width / 2.0, height / 2.0)
@@ -111,9 +115,9 @@ class SyntheticScene:
         # The path's radius swings by 22 %, so it stays inside 1.22 x the ellipse axes.
         self._path_outer = 1.22 * np.array([self.path["axis_x"], self.path["axis_z"]])
 
-    def _free_footprint(self, rng: np.random.Generator, radius: float, placed: list[tuple[float, float, float]]) -> (
-        tuple[float, float] | None
-    ):
+    def _free_footprint(
+        self, rng: np.random.Generator, radius: float, placed: list[tuple[float, float, float]]
+    ) -> tuple[float, float] | None:
         """A floor position for an object of footprint `radius`, clear of the path, walls and others."""
         half = self.room_size[[0, 2]] / 2 - radius - 0.02
         for _ in range(200):
@@ -168,17 +172,20 @@ class SyntheticScene:
     def _make_materials(self, rng: np.random.Generator) -> None:
         m = self.num_surfaces
         to_device = lambda a: torch.tensor(a, dtype=torch.float32, device=self.device)  # noqa: E731
-        self.color_a = to_device(rng.uniform(0.2, 0.9, size=(m, 3)))
-        self.color_b = to_device(rng.uniform(0.05, 0.6, size=(m, 3)))
+        color_a = rng.uniform(0.35, 0.95, size=(m, 3))
+        # The second colour is a darker, shifted copy: a luminance contrast of about 3:1 or more.
+        color_b = np.clip(color_a * rng.uniform(0.1, 0.35, size=(m, 1)) + rng.uniform(0.0, 0.08, size=(m, 3)), 0, 1)
+        self.color_a, self.color_b = to_device(color_a), to_device(color_b)
         directions = rng.normal(size=(NUM_WAVES, 3))
         directions /= np.linalg.norm(directions, axis=1, keepdims=True)
-        frequencies = np.exp(rng.uniform(np.log(0.6), np.log(16.0), size=NUM_WAVES))  # cycles per metre
+        # Log-spaced (jittered) from 1 to 40 cycles per metre: blotches down to a few pixels at 2-3 m.
+        frequencies = np.exp(np.linspace(np.log(1.0), np.log(40.0), NUM_WAVES) + rng.uniform(-0.1, 0.1, NUM_WAVES))
         self.wave_vectors = to_device((2 * math.pi * frequencies[:, None] * directions).T)  # 3 x K
-        amplitudes = frequencies ** -0.3
+        amplitudes = frequencies**-0.15  # nearly flat spectrum, so fine detail is not drowned
         self.wave_amplitudes = to_device(amplitudes / np.sqrt((amplitudes**2).sum() / 2))  # unit variance
         self.texture_scale = to_device(rng.uniform(0.6, 1.6, size=m))
         self.texture_offset = to_device(rng.uniform(-50.0, 50.0, size=(m, 3)))  # decorrelates surfaces
-        self.checker_strength = to_device(rng.uniform(0.0, 0.6, size=m))
+        self.checker_strength = to_device(rng.uniform(0.1, 0.5, size=m))
         # Packed so that shading gathers each pixel's material once: M x 11.
         self._materials = torch.cat([self.color_a, self.color_b, self.texture_scale[:, None], self.texture_offset,
                                      self.checker_strength[:, None]], dim=1)
@@ -199,8 +206,24 @@ class SyntheticScene:
         self._room_upper = as_tensor([lx / 2, ly, lz / 2])
         self._room_surface_base = torch.tensor([2, 0, 4], device=self.device)
         self._room_normals = as_tensor([[0, 1, 0], [0, -1, 0], [1, 0, 0], [-1, 0, 0], [0, 0, 1], [0, 0, -1]])
-        # d @ [R_0 | R_1 | ...] gives every box's local direction R_b^T d in one matmul.
-        self._box_rotations_flat = self.box_rotations.permute(1, 0, 2).reshape(3, -1)
+        # Bounding spheres of the objects (boxes, spheres, cylinders in that order) for view culling.
+        numpy = lambda t: t.cpu().numpy().astype(np.float64)  # noqa: E731
+        spans = numpy(self.cylinder_spans)
+        cylinder_centers = numpy(self.cylinder_centers)
+        self._bounds_center = np.concatenate([
+            numpy(self.box_centers), numpy(self.sphere_centers),
+            np.stack([cylinder_centers[:, 0], spans.mean(axis=1), cylinder_centers[:, 1]], -1),
+        ])
+        self._bounds_radius = np.concatenate([
+            np.linalg.norm(numpy(self.box_half), axis=1), numpy(self.sphere_radii),
+            np.hypot(numpy(self.cylinder_radii), (spans[:, 1] - spans[:, 0]) / 2),
+        ]) * 1.01 + 1e-3
+        # Inward unit normals of the four side planes of the view frustum (through the camera centre).
+        k = self.intrinsic
+        x_min, x_max = (-0.5 - k[0, 2]) / k[0, 0], (self.width - 0.5 - k[0, 2]) / k[0, 0]
+        y_min, y_max = (-0.5 - k[1, 2]) / k[1, 1], (self.height - 0.5 - k[1, 2]) / k[1, 1]
+        planes = np.array([[1, 0, -x_min], [-1, 0, x_max], [0, 1, -y_min], [0, -1, y_max]], dtype=np.float64)
+        self._frustum_normals = planes / np.linalg.norm(planes, axis=1, keepdims=True)
         self._direction_norm2 = (self._pixel_directions**2).sum(-1, keepdim=True)
 
     def _camera_directions(self) -> torch.Tensor:
@@ -245,7 +268,7 @@ class SyntheticScene:
 
     def cam_from_world(self, frame_indices: np.ndarray | int) -> np.ndarray:
         """Camera-from-world poses (T x 4 x 4, float64)."""
-        return np.stack([invert_pose(pose) for pose in self.world_from_camera(frame_indices)])
+        return invert_poses(self.world_from_camera(frame_indices))
 
     # ------------------------------------------------------------------ rendering
     @torch.inference_mode()
@@ -278,13 +301,12 @@ class SyntheticScene:
         rotation = torch.tensor(world_from_cam[:, :3, :3], dtype=torch.float32, device=self.device)  # T x 3 x 3
         origins = torch.tensor(world_from_cam[:, None, :3, 3], dtype=torch.float32, device=self.device)  # T x 1 x 3
         directions = torch.einsum("tij,nj->tni", rotation, self._pixel_directions)  # T x N x 3
-        depth, surface = self._cast(origins, directions)
+        depth, surface = self._cast(origins, directions, self._visible_objects(invert_poses(world_from_cam)))
         points = origins + depth[..., None] * directions
         normals = self._normals(points, surface, directions)
         rgb = self._shade(points, normals, surface)
         t, h, w = len(frame_indices), self.height, self.width
-        cam_from_world = torch.tensor(np.stack([invert_pose(p) for p in world_from_cam]),
-                                      dtype=torch.float32, device=self.device)
+        cam_from_world = torch.tensor(invert_poses(world_from_cam), dtype=torch.float32, device=self.device)
         return RenderedView(
             rgb=rgb.reshape(t, h, w, 3), depth=depth.reshape(t, h, w), points=points.reshape(t, h, w, 3),
             normals=normals.reshape(t, h, w, 3), surface=surface.reshape(t, h, w),
@@ -292,7 +314,9 @@ class SyntheticScene:
             intrinsic=torch.tensor(self.intrinsic, dtype=torch.float32, device=self.device),
         )
 
-    def _cast(self, o: torch.Tensor, d: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+    def _cast(
+        self, o: torch.Tensor, d: torch.Tensor, visible: tuple[torch.Tensor, torch.Tensor, torch.Tensor]
+    ) -> tuple[torch.Tensor, torch.Tensor]:
         """Nearest hit t (T x N) and surface id of rays o + t d (o: T x 1 x 3, d: T x N x 3).
 
         Divisions by a zero direction component give +-inf, which the slab tests below handle as
@@ -305,20 +329,50 @@ class SyntheticScene:
         # Surface id: axis x -> walls 2/3, y -> floor 0 / ceiling 1, z -> walls 4/5.
         positive = torch.gather(d, -1, axis[..., None])[..., 0] > 0
         room_surface = self._room_surface_base[axis] + positive.long()
-        candidates = [t_room[..., None], self._hit_boxes(o, d), self._hit_spheres(o, d), self._hit_cylinders(o, d)]
-        t_min, which = torch.cat(candidates, dim=-1).min(dim=-1)  # over the room and every object
-        surface = torch.where(which == 0, room_surface, which + (NUM_ROOM_SURFACES - 1))
+        boxes, spheres, cylinders = visible
+        candidates = [t_room[..., None], self._hit_boxes(o, d, boxes), self._hit_spheres(o, d, spheres),
+                      self._hit_cylinders(o, d, cylinders)]
+        t_min, which = torch.cat(candidates, dim=-1).min(dim=-1)  # over the room and the visible objects
+        first_sphere = NUM_ROOM_SURFACES + len(self.box_centers)
+        first_cylinder = first_sphere + len(self.sphere_centers)
+        candidate_surface = torch.cat([
+            torch.zeros(1, dtype=torch.long, device=self.device), NUM_ROOM_SURFACES + boxes,
+            first_sphere + spheres, first_cylinder + cylinders,
+        ])
+        surface = torch.where(which == 0, room_surface, candidate_surface[which])
         return t_min, surface
 
-    def _hit_boxes(self, o: torch.Tensor, d: torch.Tensor) -> torch.Tensor:
-        num_boxes = len(self.box_centers)
+    def _visible_objects(self, cam_from_world: np.ndarray) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+        """Indices of the boxes, spheres and cylinders whose bounding sphere meets some frame's view.
+
+        A ray can only hit what lies inside the view frustum, so the rest need not be ray-cast. The
+        sphere-versus-frustum-planes test is conservative: it may keep an invisible object, never drop
+        a visible one.
+        """
+        centers = cam_from_world[:, None, :3, :3] @ self._bounds_center[None, :, :, None]
+        centers = centers[..., 0] + cam_from_world[:, None, :3, 3]  # T x O x 3, camera frame
+        inside = np.all(centers @ self._frustum_normals.T >= -self._bounds_radius[None, :, None], axis=-1)
+        inside &= centers[..., 2] >= -self._bounds_radius
+        keep = np.flatnonzero(inside.any(axis=0))
+        num_boxes, num_spheres = len(self.box_centers), len(self.sphere_centers)
+        as_index = lambda a: torch.as_tensor(a, dtype=torch.long, device=self.device)  # noqa: E731
+        return (
+            as_index(keep[keep < num_boxes]),
+            as_index(keep[(keep >= num_boxes) & (keep < num_boxes + num_spheres)] - num_boxes),
+            as_index(keep[keep >= num_boxes + num_spheres] - num_boxes - num_spheres),
+        )
+
+    def _hit_boxes(self, o: torch.Tensor, d: torch.Tensor, keep: torch.Tensor) -> torch.Tensor:
+        num_boxes = len(keep)
         if num_boxes == 0:
             return d.new_empty(*d.shape[:2], 0)
-        # Slab test in each box's own frame, local = R^T (x - c): one matmul for all boxes.
-        o_local = torch.einsum("bji,tbj->tbi", self.box_rotations, o - self.box_centers)[:, None]  # T x 1 x B x 3
-        inverse = 1.0 / (d @ self._box_rotations_flat).reshape(*d.shape[:2], num_boxes, 3)  # T x N x B x 3
-        t1 = (-self.box_half - o_local) * inverse
-        t2 = (self.box_half - o_local) * inverse
+        rotations, half = self.box_rotations[keep], self.box_half[keep]
+        # Slab test in each box's own frame, local = R^T (x - c); d @ [R_0 | R_1 | ...] does all boxes.
+        o_local = torch.einsum("bji,tbj->tbi", rotations, o - self.box_centers[keep])[:, None]  # T x 1 x B x 3
+        flat = rotations.permute(1, 0, 2).reshape(3, -1)
+        inverse = 1.0 / (d @ flat).reshape(*d.shape[:2], num_boxes, 3)  # T x N x B x 3
+        t1 = (-half - o_local) * inverse
+        t2 = (half - o_local) * inverse
         near, far = torch.minimum(t1, t2), torch.maximum(t1, t2)
         # Explicit over the three axes: reductions over a length-3 inner dimension are slow on CPUs.
         t_near = torch.maximum(torch.maximum(near[..., 0], near[..., 1]), near[..., 2])
@@ -326,30 +380,30 @@ class SyntheticScene:
         hit = (t_far >= t_near) & (t_near > NEAR)
         return torch.where(hit, t_near, float("inf"))
 
-    def _hit_spheres(self, o: torch.Tensor, d: torch.Tensor) -> torch.Tensor:
-        if len(self.sphere_centers) == 0:
+    def _hit_spheres(self, o: torch.Tensor, d: torch.Tensor, keep: torch.Tensor) -> torch.Tensor:
+        if len(keep) == 0:
             return d.new_empty(*d.shape[:2], 0)
-        oc = o[:, 0, None, :] - self.sphere_centers  # T x S x 3
+        oc = o[:, 0, None, :] - self.sphere_centers[keep]  # T x S x 3
         a = self._direction_norm2  # N x 1: rotations keep |d|, so it is the same in every frame
         b = torch.einsum("tni,tsi->tns", d, oc)  # half the linear coefficient
-        c = ((oc * oc).sum(-1) - self.sphere_radii**2)[:, None]  # T x 1 x S
+        c = ((oc * oc).sum(-1) - self.sphere_radii[keep] ** 2)[:, None]  # T x 1 x S
         disc = b * b - a * c
         t = (-b - torch.sqrt(disc.clamp(min=0))) / a
         return torch.where((disc >= 0) & (t > NEAR), t, float("inf"))
 
-    def _hit_cylinders(self, o: torch.Tensor, d: torch.Tensor) -> torch.Tensor:
-        if len(self.cylinder_centers) == 0:
+    def _hit_cylinders(self, o: torch.Tensor, d: torch.Tensor, keep: torch.Tensor) -> torch.Tensor:
+        if len(keep) == 0:
             return d.new_empty(*d.shape[:2], 0)
-        oxz = o[:, 0, None, 0::2] - self.cylinder_centers  # T x C x 2
+        oxz = o[:, 0, None, 0::2] - self.cylinder_centers[keep]  # T x C x 2
         dxz = d[..., 0::2]  # T x N x 2 (x and z, a view)
         a = (dxz * dxz).sum(-1, keepdim=True)  # T x N x 1
         b = torch.einsum("tni,tci->tnc", dxz, oxz)
-        c = ((oxz * oxz).sum(-1) - self.cylinder_radii**2)[:, None]  # T x 1 x C
+        c = ((oxz * oxz).sum(-1) - self.cylinder_radii[keep] ** 2)[:, None]  # T x 1 x C
         disc = b * b - a * c
         t_side = (-b - torch.sqrt(disc.clamp(min=0))) / a.clamp(min=1e-20)
         oy, dy = o[..., 1:2], d[..., 1:2]
         y_side = oy + t_side * dy
-        y0, y1 = self.cylinder_spans[:, 0], self.cylinder_spans[:, 1]
+        y0, y1 = self.cylinder_spans[keep, 0], self.cylinder_spans[keep, 1]
         side_hit = (disc >= 0) & (t_side > NEAR) & (y_side >= y0) & (y_side <= y1)
         t = torch.where(side_hit, t_side, float("inf"))
         inverse_dy = 1.0 / dy
@@ -419,7 +473,7 @@ class SyntheticScene:
         pattern = torch.sin(texture_point @ self.wave_vectors) @ self.wave_amplitudes  # about unit variance
         cells = torch.floor(texture_point * (1.0 / CHECKER_CELL)).sum(-1)
         checker = torch.remainder(cells, 2.0) - 0.5
-        mix = (0.5 + 0.3 * pattern + material[..., 10] * checker).clamp(0.0, 1.0)[..., None]
+        mix = (0.5 + 0.35 * pattern + material[..., 10] * checker).clamp(0.0, 1.0)[..., None]
         albedo = torch.lerp(color_a, color_b, mix)
         # Point lights, all at once: |l - p|^2 = |l|^2 - 2 l.p + |p|^2 and n.(l - p) = n.l - n.p.
         lights = self.light_positions  # L x 3
@@ -490,6 +544,10 @@ class SyntheticSequence(IndexedFrameSource):
             depth=view.depth.cpu().numpy(), cam_from_world=self.scene.cam_from_world(source_index)[0],
             intrinsic=self.scene.intrinsic.copy(),
         )
+
+
+def invert_poses(poses: np.ndarray) -> np.ndarray:
+    return np.stack([invert_pose(pose) for pose in poses])
 
 
 def to_uint8(rgb: torch.Tensor) -> np.ndarray:
@@ -579,7 +637,7 @@ def write_scene(
             writer = None
         metadata = {
             "generator": "ghost_pipe.datasets.synthetic", "generator_version": GENERATOR_VERSION,
-            "layout": "7-Scenes", "num_frames": num_frames, "width": width, "height": height, "fps": fps,
+            "layout": "7-Scenes", "seed": seed, "num_frames": num_frames, "width": width, "height": height, "fps": fps,
             "intrinsic": scene.intrinsic.tolist(), "depth_units": "millimetres (uint16 PNG), 65535 = invalid",
             "pose_convention": "pose.txt is camera-to-world, OpenCV camera axes; world is y-up metres",
             "scale_units": "metres", "gt_cloud": "seq-01/gt_cloud.ply", "gt_stride": gt_stride,

@@ -1,0 +1,22 @@
+"""The published evaluation protocol (../shared/spec/EVALUATION.md): alignment, reconstruction and depth metrics."""
+
+from ghost_pipe.stages.metrics.alignment import (
+    AlignedClouds,
+    align_long3d,
+    align_reconstruction,
+    central_crop,
+    gt_point_maps,
+)
+from ghost_pipe.stages.metrics.depth import aggregate_depth_metrics, depth_metrics, l1_scale
+from ghost_pipe.stages.metrics.reconstruction import (
+    chamfer_long3d,
+    estimate_normals,
+    mean_over_sequences,
+    reconstruction_metrics,
+)
+
+__all__ = [
+    "AlignedClouds", "aggregate_depth_metrics", "align_long3d", "align_reconstruction", "central_crop",
+    "chamfer_long3d", "depth_metrics", "estimate_normals", "gt_point_maps", "l1_scale", "mean_over_sequences",
+    "reconstruction_metrics",
+]

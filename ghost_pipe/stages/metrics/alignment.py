@@ -1,0 +1,172 @@
+"""Bringing a predicted reconstruction onto the ground truth before the metrics (EVALUATION.md section 2).
+
+7-Scenes / NRGBD (section 2a), applied to per-pixel point maps of all evaluated frames:
+  GT points in the first evaluated camera's frame; mask = GT valid pixels (the prediction uses it too);
+  z-shift of each cloud by its own median z; one global scale s_G / s_P from each cloud's median distance
+  to its per-coordinate median; the central 224 x 224 crop; then point-to-point ICP from the identity.
+Long3D (section 2b, GHOST): no shift, no scale, only ICP on (sub-sampled) clouds.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+import open3d as o3d
+
+from ghost_pipe.datasets.geometry import depth_to_camera_points, invert_pose, transform_points
+
+CROP_SIZE = 224  # central crop, pixels (section 2a step 5)
+ICP_THRESHOLD = 0.1  # max correspondence distance, metres after scaling to GT (section 2a step 7)
+ICP_MAX_ITERATIONS = 30  # Open3D's default criteria, pinned here so a library change cannot move them
+SCALE_CLIP = (1e-3, 1e3)  # the predicted cloud's median radius is clipped to this range (step 4)
+LONG3D_MAX_POINTS = 1_200_000  # section 2b
+
+
+@dataclass
+class AlignedClouds:
+    """Pred and GT points (M x 3, metres) ready for `reconstruction_metrics`, and what was applied."""
+
+    pred: np.ndarray
+    gt: np.ndarray
+    pred_shift_z: float  # subtracted from the prediction's z (0 for Long3D)
+    gt_shift_z: float  # subtracted from the GT's z (0 for Long3D)
+    scale: float  # the prediction was multiplied by this (after its shift)
+    icp_transform: np.ndarray  # 4 x 4, applied to the prediction last
+    icp_fitness: float
+
+    def parameters(self) -> dict:
+        """JSON-ready record of the alignment, for metrics.json."""
+        return {
+            "pred_shift_z": self.pred_shift_z, "gt_shift_z": self.gt_shift_z, "scale": self.scale,
+            "icp_transform": self.icp_transform.tolist(), "icp_fitness": self.icp_fitness,
+            "icp_threshold": ICP_THRESHOLD, "icp_max_iterations": ICP_MAX_ITERATIONS, "crop_size": CROP_SIZE,
+            "num_points": int(len(self.pred)),
+        }
+
+
+def gt_point_maps(
+    depths: np.ndarray, intrinsics: np.ndarray, cam_from_world: np.ndarray
+) -> tuple[np.ndarray, np.ndarray]:
+    """GT point maps of the evaluated frames in the first frame's camera, and their valid mask.
+
+    Section 3: each GT depth (metres, at the model resolution) is back-projected with its intrinsics,
+    moved to the world with its pose and then into camera 0 by T_0^-1. Inputs are stacked per frame:
+    depths N x H x W, intrinsics N x 3 x 3 (or one 3 x 3), cam_from_world N x 4 x 4.
+    Returns points N x H x W x 3 (float32) and valid N x H x W (depth > 0 and finite).
+    """
+    depths = np.asarray(depths)
+    intrinsics = np.broadcast_to(intrinsics, (len(depths), 3, 3))
+    first_from_world = cam_from_world[0]
+    points = np.empty((*depths.shape, 3), dtype=np.float32)
+    valid = np.isfinite(depths) & (depths > 0)
+    for i, depth in enumerate(depths):
+        camera_points = depth_to_camera_points(np.where(valid[i], depth, 0.0), intrinsics[i])
+        first_from_camera = first_from_world @ invert_pose(cam_from_world[i])
+        points[i] = transform_points(first_from_camera, camera_points)
+    return points, valid
+
+
+def central_crop(height: int, width: int, size: int = CROP_SIZE) -> tuple[slice, slice]:
+    """Rows and columns of the central size x size crop: [c - size/2, c + size/2) around (W//2, H//2).
+
+    At 518 x 392 that is rows 84-307 and columns 147-370 (section 2a step 5). Frames smaller than the
+    crop keep their full extent along that axis.
+    """
+    half = size // 2
+    cy, cx = height // 2, width // 2
+    return slice(max(cy - half, 0), min(cy + half, height)), slice(max(cx - half, 0), min(cx + half, width))
+
+
+def align_reconstruction(
+    pred_points: np.ndarray,
+    gt_points: np.ndarray,
+    valid: np.ndarray,
+    *,
+    crop_size: int = CROP_SIZE,
+    icp_threshold: float = ICP_THRESHOLD,
+) -> AlignedClouds:
+    """Section 2a: align per-pixel predicted points to GT points of the same frames and pixels.
+
+    pred_points, gt_points: N x H x W x 3 (both in the first evaluated camera's frame; the prediction is
+    the point-map head's `pts3d_in_other_view`); valid: N x H x W, the GT mask (used for both clouds).
+    """
+    if pred_points.shape != gt_points.shape or gt_points.shape[:-1] != valid.shape:
+        raise ValueError(f"shapes differ: pred {pred_points.shape}, gt {gt_points.shape}, mask {valid.shape}")
+    mask = valid & np.isfinite(gt_points).all(axis=-1)
+    if not mask.any():
+        raise ValueError("no valid GT pixels to align on")
+    pred = pred_points.astype(np.float32, copy=True)
+    gt = gt_points.astype(np.float32, copy=True)
+
+    # Step 3: shift z only, each cloud by its own median z over the mask (all frames pooled).
+    gt_shift = float(np.nanmedian(gt[..., 2][mask]))
+    pred_shift = float(np.nanmedian(pred[..., 2][mask]))
+    gt[..., 2] -= gt_shift
+    pred[..., 2] -= pred_shift
+
+    # Step 4: one scale, the ratio of median distances to the per-coordinate median (not least squares).
+    scale = _median_radius(gt[mask]) / float(np.clip(_median_radius(pred[mask]), *SCALE_CLIP))
+    pred *= scale
+
+    # Steps 5-6: central crop; keep masked pixels whose prediction is finite.
+    rows, cols = central_crop(pred.shape[1], pred.shape[2], crop_size)
+    pred, gt, mask = pred[:, rows, cols], gt[:, rows, cols], mask[:, rows, cols]
+    keep = mask & np.isfinite(pred).all(axis=-1)
+    pred_kept, gt_kept = pred[keep].astype(np.float64), gt[keep].astype(np.float64)
+
+    # Step 7: rigid point-to-point ICP from the identity.
+    transform, fitness = icp_point_to_point(pred_kept, gt_kept, icp_threshold)
+    return AlignedClouds(
+        pred=transform_points(transform, pred_kept), gt=gt_kept, pred_shift_z=pred_shift, gt_shift_z=gt_shift,
+        scale=scale, icp_transform=transform, icp_fitness=fitness,
+    )
+
+
+def align_long3d(
+    pred_points: np.ndarray,
+    gt_points: np.ndarray,
+    *,
+    max_points: int = LONG3D_MAX_POINTS,
+    icp_threshold: float = ICP_THRESHOLD,
+    seed: int = 42,
+) -> AlignedClouds:
+    """Section 2b (GHOST's Long3D evaluator): finite points, random sub-sample of each cloud to at most
+    `max_points`, then ICP from the identity; the prediction keeps its own units (no shift, no scale)."""
+    rng = np.random.RandomState(seed)  # GHOST seeds numpy with 42 once; the exact draws cannot be matched
+    pred = _subsample(pred_points[np.isfinite(pred_points).all(axis=1)], max_points, rng)
+    gt = _subsample(gt_points[np.isfinite(gt_points).all(axis=1)], max_points, rng)
+    transform, fitness = icp_point_to_point(pred, gt, icp_threshold)
+    return AlignedClouds(
+        pred=transform_points(transform, pred), gt=gt, pred_shift_z=0.0, gt_shift_z=0.0, scale=1.0,
+        icp_transform=transform, icp_fitness=fitness,
+    )
+
+
+def icp_point_to_point(source: np.ndarray, target: np.ndarray, threshold: float) -> tuple[np.ndarray, float]:
+    """Open3D rigid point-to-point ICP of source onto target from the identity: (4 x 4, fitness)."""
+    if len(source) == 0 or len(target) == 0:
+        raise ValueError("ICP needs non-empty clouds")
+    result = o3d.pipelines.registration.registration_icp(
+        _cloud(source), _cloud(target), threshold, np.eye(4),
+        o3d.pipelines.registration.TransformationEstimationPointToPoint(with_scaling=False),
+        o3d.pipelines.registration.ICPConvergenceCriteria(
+            relative_fitness=1e-6, relative_rmse=1e-6, max_iteration=ICP_MAX_ITERATIONS
+        ),
+    )
+    return np.asarray(result.transformation), float(result.fitness)
+
+
+def _median_radius(points: np.ndarray) -> float:
+    center = np.nanmedian(points, axis=0)
+    return float(np.nanmedian(np.linalg.norm(points - center, axis=1)))
+
+
+def _subsample(points: np.ndarray, max_points: int, rng: np.random.RandomState) -> np.ndarray:
+    if len(points) <= max_points:
+        return points.astype(np.float64)
+    return points[rng.choice(len(points), max_points, replace=False)].astype(np.float64)
+
+
+def _cloud(points: np.ndarray) -> o3d.geometry.PointCloud:
+    return o3d.geometry.PointCloud(o3d.utility.Vector3dVector(np.ascontiguousarray(points, dtype=np.float64)))

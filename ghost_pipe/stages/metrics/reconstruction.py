@@ -1,0 +1,96 @@
+"""Point-cloud reconstruction metrics (EVALUATION.md section 1).
+
+Accuracy (pred -> GT) and Completeness (GT -> pred) are exact Euclidean nearest-neighbour distances
+(SciPy cKDTree, all workers), mean and median, with no threshold or outlier rejection. Normal
+consistency averages |n_P . n_G| over both directions, normals estimated independently on each cloud
+with Open3D's default 30-nearest-neighbour PCA (unoriented, so the sign of a normal never matters).
+GHOST's Long3D Chamfer distance is the sum of the two clipped mean distances after a 100 k random
+sub-sample and a 5 cm voxel grid.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Sequence
+
+import numpy as np
+import open3d as o3d
+from scipy.spatial import cKDTree
+
+RECONSTRUCTION_KEYS = ("acc", "acc_med", "comp", "comp_med", "nc", "nc_med")
+CHAMFER_MAX_POINTS = 100_000
+CHAMFER_VOXEL = 0.05
+CHAMFER_MAX_DISTANCE = 1.0  # GHOST's --long3d_chamfer_max_dist default
+
+
+def reconstruction_metrics(pred_points: np.ndarray, gt_points: np.ndarray) -> dict[str, float]:
+    """Acc, Comp and NC (means and medians) of aligned clouds pred (N x 3) and GT (M x 3), metres."""
+    pred, gt = _as_points(pred_points, "pred_points"), _as_points(gt_points, "gt_points")
+    pred_normals, gt_normals = estimate_normals(pred), estimate_normals(gt)
+    # Accuracy: each predicted point to its nearest GT point; completeness: the other way round.
+    acc_distance, nearest_gt = cKDTree(gt).query(pred, k=1, workers=-1)
+    comp_distance, nearest_pred = cKDTree(pred).query(gt, k=1, workers=-1)
+    nc_pred = np.abs(np.sum(pred_normals * gt_normals[nearest_gt], axis=1))
+    nc_gt = np.abs(np.sum(gt_normals * pred_normals[nearest_pred], axis=1))
+    return {
+        "acc": float(np.mean(acc_distance)),
+        "acc_med": float(np.median(acc_distance)),
+        "comp": float(np.mean(comp_distance)),
+        "comp_med": float(np.median(comp_distance)),
+        # Section 1: NC = (NC1 + NC2) / 2 and NC_med = (median NC1 + median NC2) / 2.
+        "nc": float((np.mean(nc_pred) + np.mean(nc_gt)) / 2),
+        "nc_med": float((np.median(nc_pred) + np.median(nc_gt)) / 2),
+    }
+
+
+def estimate_normals(points: np.ndarray) -> np.ndarray:
+    """Unit normals by Open3D's `estimate_normals()` with its defaults (KNN 30, fast computation)."""
+    cloud = o3d.geometry.PointCloud(o3d.utility.Vector3dVector(points))
+    cloud.estimate_normals()
+    return np.asarray(cloud.normals)
+
+
+def chamfer_long3d(
+    pred: np.ndarray,
+    gt: np.ndarray,
+    *,
+    max_points: int = CHAMFER_MAX_POINTS,
+    voxel_size: float = CHAMFER_VOXEL,
+    max_distance: float = CHAMFER_MAX_DISTANCE,
+    seed: int = 42,
+) -> float:
+    """GHOST's Long3D Chamfer distance: mean(clip(d pred->gt)) + mean(clip(d gt->pred)) (a sum).
+
+    Section 1 caveat: with the default clip of 1 m the value cannot exceed 2, so the paper's Long3D
+    numbers above 2 were made some other way; this follows the released code.
+    """
+    rng = np.random.RandomState(seed)  # GHOST: np.random with a global seed 42
+    clouds = []
+    for points, name in ((pred, "pred"), (gt, "gt")):
+        points = _as_points(points, name)
+        if len(points) > max_points:
+            points = points[rng.choice(len(points), max_points, replace=False)]
+        cloud = o3d.geometry.PointCloud(o3d.utility.Vector3dVector(points))
+        clouds.append(cloud.voxel_down_sample(voxel_size))
+    pred_cloud, gt_cloud = clouds
+    to_gt = np.clip(np.asarray(pred_cloud.compute_point_cloud_distance(gt_cloud)), 0.0, max_distance)
+    to_pred = np.clip(np.asarray(gt_cloud.compute_point_cloud_distance(pred_cloud)), 0.0, max_distance)
+    return float(np.mean(to_gt) + np.mean(to_pred))
+
+
+def mean_over_sequences(per_sequence: Sequence[dict[str, float]]) -> dict[str, float]:
+    """Table value: the unweighted mean of each per-sequence number (section 1, aggregation)."""
+    if not per_sequence:
+        raise ValueError("no sequences to average")
+    keys = per_sequence[0].keys()
+    return {key: float(np.mean([metrics[key] for metrics in per_sequence])) for key in keys}
+
+
+def _as_points(points: np.ndarray, name: str) -> np.ndarray:
+    points = np.asarray(points, dtype=np.float64)
+    if points.ndim != 2 or points.shape[1] != 3:
+        raise ValueError(f"{name} must be N x 3, got shape {points.shape}")
+    if len(points) == 0:
+        raise ValueError(f"{name} is empty")
+    if not np.isfinite(points).all():
+        raise ValueError(f"{name} contains non-finite coordinates")
+    return np.ascontiguousarray(points)
