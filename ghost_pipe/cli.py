@@ -361,3 +361,59 @@ def export_cmd(job: str, fmt: str, out_dir: str | None, root: str | None) -> Non
     from ghost_pipe.stages.export import run_export
     out = run_export(run_dir_of(_root(root), job), fmt, out_dir)
     click.echo(f"exported {job} as {fmt} to {out}")
+
+
+@main.command("train-demo-model")
+@click.option("--out", "out_dir", required=True, type=click.Path(file_okay=False),
+              help="Output folder: model.safetensors, model_card.{md,json}, checkpoints/, events.jsonl.")
+@click.option("--preset", default="small", show_default=True, help="Model size to train (small: the demo model).")
+@click.option("--steps", type=click.IntRange(min=1), default=None,
+              help="Schedule length in optimizer steps (default: fitted to --minutes from a measured step time).")
+@click.option("--minutes", type=click.FloatRange(min=0, min_open=True), default=None,
+              help="Time budget of this session; when spent, training stops after a checkpoint (--resume goes on).")
+@click.option("--frames", type=click.IntRange(min=2), default=8, show_default=True, help="Frames per training clip.")
+@click.option("--height", type=click.IntRange(min=1), default=98, show_default=True, help="Clip height (multiple of 14).")
+@click.option("--width", type=click.IntRange(min=1), default=126, show_default=True, help="Clip width (multiple of 14).")
+@click.option("--batch", type=click.IntRange(min=1), default=1, show_default=True, help="Clips per optimizer step.")
+@click.option("--lr", type=click.FloatRange(min=0, min_open=True), default=3e-4, show_default=True,
+              help="Peak learning rate (AdamW, warmup then cosine).")
+@click.option("--seed", type=int, default=0, show_default=True, help="Fixes the initialisation and the training clips.")
+@click.option("--resume", is_flag=True, help="Continue the run in --out from its latest valid checkpoint, with its recipe.")
+@click.option("--checkpoint-minutes", type=click.FloatRange(min=0), default=5.0, show_default=True,
+              help="Minutes between checkpoints (0: after every step); one is always written at the end.")
+@click.option("--eval-clips", type=click.IntRange(min=0), default=8, show_default=True,
+              help="Held-out synthetic clips measured at the end (0: none).")
+@click.option("--device", default=None, help="cuda or cpu (default: cuda when available).")
+@click.pass_context
+def train_demo_model_cmd(ctx: click.Context, out_dir: str, preset: str, steps: int | None, minutes: float | None,
+                         frames: int, height: int, width: int, batch: int, lr: float, seed: int, resume: bool,
+                         checkpoint_minutes: float, eval_clips: int, device: str | None) -> None:
+    """Train the small demo model from scratch on synthetic clips made on the fly; write its weights and a
+    model card with held-out metrics against the trivial baselines."""
+    from click.core import ParameterSource
+
+    from ghost_pipe.training import TrainConfig, TrainConfigError, TrainingError, train
+
+    recipe = {"preset": preset, "steps": steps, "frames": frames, "height": height, "width": width, "batch": batch,
+              "lr": lr, "seed": seed}
+    explicit = {k: v for k, v in recipe.items() if ctx.get_parameter_source(k) is not ParameterSource.DEFAULT}
+    if not resume and steps is None and minutes is None:
+        raise click.UsageError("give --steps N, --minutes M, or both")
+    try:
+        result = train(out_dir, None if resume else TrainConfig(**recipe), resume=resume, explicit=explicit,
+                       minutes=minutes, checkpoint_minutes=checkpoint_minutes, device=device, eval_clips=eval_clips)
+    except TrainConfigError as exc:
+        raise click.UsageError(str(exc)) from exc
+    except TrainingError as exc:
+        raise click.ClickException(str(exc)) from exc
+    cfg = result.config
+    click.echo(f"trained {result.steps_done}/{cfg.steps} steps ({result.stop_reason}) in "
+               f"{result.wall_time_s / 60:.1f} min: preset {cfg.preset}, {cfg.frames} frames at {cfg.width}x{cfg.height}")
+    model, baseline = result.held_out["model"], result.held_out["baseline"]
+    if model:
+        click.echo(f"held-out ({result.held_out['clips']} clips): depth AbsRel {model['abs_rel']:.3f} vs "
+                   f"{baseline['abs_rel']:.3f} (mean depth map); rotation error {model['rotation_deg_all_pairs']:.2f} "
+                   f"vs {baseline['rotation_deg_all_pairs']:.2f} deg (identity)")
+    click.echo(f"weights {result.weights}; model card {result.card_md}")
+    if not result.complete:
+        click.echo(f"schedule not finished: continue with  ghost-pipe train-demo-model --out {out_dir} --resume")

@@ -1,0 +1,40 @@
+"""nerfstudio `transforms.json` (docs.nerf.studio, data conventions).
+
+`transform_matrix` is camera-to-world in OpenGL camera axes (x right, y up, z back): our world_from_cam
+(OpenCV axes) times diag(1, -1, -1, 1). Intrinsics per frame (and their median at the top level, which
+nerfstudio uses where a frame has none); nerfstudio, like COLMAP, puts pixel centres at +0.5.
+"""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+
+import numpy as np
+
+from ghost_pipe.io.atomic import write_text_atomic
+
+OPENCV_TO_OPENGL = np.diag([1.0, -1.0, -1.0, 1.0])
+
+
+def write_transforms(path: str | Path, names: list[str], widths: list[int], heights: list[int],
+                     intrinsics: np.ndarray, world_from_cam: np.ndarray, ply_file: str | None = None) -> None:
+    median = np.median(intrinsics, axis=0)
+    data: dict = {
+        "camera_model": "OPENCV",
+        "fl_x": float(median[0, 0]), "fl_y": float(median[1, 1]),
+        "cx": float(median[0, 2] + 0.5), "cy": float(median[1, 2] + 0.5),
+        "w": int(widths[0]), "h": int(heights[0]), "k1": 0.0, "k2": 0.0, "p1": 0.0, "p2": 0.0,
+        "frames": [],
+    }
+    for i, name in enumerate(names):
+        K = intrinsics[i]
+        data["frames"].append({
+            "file_path": name,
+            "transform_matrix": (world_from_cam[i] @ OPENCV_TO_OPENGL).tolist(),
+            "fl_x": float(K[0, 0]), "fl_y": float(K[1, 1]), "cx": float(K[0, 2] + 0.5), "cy": float(K[1, 2] + 0.5),
+            "w": int(widths[i]), "h": int(heights[i]), "colmap_im_id": i + 1,
+        })
+    if ply_file:
+        data["ply_file_path"] = ply_file
+    write_text_atomic(path, json.dumps(data, indent=2) + "\n", durable=False)

@@ -1,0 +1,108 @@
+"""The Parquet tables of a run folder: `frames/frames.parquet` (decode) and `stream/parts/part-NNNNN.parquet`
+(stream, one part per chunk, read them together with `pyarrow.dataset`).
+
+Conventions (USERS_AND_CONVENTIONS.md s.4): one world frame, the first processed frame's camera, OpenCV axes;
+poses camera-from-world as a Hamilton quaternion (w, x, y, z) + translation and as row-major 4 x 4; intrinsics
+in pixels at model resolution with the image size beside them; units in column names; file-level metadata
+states the world frame and `scale_units`.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+from pathlib import Path
+from typing import Any
+
+import pyarrow as pa
+import pyarrow.parquet as pq
+
+from ghost_pipe.io.atomic import commit_file
+
+SCHEMA_VERSION = "1"
+WORLD_FRAME = "camera of the first processed frame (frame_index 0); OpenCV axes: x right, y down, z forward"
+POSE_CONVENTION = ("cam_from_world (world -> camera): X_cam = R X_world + t; quaternion Hamilton (qw, qx, qy, qz), "
+                   "qw >= 0; 4x4 matrices row-major")
+INTRINSICS_UNITS = ("pixels at model resolution (width_px x height_px); pixel (u, v) = (column, row) has its "
+                    "centre at integer coordinates")
+SCALE_UNITS = "normalized"
+
+FRAMES_SCHEMA = pa.schema([
+    pa.field("frame_index", pa.int64(), nullable=False),          # 0.. over the decoded (processed) frames
+    pa.field("source_frame_index", pa.int64(), nullable=False),   # index in the input video / image list
+    pa.field("timestamp_s", pa.float64()),                         # container time (PTS); null for images
+    pa.field("image_path", pa.string(), nullable=False),          # PNG, relative to the run folder
+    pa.field("width_px", pa.int32(), nullable=False),             # model resolution
+    pa.field("height_px", pa.int32(), nullable=False),
+    pa.field("orig_width_px", pa.int32(), nullable=False),        # the source frame's size
+    pa.field("orig_height_px", pa.int32(), nullable=False),
+])
+
+_F64 = pa.float64()
+_F32 = pa.float32()
+STREAM_SCHEMA = pa.schema([
+    pa.field("frame_index", pa.int64(), nullable=False),
+    pa.field("source_frame_index", pa.int64(), nullable=False),
+    pa.field("timestamp_s", _F64),
+    pa.field("chunk_index", pa.int32(), nullable=False),
+    pa.field("row_in_chunk", pa.int32(), nullable=False),         # row of the chunk's .npy arrays
+    pa.field("arrays_dir", pa.string(), nullable=False),          # relative to the run folder
+    *[pa.field(f"cam_from_world_{c}", _F64, nullable=False) for c in ("qw", "qx", "qy", "qz", "tx", "ty", "tz")],
+    pa.field("cam_from_world", pa.list_(_F64, 16), nullable=False),
+    pa.field("world_from_cam", pa.list_(_F64, 16), nullable=False),
+    pa.field("fx_px", _F64, nullable=False),
+    pa.field("fy_px", _F64, nullable=False),
+    pa.field("cx_px", _F64, nullable=False),
+    pa.field("cy_px", _F64, nullable=False),
+    pa.field("width_px", pa.int32(), nullable=False),
+    pa.field("height_px", pa.int32(), nullable=False),
+    pa.field("pose_enc", pa.list_(_F32, 9), nullable=False),      # the camera head's absT_quaR_FoV
+    pa.field("depth_min", _F32, nullable=False),
+    pa.field("depth_median", _F32, nullable=False),
+    pa.field("depth_max", _F32, nullable=False),
+    pa.field("depth_conf_median", _F32, nullable=False),
+    pa.field("points_conf_mean", _F32, nullable=False),
+    pa.field("points_conf_median", _F32, nullable=False),
+    pa.field("points_conf_p10", _F32, nullable=False),
+    pa.field("points_conf_p90", _F32, nullable=False),
+    pa.field("kv_bytes", pa.int64(), nullable=False),              # all KV held after this step (camera head incl.)
+    pa.field("kv_tokens", pa.int64(), nullable=False),             # positions held by the global layers; -1 unknown
+    pa.field("step_ms", _F64, nullable=False),                     # model step wall time; the one column that
+])                                                                  # differs between two identical runs
+
+
+def file_metadata(extra: dict[str, Any] | None = None) -> dict[str, str]:
+    """The key-value metadata every table of a run carries (values are strings; non-strings as JSON)."""
+    meta: dict[str, Any] = {
+        "schema_version": SCHEMA_VERSION,
+        "world_frame": WORLD_FRAME,
+        "pose_convention": POSE_CONVENTION,
+        "intrinsics_units": INTRINSICS_UNITS,
+        "scale_units": SCALE_UNITS,
+    }
+    meta.update(extra or {})
+    return {k: v if isinstance(v, str) else json.dumps(v, sort_keys=True) for k, v in meta.items()}
+
+
+def make_table(columns: dict[str, list | Any], schema: pa.Schema, metadata: dict[str, Any] | None = None) -> pa.Table:
+    missing = set(schema.names) - set(columns)
+    extra = set(columns) - set(schema.names)
+    if missing or extra:
+        raise ValueError(f"columns do not match the schema: missing {sorted(missing)}, unexpected {sorted(extra)}")
+    table = pa.table({name: pa.array(columns[name], type=schema.field(name).type) for name in schema.names},
+                     schema=schema)
+    return table.replace_schema_metadata(file_metadata(metadata))
+
+
+def write_table_atomic(table: pa.Table, path: str | Path) -> None:
+    """Parquet (zstd) under a temporary name, fsynced, renamed: a part is either whole or absent."""
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    tmp = path.with_name(f".{path.name}.tmp-{os.getpid()}")
+    pq.write_table(table, tmp, compression="zstd")
+    commit_file(tmp, path)
+
+
+def read_metadata(path_or_table: str | Path | pa.Table) -> dict[str, str]:
+    schema = path_or_table.schema if isinstance(path_or_table, pa.Table) else pq.read_schema(path_or_table)
+    return {k.decode(): v.decode() for k, v in (schema.metadata or {}).items()}

@@ -1,0 +1,184 @@
+"""The job queue is the run root itself: every `<root>/<job>/` with a `job.toml` is a job, its `state.json`
+says where it stands. `submit` writes the folder in state `queued`; a worker takes queued and interrupted
+jobs, oldest submission first, one at a time; `status` lists them all.
+"""
+
+from __future__ import annotations
+
+import os
+import time
+from collections.abc import Callable
+from pathlib import Path
+from typing import Any
+
+from ghost_pipe.jobs.lock import STALE_AFTER_S, JobLock, JobLockedError, heartbeat_age, read_holder
+from ghost_pipe.jobs.runner import JOB_FILE, STAGES, JobCancelled, JobFailed, Runner
+from ghost_pipe.jobs.spec import JobSpec, JobSpecError, load_job
+from ghost_pipe.jobs.state import CANCEL_FILE, read_state, write_state
+from ghost_pipe.io.atomic import write_text_atomic
+
+DEFAULT_ROOT = "outputs"
+
+
+def default_root() -> Path:
+    return Path(os.environ.get("GHOST_PIPE_ROOT", DEFAULT_ROOT))
+
+
+def check_run_dir(run_dir: Path, spec: JobSpec) -> None:
+    """A run folder may only be reused by the same job (same name and input); anything else is refused."""
+    if not run_dir.exists():
+        return
+    if not run_dir.is_dir():
+        raise JobSpecError(f"{run_dir}: exists and is not a folder")
+    job_file = run_dir / JOB_FILE
+    if not job_file.is_file():
+        if any(run_dir.iterdir()):
+            raise JobSpecError(f"{run_dir}: not a ghost-pipe run folder (no {JOB_FILE}) and not empty; "
+                               "choose another [job] name or --root")
+        return
+    try:
+        existing = load_job(job_file)
+    except JobSpecError as exc:
+        raise JobSpecError(f"{run_dir}: its {JOB_FILE} is unreadable ({exc})") from None
+    if existing.identity() != spec.identity():
+        raise JobSpecError(f"{run_dir}: run folder belongs to a different job (input {existing.input_path}, "
+                           f"not {spec.input_path}); choose another [job] name or delete the folder")
+
+
+def run_dir_of(root: Path, job: str) -> Path:
+    """A job named on the command line: a name under the root, or a path to a run folder."""
+    candidate = Path(job)
+    if (candidate / JOB_FILE).is_file():
+        return candidate
+    run_dir = root / job
+    if not (run_dir / JOB_FILE).is_file():
+        raise JobSpecError(f"no job {job!r} under {root} (no {run_dir / JOB_FILE})")
+    return run_dir
+
+
+def submit(root: Path, spec: JobSpec) -> Path:
+    """Validate a job and queue it (a folder with job.toml and state `queued`)."""
+    run_dir = root / spec.name
+    check_run_dir(run_dir, spec)
+    runner = Runner(run_dir, spec)
+    runner.validate()
+    run_dir.mkdir(parents=True, exist_ok=True)
+    # Holding the lock while job.toml is replaced: a running job never sees its spec change under it.
+    with JobLock(run_dir):
+        write_text_atomic(run_dir / JOB_FILE, spec.to_toml())
+        (run_dir / CANCEL_FILE).unlink(missing_ok=True)
+        write_state(run_dir, state="queued", submitted=time.time(), error=None)
+    return run_dir
+
+
+def run_job(root: Path, spec: JobSpec, **runner_options) -> tuple[Path, dict[str, Any]]:
+    """Run a job in the foreground in `<root>/<name>/` (created, or resumed when it exists)."""
+    run_dir = root / spec.name
+    check_run_dir(run_dir, spec)
+    runner = Runner(run_dir, spec, **runner_options)
+    runner.validate()
+    return run_dir, runner.run()
+
+
+def resume_job(root: Path, job: str, **runner_options) -> tuple[Path, dict[str, Any]]:
+    """Continue a job from its run folder's resolved job.toml (skips what is done, resumes the stream)."""
+    run_dir = run_dir_of(root, job)
+    spec = load_job(run_dir / JOB_FILE)
+    runner = Runner(run_dir, spec, **runner_options)
+    runner.validate()
+    return run_dir, runner.run()
+
+
+def live(run_dir: Path) -> bool:
+    """True while a process holds the job and its heartbeat is fresh."""
+    age = heartbeat_age(read_holder(run_dir))
+    return age is not None and age < STALE_AFTER_S
+
+
+def job_status(run_dir: Path) -> dict[str, Any]:
+    state = read_state(run_dir)
+    holder = read_holder(run_dir)
+    is_live = live(run_dir)
+    name = run_dir.name
+    status = state.get("state", "unknown")
+    if status == "running" and not is_live:
+        status = "interrupted"      # the process died: a stale RUNNING is shown for what it is
+    row: dict[str, Any] = {"job": name, "state": status, "stage": state.get("stage"),
+                           "frames_done": state.get("frames_done"), "frames_total": state.get("frames_total"),
+                           "rate_fps": None, "eta_s": None, "error": state.get("error"),
+                           "updated": state.get("updated"), "submitted": state.get("submitted"), "path": str(run_dir)}
+    if is_live and holder:
+        row.update({k: holder.get(k) for k in ("stage", "frames_done", "frames_total", "rate_fps", "eta_s")
+                    if holder.get(k) is not None})
+        row["pid"], row["host"] = holder.get("pid"), holder.get("host")
+    return row
+
+
+def list_jobs(root: Path) -> list[dict[str, Any]]:
+    if not root.is_dir():
+        return []
+    rows = [job_status(d) for d in sorted(root.iterdir()) if (d / JOB_FILE).is_file()]
+    return rows
+
+
+def cancel(root: Path, job: str) -> str:
+    """Cancel a job: a running one is asked to stop (it does after the current frame); others are marked."""
+    run_dir = run_dir_of(root, job)
+    state = read_state(run_dir).get("state")
+    if state in ("done", "failed", "cancelled"):
+        return f"job {run_dir.name} is already {state}"
+    if live(run_dir):
+        (run_dir / CANCEL_FILE).write_text(str(time.time()))
+        return f"job {run_dir.name}: cancel requested; it stops after the current frame"
+    write_state(run_dir, state="cancelled", error="cancelled by request")
+    return f"job {run_dir.name} cancelled"
+
+
+def run_worker(root: Path, *, watch: bool = False, poll_s: float = 10.0, log: Callable[[str], None] = print,
+               show_progress: bool | None = None, max_jobs: int | None = None) -> dict[str, int]:
+    """Run queued (and interrupted) jobs one after another until none is left (`watch`: keep polling).
+
+    Overnight mode: a job that fails is marked failed with its error and the worker goes on to the next.
+    """
+    counts = {"done": 0, "failed": 0, "cancelled": 0}
+    tried_locked: set[str] = set()
+    while True:
+        candidates = []
+        for row in list_jobs(root):
+            if row["state"] in ("queued", "interrupted") and row["job"] not in tried_locked:
+                candidates.append(row)
+        candidates.sort(key=lambda r: (r.get("submitted") or 0, r["job"]))
+        if not candidates or (max_jobs is not None and sum(counts.values()) >= max_jobs):
+            if watch and (max_jobs is None or sum(counts.values()) < max_jobs):
+                tried_locked.clear()
+                time.sleep(poll_s)
+                continue
+            return counts
+        row = candidates[0]
+        run_dir = Path(row["path"])
+        try:
+            spec = load_job(run_dir / JOB_FILE)
+            log(f"worker: job {spec.name} ({row['state']})")
+            Runner(run_dir, spec, show_progress=show_progress, log=lambda m: log(f"  {m}")).run()
+            counts["done"] += 1
+            log(f"worker: job {spec.name} done")
+        except JobLockedError:
+            tried_locked.add(row["job"])   # another worker has it
+        except JobCancelled as exc:
+            counts["cancelled"] += 1
+            log(f"worker: {exc}")
+        except (JobFailed, JobSpecError) as exc:
+            counts["failed"] += 1
+            if read_state(run_dir).get("state") != "failed":
+                write_state(run_dir, state="failed", error=str(exc))
+            log(f"worker: {exc}")
+        except KeyboardInterrupt:
+            raise
+        except Exception as exc:  # noqa: BLE001 - overnight mode: record and go on
+            counts["failed"] += 1
+            write_state(run_dir, state="failed", error=f"{type(exc).__name__}: {exc}")
+            log(f"worker: job {row['job']} failed: {type(exc).__name__}: {exc}")
+
+
+__all__ = ["DEFAULT_ROOT", "STAGES", "cancel", "check_run_dir", "default_root", "job_status", "list_jobs",
+           "resume_job", "run_dir_of", "run_job", "run_worker", "submit"]

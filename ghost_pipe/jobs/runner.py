@@ -1,0 +1,322 @@
+"""The stage graph of one job: decode -> stream -> fuse -> mesh -> evaluate, each skipped when done.
+
+A stage is done when `manifests/<stage>.json` exists, its key matches, and the outputs it lists are there
+with the sizes it lists. The key hashes the stage's parameters and the previous stage's key (decode: the
+input's fingerprint), so changing a parameter re-runs that stage and the ones after it, nothing before.
+Before a stage runs, its manifest and the outputs of the later stages are removed: a folder never holds an
+output that looks complete but belongs to other parameters. The stream stage resumes inside itself from
+its snapshots; the others are short and re-run whole.
+"""
+
+from __future__ import annotations
+
+import os
+import time
+import traceback
+from collections.abc import Callable, Iterable
+from pathlib import Path
+from typing import Any
+
+from ghost_pipe.datasets.frame import DatasetError
+from ghost_pipe.io.atomic import remove, sha256_file, sha256_json, write_json_atomic, write_text_atomic
+from ghost_pipe.jobs.events import EventLog
+from ghost_pipe.jobs.lock import JobLock
+from ghost_pipe.jobs.spec import JobSpec, JobSpecError, check_budget
+from ghost_pipe.jobs.state import CANCEL_FILE, cancel_requested, write_state
+from ghost_pipe.stages.context import StageContext, StageError, StopRequested
+
+STAGES = ("decode", "stream", "fuse", "mesh", "evaluate")
+# Bump a stage's version when its outputs change meaning: old run folders then re-run it.
+STAGE_VERSION = {"decode": 1, "stream": 1, "fuse": 1, "mesh": 1, "evaluate": 1}
+OUTPUTS = {"decode": ("frames",), "stream": ("stream", "snapshots"), "fuse": ("fused.ply",),
+           "mesh": ("mesh.ply",), "evaluate": ("metrics.json",)}
+CHECKED_OUTPUTS = {"stream": ("stream",)}    # snapshots are pruned as they go; not part of "done"
+MANIFEST_DIR = "manifests"
+JOB_FILE = "job.toml"
+HASH_LIMIT = 16 << 20   # outputs up to this size get a SHA-256 in the manifest (bigger: size only)
+
+
+class JobFailed(RuntimeError):
+    """A stage failed with an expected error; the message is one line."""
+
+
+class JobCancelled(RuntimeError):
+    pass
+
+
+def input_fingerprint(path: Path) -> dict[str, Any]:
+    """Cheap identity of an input: a file's size and mtime, a folder's listing with sizes and mtimes."""
+    if path.is_file():
+        st = path.stat()
+        return {"size": st.st_size, "mtime_ns": st.st_mtime_ns}
+    if path.is_dir():
+        entries = []
+        for child in sorted(path.rglob("*")):
+            if child.is_file() and len(child.relative_to(path).parts) <= 3:
+                st = child.stat()
+                entries.append([str(child.relative_to(path)), st.st_size, st.st_mtime_ns])
+        return {"files": len(entries), "listing_sha256": sha256_json(entries)}
+    return {"missing": True}
+
+
+def _list_outputs(run_dir: Path, names: Iterable[str]) -> dict[str, dict[str, Any]]:
+    out: dict[str, dict[str, Any]] = {}
+    for name in names:
+        path = run_dir / name
+        files = sorted(p for p in path.rglob("*") if p.is_file()) if path.is_dir() else [path] if path.is_file() else []
+        for f in files:
+            size = f.stat().st_size
+            entry: dict[str, Any] = {"size": size}
+            if size <= HASH_LIMIT:
+                entry["sha256"] = sha256_file(f)
+            out[str(f.relative_to(run_dir))] = entry
+    return out
+
+
+class Runner:
+    """Runs one job in its run folder. Holds the job's lock for the whole run."""
+
+    def __init__(self, run_dir: str | Path, spec: JobSpec, *, show_progress: bool | None = None,
+                 log: Callable[[str], None] | None = None, force: Iterable[str] = (), until: str | None = None,
+                 on_event: Callable[[str, dict], None] | None = None) -> None:
+        self.run_dir = Path(run_dir)
+        self.spec = spec
+        self.show_progress = show_progress
+        self.log = log or (lambda message: None)
+        self.force = set(force)
+        unknown = self.force - set(STAGES)
+        if unknown or (until and until not in STAGES):
+            raise JobSpecError(f"unknown stage {sorted(unknown) or until}; stages: {', '.join(STAGES)}")
+        self.until = until
+        self.on_event = on_event
+        self.events = EventLog(self.run_dir, spec.name)
+        self.progress: dict[str, Any] = {}
+        self._rate_origin: dict[str, tuple[float, int]] = {}
+        self._probe: dict[str, Any] | None = None
+
+    # ---- validation and keys ---------------------------------------------------------------------------
+    def validate(self) -> dict[str, Any]:
+        """Everything that can be checked before running: the input opens and has frames, the eviction
+        budget fits the frame size, the checkpoint exists. JobSpecError otherwise."""
+        if self._probe is not None:
+            return self._probe
+        from ghost_pipe.stages.decode import probe
+        from ghost_pipe.stages.evaluate_stage import GT_KINDS
+        try:
+            info = probe(self.spec.input_path, self.spec.input_kind, self.spec.params("decode"))
+        except DatasetError as exc:
+            raise JobSpecError(f"{self.spec.origin}: [input] {exc}") from None
+        except ValueError as exc:
+            raise JobSpecError(f"{self.spec.origin}: {exc}") from None
+        check_budget(self.spec, info["height"], info["width"])
+        checkpoint = self.spec.data["model"]["checkpoint"]
+        if checkpoint and not Path(checkpoint).is_file():
+            raise JobSpecError(f"{self.spec.origin}: [model] checkpoint {checkpoint}: file not found")
+        if self.spec.data["evaluate"]["run"] == "on" and info["kind"] not in GT_KINDS:
+            raise JobSpecError(f"{self.spec.origin}: [evaluate] run = \"on\" but input kind {info['kind']!r} "
+                               "has no ground truth")
+        self._probe = info
+        return info
+
+    def _checkpoint_sha256(self) -> str | None:
+        checkpoint = self.spec.data["model"]["checkpoint"]
+        if not checkpoint:
+            return None
+        path = Path(checkpoint)
+        st = path.stat()
+        cache_file = self.run_dir / MANIFEST_DIR / "checkpoint.json"
+        ident = {"path": str(path), "size": st.st_size, "mtime_ns": st.st_mtime_ns}
+        try:
+            import json
+            cached = json.loads(cache_file.read_text())
+            if {k: cached.get(k) for k in ident} == ident:
+                return cached["sha256"]
+        except (OSError, ValueError, KeyError):
+            pass
+        digest = sha256_file(path)   # seconds for a 5 GB checkpoint, once per checkpoint file
+        cache_file.parent.mkdir(exist_ok=True)
+        write_json_atomic(cache_file, {**ident, "sha256": digest})
+        return digest
+
+    def stage_keys(self) -> dict[str, str]:
+        from ghost_pipe.stages.stream import resolve_device
+        d = self.spec.data
+        keys: dict[str, str] = {}
+        keys["decode"] = sha256_json({"stage": "decode", "v": STAGE_VERSION["decode"], "params": d["decode"],
+                                      "input": {"path": d["input"]["path"], "kind": d["input"]["kind"],
+                                                "fingerprint": input_fingerprint(self.spec.input_path)}})
+        model = {"preset": d["model"]["preset"], "seed": d["model"]["seed"] if not d["model"]["checkpoint"] else None,
+                 "checkpoint_sha256": self._checkpoint_sha256(),
+                 # Numerics differ between devices: a resume on another device starts the stream over.
+                 "device": resolve_device(d["model"]["device"])}
+        keys["stream"] = sha256_json({"stage": "stream", "v": STAGE_VERSION["stream"], "up": keys["decode"],
+                                      "model": model, "params": d["stream"]})
+        previous = keys["stream"]
+        for stage in ("fuse", "mesh", "evaluate"):
+            keys[stage] = sha256_json({"stage": stage, "v": STAGE_VERSION[stage], "up": previous, "params": d[stage]})
+            previous = keys[stage]
+        return keys
+
+    # ---- manifests ---------------------------------------------------------------------------------------
+    def _manifest_path(self, stage: str) -> Path:
+        return self.run_dir / MANIFEST_DIR / f"{stage}.json"
+
+    def read_manifest(self, stage: str) -> dict[str, Any] | None:
+        import json
+        try:
+            return json.loads(self._manifest_path(stage).read_text())
+        except (OSError, ValueError):
+            return None
+
+    def is_done(self, stage: str, key: str) -> tuple[bool, str]:
+        manifest = self.read_manifest(stage)
+        if manifest is None:
+            return False, "not run yet"
+        if manifest.get("key") != key:
+            return False, "inputs or parameters changed"
+        for rel, entry in manifest.get("outputs", {}).items():
+            path = self.run_dir / rel
+            if not path.is_file() or path.stat().st_size != entry["size"]:
+                return False, f"output {rel} is missing or changed"
+        return True, "up to date"
+
+    # ---- running -----------------------------------------------------------------------------------------
+    def _emit(self, event: str, **fields: Any) -> None:
+        self.events.emit(event, **fields)
+        if event == "chunk_done":
+            write_state(self.run_dir, frames_done=fields["frames_done"], frames_total=fields["frames_total"])
+        if self.on_event is not None:
+            self.on_event(event, fields)
+
+    def _on_progress(self, stage: str, done: int, total: int) -> None:
+        now = time.time()
+        origin = self._rate_origin.setdefault(stage, (now, done))
+        elapsed = now - origin[0]
+        rate = (done - origin[1]) / elapsed if elapsed > 0.5 and done > origin[1] else None
+        eta = (total - done) / rate if rate and total else None
+        self.progress = {"stage": stage, "frames_done": done, "frames_total": total,
+                         "rate_fps": round(rate, 3) if rate else None, "eta_s": round(eta, 1) if eta else None}
+
+    def _context(self) -> StageContext:
+        return StageContext(self.run_dir, emit=self._emit, stop_requested=lambda: cancel_requested(self.run_dir),
+                            show_progress=self.show_progress, on_progress=self._on_progress,
+                            warn=lambda message: self.log(f"warning: {message}"))
+
+    def _run_stage(self, stage: str, ctx: StageContext, key: str) -> dict[str, Any]:
+        from ghost_pipe.stages.decode import run_decode
+        from ghost_pipe.stages.evaluate_stage import run_evaluate
+        from ghost_pipe.stages.fuse import run_fuse
+        from ghost_pipe.stages.mesh import run_mesh
+        from ghost_pipe.stages.stream import run_stream
+        s = self.spec
+        if stage == "decode":
+            return run_decode(ctx, s.input_path, s.input_kind, s.params("decode"))
+        if stage == "stream":
+            meta = {"job": s.name, "checkpoint_sha256": self._checkpoint_sha256() or "none (fixed random weights)"}
+            return run_stream(ctx, s.params("model"), s.params("stream"), key, table_meta=meta)
+        if stage == "fuse":
+            return run_fuse(ctx, s.params("fuse"))
+        if stage == "mesh":
+            return run_mesh(ctx, s.params("mesh"))
+        extra = {"weights": s.data["model"]["checkpoint"] or "fixed random weights (no checkpoint): "
+                 "the numbers only exercise the machinery", "model_preset": s.data["model"]["preset"],
+                 "policy": s.data["stream"]["policy"], "budget": s.data["stream"]["budget"]}
+        return run_evaluate(ctx, s.input_path, s.input_kind, s.params("decode"), s.params("evaluate"), extra)
+
+    def run(self) -> dict[str, Any]:
+        """Run every stage that is not done. Raises JobSpecError, JobLockedError, JobFailed, JobCancelled."""
+        self.run_dir.mkdir(parents=True, exist_ok=True)
+        lock = JobLock(self.run_dir, info=lambda: dict(self.progress))
+        lock.acquire()
+        try:
+            return self._run_locked(lock)
+        finally:
+            lock.release()
+
+    def _run_locked(self, lock: JobLock) -> dict[str, Any]:
+        if lock.previous:
+            self._emit("lock_recovered", previous_pid=lock.previous.get("pid"), previous_host=lock.previous.get("host"))
+            self.log(f"recovered the lock of a dead run (pid {lock.previous.get('pid')} on {lock.previous.get('host')})")
+        (self.run_dir / CANCEL_FILE).unlink(missing_ok=True)
+        write_text_atomic(self.run_dir / JOB_FILE, self.spec.to_toml())
+        start = time.time()
+        summaries: dict[str, Any] = {}
+        stage = "validate"
+        write_state(self.run_dir, state="running", stage=stage, started=start, error=None, pid=os.getpid())
+        try:
+            self.validate()
+            keys = self.stage_keys()
+            self._emit("job_start", input=str(self.spec.input_path), keys={k: v[:12] for k, v in keys.items()})
+            ctx = self._context()
+            last = STAGES.index(self.until) if self.until else len(STAGES) - 1
+            for i, stage in enumerate(STAGES[: last + 1]):
+                done, reason = self.is_done(stage, keys[stage])
+                if done and stage not in self.force:
+                    self._emit("stage_skip", stage=stage, reason=reason)
+                    self.log(f"{stage}: up to date, skipped")
+                    summaries[stage] = (self.read_manifest(stage) or {}).get("summary")
+                    continue
+                reason = "forced" if done else reason
+                self._invalidate_from(stage, include_self=reason == "forced")
+                write_state(self.run_dir, stage=stage)
+                self._emit("stage_start", stage=stage, reason=reason)
+                self.log(f"{stage}: running ({reason})")
+                t0 = time.time()
+                summary = self._run_stage(stage, ctx, keys[stage])
+                seconds = time.time() - t0
+                manifest = {"stage": stage, "key": keys[stage], "version": STAGE_VERSION[stage],
+                            "params": self._stage_params(stage),
+                            "summary": summary, "seconds": round(seconds, 3), "finished": time.time(),
+                            "outputs": _list_outputs(self.run_dir, CHECKED_OUTPUTS.get(stage, OUTPUTS[stage]))}
+                (self.run_dir / MANIFEST_DIR).mkdir(exist_ok=True)
+                write_json_atomic(self._manifest_path(stage), manifest)
+                summaries[stage] = summary
+                self._emit("stage_done", stage=stage, seconds=round(seconds, 3), summary=summary)
+        except StopRequested:
+            (self.run_dir / CANCEL_FILE).unlink(missing_ok=True)
+            write_state(self.run_dir, state="cancelled", stage=stage, error="cancelled by request")
+            self._emit("job_cancelled", stage=stage)
+            raise JobCancelled(f"job {self.spec.name} cancelled during {stage}; `ghost-pipe resume "
+                               f"{self.spec.name}` continues it") from None
+        except KeyboardInterrupt:
+            write_state(self.run_dir, state="interrupted", stage=stage, error="interrupted (SIGINT/SIGTERM)")
+            self._emit("job_interrupted", stage=stage)
+            raise
+        except JobSpecError as exc:
+            write_state(self.run_dir, state="failed", stage=stage, error=str(exc))
+            self._emit("job_failed", stage=stage, error=str(exc))
+            raise
+        except (StageError, DatasetError) as exc:
+            message = f"job {self.spec.name} failed in {stage}: {exc}"
+            write_state(self.run_dir, state="failed", stage=stage, error=str(exc))
+            self._emit("job_failed", stage=stage, error=str(exc))
+            raise JobFailed(message) from None
+        except Exception as exc:
+            error = f"{type(exc).__name__}: {exc}"
+            write_state(self.run_dir, state="failed", stage=stage, error=error)
+            self._emit("job_failed", stage=stage, error=error, traceback=traceback.format_exc())
+            raise
+        seconds = time.time() - start
+        final = "done" if not self.until or self.until == STAGES[-1] else "stopped"
+        write_state(self.run_dir, state=final, stage=None if final == "done" else self.until, error=None,
+                    finished=time.time(), seconds=round(seconds, 3))
+        self._emit("job_done" if final == "done" else "job_stopped", seconds=round(seconds, 3), until=self.until)
+        return summaries
+
+    def _stage_params(self, stage: str) -> dict[str, Any]:
+        d = self.spec.data
+        if stage == "decode":
+            return {"input": d["input"], "decode": d["decode"]}
+        if stage == "stream":
+            return {"model": d["model"], "stream": d["stream"]}
+        return {stage: d[stage]}
+
+    def _invalidate_from(self, stage: str, include_self: bool = False) -> None:
+        """Remove the manifests of `stage` and later, and the outputs of the later stages (and of `stage`
+        itself, except an unforced stream stage, which resumes from what it left)."""
+        index = STAGES.index(stage)
+        for later in STAGES[index:]:
+            self._manifest_path(later).unlink(missing_ok=True)
+            if later != stage or stage != "stream" or include_self:
+                for name in OUTPUTS[later]:
+                    remove(self.run_dir / name)

@@ -1,0 +1,222 @@
+"""Job specs: a TOML file -> a validated, fully resolved job (every parameter explicit, paths absolute).
+
+    include = ["../configs/tiny-cpu.toml"]   # optional: partial specs merged first, in order
+    [job]      name, description
+    [input]    path (relative to the job file), kind (auto | video | images | 7scenes | nrgbd | bonn | long3d)
+    [decode]   [model]   [stream] (+ [stream.policy_params])   [fuse]   [mesh]   [evaluate]
+
+Defaults come from the stage parameter dataclasses, so a spec can be as short as `[input] path = ...`.
+Unknown sections or keys, wrong types and impossible values are `JobSpecError`s with one line naming the
+file and the key. The resolved spec is written to the run folder as `job.toml`.
+"""
+
+from __future__ import annotations
+
+import re
+import tomllib
+from dataclasses import asdict, dataclass, fields
+from pathlib import Path
+from typing import Any
+
+from ghost_pipe.io.toml_writer import dumps
+from ghost_pipe.stages.decode import INPUT_KINDS, DecodeParams
+from ghost_pipe.stages.evaluate_stage import EvaluateParams
+from ghost_pipe.stages.fuse import FuseParams
+from ghost_pipe.stages.mesh import MeshParams
+from ghost_pipe.stages.stream import KNOWN_POLICIES, ModelParams, StreamParams
+
+SPEC_VERSION = 1
+NAME = re.compile(r"^[A-Za-z0-9][A-Za-z0-9._-]{0,99}$")
+
+PARAMS = {"decode": DecodeParams, "model": ModelParams, "stream": StreamParams, "fuse": FuseParams,
+          "mesh": MeshParams, "evaluate": EvaluateParams}
+
+
+class JobSpecError(ValueError):
+    """A job spec that cannot run: the message names the file and the key."""
+
+
+def defaults() -> dict[str, dict[str, Any]]:
+    out: dict[str, dict[str, Any]] = {"job": {"name": "", "description": "", "spec_version": SPEC_VERSION},
+                                      "input": {"path": "", "kind": "auto"}}
+    for section, cls in PARAMS.items():
+        out[section] = asdict(cls())
+    return out
+
+
+def known_policies() -> tuple[str, ...]:
+    """Eviction policies this build offers: the cache package's registry when it has one."""
+    try:
+        from ghost_pipe import cache
+        names = getattr(cache, "POLICIES", None) or getattr(cache, "POLICY_NAMES", None)
+        if names:
+            return tuple(sorted(set(names) | {"full"}))
+    except ImportError:
+        pass
+    return KNOWN_POLICIES
+
+
+def _merge(base: dict, top: dict) -> dict:
+    out = dict(base)
+    for key, value in top.items():
+        if isinstance(value, dict) and isinstance(out.get(key), dict):
+            out[key] = _merge(out[key], value)
+        else:
+            out[key] = value
+    return out
+
+
+def _read(path: Path, seen: tuple[Path, ...] = ()) -> dict:
+    if path in seen:
+        raise JobSpecError(f"{path}: include cycle ({' -> '.join(str(p) for p in seen + (path,))})")
+    if not path.is_file():
+        raise JobSpecError(f"{path}: job file not found" if not seen else f"{path}: included file not found")
+    try:
+        data = tomllib.loads(path.read_text(encoding="utf-8"))
+    except (tomllib.TOMLDecodeError, UnicodeDecodeError) as exc:
+        raise JobSpecError(f"{path}: not valid TOML ({exc})") from None
+    includes = data.pop("include", [])
+    if isinstance(includes, str):
+        includes = [includes]
+    if not isinstance(includes, list) or not all(isinstance(i, str) for i in includes):
+        raise JobSpecError(f"{path}: include must be a path or a list of paths")
+    merged: dict = {}
+    for inc in includes:
+        merged = _merge(merged, _read((path.parent / inc).resolve(), seen + (path,)))
+    return _merge(merged, data)
+
+
+def _check_types(data: dict, origin: str) -> dict:
+    base = defaults()
+    out: dict[str, dict[str, Any]] = {}
+    for section, values in data.items():
+        if section not in base:
+            raise JobSpecError(f"{origin}: unknown section [{section}] (known: {', '.join(base)})")
+        if not isinstance(values, dict):
+            raise JobSpecError(f"{origin}: [{section}] must be a table")
+        for key, value in values.items():
+            if key not in base[section]:
+                raise JobSpecError(f"{origin}: unknown key [{section}] {key} (known: {', '.join(base[section])})")
+            want = base[section][key]
+            if isinstance(want, dict):
+                if not isinstance(value, dict):
+                    raise JobSpecError(f"{origin}: [{section}] {key} must be a table")
+            elif isinstance(want, bool):
+                if not isinstance(value, bool):
+                    raise JobSpecError(f"{origin}: [{section}] {key} must be true or false, got {value!r}")
+            elif isinstance(want, float):
+                if isinstance(value, bool) or not isinstance(value, (int, float)):
+                    raise JobSpecError(f"{origin}: [{section}] {key} must be a number, got {value!r}")
+                value = float(value)
+            elif isinstance(want, int):
+                if isinstance(value, bool) or not isinstance(value, int):
+                    raise JobSpecError(f"{origin}: [{section}] {key} must be an integer, got {value!r}")
+            elif isinstance(want, str) and not isinstance(value, str):
+                raise JobSpecError(f"{origin}: [{section}] {key} must be a string, got {value!r}")
+            out.setdefault(section, {})[key] = value
+    return _merge(base, out)
+
+
+@dataclass
+class JobSpec:
+    """A resolved job: `data` holds every section with every key."""
+
+    data: dict[str, dict[str, Any]]
+    origin: str = "<spec>"
+
+    @property
+    def name(self) -> str:
+        return self.data["job"]["name"]
+
+    @property
+    def input_path(self) -> Path:
+        return Path(self.data["input"]["path"])
+
+    @property
+    def input_kind(self) -> str:
+        return self.data["input"]["kind"]
+
+    def params(self, section: str):
+        cls = PARAMS[section]
+        return cls(**{f.name: self.data[section][f.name] for f in fields(cls)})
+
+    def identity(self) -> dict[str, str]:
+        """What makes two specs the same job (the rest are parameters that may change between runs)."""
+        return {"name": self.name, "input_path": str(self.input_path)}
+
+    def to_toml(self) -> str:
+        header = ("# Resolved job spec written by ghost-pipe: every parameter explicit. "
+                  "`ghost-pipe resume` reads this file.\n")
+        return header + dumps(self.data)
+
+
+def parse(data: dict, origin: str, base_dir: Path, default_name: str = "") -> JobSpec:
+    """Validate a spec dict (as read from TOML); relative paths are taken relative to `base_dir`."""
+    data = _check_types(data, origin)
+    job, inp, model, stream = data["job"], data["input"], data["model"], data["stream"]
+    job["name"] = job["name"] or default_name
+    job["spec_version"] = SPEC_VERSION
+    if not NAME.match(job["name"]):
+        raise JobSpecError(f"{origin}: [job] name {job['name']!r} must be 1-100 letters, digits, '.', '_' or '-'")
+    if not inp["path"]:
+        raise JobSpecError(f"{origin}: [input] path is required")
+    inp["path"] = str((base_dir / inp["path"]).resolve())
+    if inp["kind"] not in INPUT_KINDS:
+        raise JobSpecError(f"{origin}: [input] kind {inp['kind']!r} is unknown; known: {', '.join(INPUT_KINDS)}")
+    if model["checkpoint"]:
+        model["checkpoint"] = str((base_dir / model["checkpoint"]).resolve())
+    from ghost_pipe.model import get_config
+    try:
+        get_config(model["preset"])
+    except ValueError as exc:
+        raise JobSpecError(f"{origin}: [model] {exc}") from None
+    policies = known_policies()
+    if stream["policy"] not in policies:
+        raise JobSpecError(f"{origin}: [stream] policy {stream['policy']!r} is unknown; known: {', '.join(policies)}")
+    if stream["policy"] == "full" and stream["policy_params"]:
+        raise JobSpecError(f"{origin}: [stream.policy_params] given, but policy \"full\" takes no parameters")
+    if stream["camera_frames"] < 0:
+        raise JobSpecError(f"{origin}: [stream] camera_frames must be >= 0 (0 keeps every frame)")
+    if stream["policy"] != "full" and stream["budget"] <= 0:
+        raise JobSpecError(f"{origin}: [stream] policy {stream['policy']!r} needs a budget > 0 (KV positions)")
+    if stream["chunk_size"] < 1 or stream["keep_snapshots"] < 1:
+        raise JobSpecError(f"{origin}: [stream] chunk_size and keep_snapshots must be >= 1")
+    if stream["array_dtype"] not in ("float32", "float16"):
+        raise JobSpecError(f"{origin}: [stream] array_dtype must be float32 or float16")
+    spec = JobSpec(data, origin)
+    for section in PARAMS:
+        params = spec.params(section)
+        if hasattr(params, "validate"):
+            try:
+                params.validate()
+            except ValueError as exc:
+                raise JobSpecError(f"{origin}: {exc}") from None
+    return spec
+
+
+def load_job(path: str | Path) -> JobSpec:
+    """Read, merge includes, validate and resolve a job file."""
+    path = Path(path).resolve()
+    return parse(_read(path), str(path), path.parent, default_name=path.stem)
+
+
+def check_budget(spec: JobSpec, height: int, width: int) -> None:
+    """GHOST.md: a layer budget below two frames' tokens (B_l < 2P) is invalid; checked when the job is
+    validated, with the cache's own rule for the job's allocation, before any model is built."""
+    s = spec.data["stream"]
+    if s["policy"] == "full":
+        return
+    from ghost_pipe.model import get_config
+    cfg = get_config(spec.data["model"]["preset"])
+    per_frame = cfg.tokens_per_frame(height, width)
+    try:
+        from ghost_pipe.cache import make_policy
+        policy = make_policy(s["policy"], s["budget"], cfg.depth, s["allocation"] or None, **dict(s["policy_params"]))
+        policy.set_tokens_per_frame(per_frame)
+    except (ImportError, AttributeError):
+        if s["budget"] < 2 * per_frame * cfg.depth:
+            raise JobSpecError(f"{spec.origin}: [stream] budget {s['budget']} is below two frames per layer "
+                               f"({width}x{height} frames have {per_frame} tokens; {cfg.depth} layers)") from None
+    except (ValueError, TypeError) as exc:
+        raise JobSpecError(f"{spec.origin}: [stream] {exc} ({width}x{height} frames have {per_frame} tokens, "
+                           f"{cfg.depth} layers)") from None

@@ -1,0 +1,52 @@
+"""What a stage is given besides its parameters: the run folder, an event sink, progress bars, a stop check.
+
+Stages know nothing of jobs or the CLI; the runner passes a `StageContext` that connects them to the job's
+events.jsonl, tqdm and cancellation. The defaults make every stage callable on its own (tests, notebooks).
+"""
+
+from __future__ import annotations
+
+from collections.abc import Callable, Iterable
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+from tqdm import tqdm
+
+
+class StageError(RuntimeError):
+    """An expected failure of a stage (empty result, unreadable input): a one-line message for the user."""
+
+
+class StopRequested(Exception):
+    """Raised inside a stage when the job was cancelled; the stage stops at a consistent point."""
+
+
+def _no_event(event: str, **fields: Any) -> None:
+    return None
+
+
+def _no_stop() -> bool:
+    return False
+
+
+@dataclass
+class StageContext:
+    run_dir: Path
+    emit: Callable[..., None] = _no_event                 # emit(event, **fields): one line of events.jsonl
+    stop_requested: Callable[[], bool] = _no_stop         # polled between frames
+    show_progress: bool | None = None                    # None: a bar only on a terminal (tqdm's rule)
+    on_progress: Callable[[str, int, int], None] = field(default=lambda stage, done, total: None)
+    warn: Callable[[str], None] = field(default=lambda message: None)
+
+    def progress(self, iterable: Iterable | None = None, *, total: int | None = None, desc: str = "",
+                 initial: int = 0, unit: str = "frame") -> tqdm:
+        return tqdm(iterable, total=total, desc=desc, initial=initial, unit=unit, leave=False,
+                    disable=None if self.show_progress is None else not self.show_progress, dynamic_ncols=True)
+
+    def check_stop(self) -> None:
+        if self.stop_requested():
+            raise StopRequested()
+
+    def path(self, *parts: str) -> Path:
+        return self.run_dir.joinpath(*parts)

@@ -1,0 +1,276 @@
+"""Decode stage: a video, an image folder or a benchmark sequence -> frames at model resolution, lossless.
+
+    frames/images/000000.png ...   the model's input after the official preprocessing, as 8-bit PNG: the
+                                   preprocessing quantises to uint8 before dividing by 255, so the PNG holds
+                                   exactly the tensor the model sees
+    frames/frames.parquet          frame index, source frame index, container timestamp, sizes
+
+Frames are read one at a time from the dataset readers (`ghost_pipe.datasets`); the whole video is never in
+memory. The folder is built under a temporary name and renamed when complete.
+"""
+
+from __future__ import annotations
+
+import math
+import os
+import shutil
+from dataclasses import asdict, dataclass
+from pathlib import Path
+from typing import Iterator
+
+import cv2
+import numpy as np
+import torch
+
+from ghost_pipe.datasets.frame import DatasetError, Frame, FrameSource, IndexedFrameSource
+from ghost_pipe.io.atomic import commit_dir
+from ghost_pipe.io.parquet_schemas import FRAMES_SCHEMA, make_table, write_table_atomic
+from ghost_pipe.model.preprocess import preprocess_image, target_size
+from ghost_pipe.stages.context import StageContext, StageError
+
+INPUT_KINDS = ("auto", "video", "images", "7scenes", "nrgbd", "bonn", "long3d")   # as ghost_pipe.datasets.registry
+GT_KINDS = ("7scenes", "nrgbd", "bonn", "long3d")   # inputs that carry ground truth
+FRAMES_DIR = "frames"
+FRAMES_TABLE = "frames/frames.parquet"
+
+
+@dataclass(frozen=True)
+class DecodeParams:
+    width: int = 518              # model input width (518 = official); height follows the aspect ratio
+    mode: str = "crop"            # crop / pad: the official preprocessing; eval: the benchmark evaluators'
+                                  # crop-resize (ghost_pipe.datasets.crop_resize), for comparable metrics
+    start: int = 0                # first source frame considered
+    end: int = 0                  # one past the last source frame considered; 0 = to the end
+    stride: int = 1               # every stride-th source frame
+    target_frames: int = 0        # > 0: choose the stride so that about this many frames remain
+    max_frames: int = 0           # > 0: at most this many frames
+    reduce: str = "first"         # how max_frames cuts: keep the first ones, or "linspace" spread them
+
+    def validate(self) -> None:
+        if self.width < 14 or self.width % 14:
+            raise ValueError(f"[decode] width must be a positive multiple of 14, got {self.width}")
+        if self.mode not in ("crop", "pad", "eval"):
+            raise ValueError(f"[decode] mode must be 'crop', 'pad' or 'eval', got {self.mode!r}")
+        for name in ("start", "end", "target_frames", "max_frames"):
+            if getattr(self, name) < 0:
+                raise ValueError(f"[decode] {name} must be >= 0, got {getattr(self, name)}")
+        if self.stride < 1:
+            raise ValueError(f"[decode] stride must be >= 1, got {self.stride}")
+        if self.target_frames and self.stride != 1:
+            raise ValueError("[decode] give stride or target_frames, not both")
+        if self.end and self.end <= self.start:
+            raise ValueError(f"[decode] end ({self.end}) must be greater than start ({self.start})")
+        if self.reduce not in ("first", "linspace"):
+            raise ValueError(f"[decode] reduce must be 'first' or 'linspace', got {self.reduce!r}")
+
+
+VIDEO_SUFFIXES = (".mp4", ".mov", ".avi", ".mkv", ".webm", ".m4v", ".mpg", ".mpeg", ".wmv", ".flv", ".ts", ".mts")
+
+
+def detect_kind(path: Path) -> str:
+    """The input kind of a path, from its layout (every benchmark has a recognisable file)."""
+    if path.is_file():
+        return "video"
+    if not path.is_dir():
+        raise DatasetError(path, "input does not exist")
+    if next(path.glob("frame-*.color.png"), None) is not None:
+        return "7scenes"
+    if (path / "poses.txt").is_file() and (path / "images").is_dir() and (path / "depth").is_dir():
+        return "nrgbd"
+    if (path / "groundtruth.txt").is_file() and (path / "rgb").is_dir():
+        return "bonn"
+    if (path / "images" / "scan_images").is_dir():
+        return "long3d"
+    return "images"
+
+
+def open_source(path: str | Path, kind: str = "auto") -> tuple[FrameSource, str]:
+    """The dataset reader for an input, over all its frames (decode does its own selection), and its kind."""
+    from ghost_pipe.datasets.registry import open_sequence
+    path = Path(path)
+    if not path.exists():
+        raise DatasetError(path, "input does not exist")
+    if kind == "auto":
+        kind = detect_kind(path)
+    if kind not in INPUT_KINDS:
+        raise ValueError(f"unknown input kind {kind!r}; known: {', '.join(INPUT_KINDS)}")
+    if kind == "video":
+        if path.is_dir():
+            raise DatasetError(path, "is a folder, not a video file (use kind = \"images\")")
+        return open_sequence("video", path), kind
+    if path.is_file():
+        raise DatasetError(path, f"is a file; input kind {kind!r} needs a folder")
+    return open_sequence(kind, path, sampling="first"), kind
+
+
+def select_indices(num_source: int, p: DecodeParams) -> list[int]:
+    """Source frame indices the decode flags choose from a sequence of `num_source` frames."""
+    end = min(p.end or num_source, num_source)
+    stride = p.stride
+    if p.target_frames:
+        # nerfstudio's rule: spacing = available // target ("results may not be exact").
+        stride = max(1, (end - p.start) // p.target_frames)
+    chosen = list(range(p.start, end, stride))
+    if p.max_frames and len(chosen) > p.max_frames:
+        if p.reduce == "first":
+            chosen = chosen[: p.max_frames]
+        else:
+            positions = np.linspace(0, len(chosen) - 1, p.max_frames, dtype=int)
+            chosen = [chosen[i] for i in positions]
+    return chosen
+
+
+def iter_selected(source: FrameSource, p: DecodeParams) -> Iterator[Frame]:
+    """Selected frames in order, one in memory at a time; `Frame.index` renumbered 0, 1, ..."""
+    from ghost_pipe.datasets.video import VideoFile
+    if isinstance(source, IndexedFrameSource):
+        for index, source_index in enumerate(select_indices(len(source), p)):
+            frame = source[source_index]     # reader built over all frames: position == source index
+            frame.index = index
+            yield frame
+        return
+    assert isinstance(source, VideoFile)
+    lazy = not (p.target_frames or (p.max_frames and p.reduce == "linspace"))
+    if lazy:
+        # Needs no frame count (containers only estimate it): start/stride/end/first-N decided on the fly.
+        wanted = None
+        step, end, limit = p.stride, p.end or math.inf, p.max_frames or math.inf
+    else:
+        wanted = select_indices(len(source), p)
+        if not wanted:
+            return
+        step = math.gcd(*[i - wanted[0] for i in wanted[1:]], 0) or 1
+        end, limit = wanted[-1] + 1, len(wanted)
+    first = p.start if wanted is None else wanted[0]
+    wanted_set = set(wanted) if wanted is not None else None
+    # Ask the reader only for frames on the common grid (it skips the colour conversion of the others).
+    grid = math.gcd(first, step)
+    reader = VideoFile(source.path, stride=grid or 1)
+    index = 0
+    try:
+        for frame in reader:
+            i = frame.source_index
+            if i >= end or index >= limit:
+                break
+            if i < first or (wanted_set is not None and i not in wanted_set) or (wanted_set is None and (i - first) % step):
+                continue
+            frame.index = index
+            index += 1
+            yield frame
+    except DatasetError as exc:
+        if index == 0:
+            raise
+        raise DatasetError(source.path, f"decoding failed after {index} frames ({exc.problem})") from None
+
+
+def model_size(width: int, height: int, p: DecodeParams) -> tuple[int, int]:
+    """(H, W) of a source frame of this size after the preprocessing (eval: the crop-mode size)."""
+    new_w, new_h = target_size(width, height, mode="crop" if p.mode == "eval" else p.mode, target=p.width)
+    if p.mode in ("crop", "eval"):
+        return min(new_h, p.width), new_w
+    return p.width, p.width
+
+
+def probe(path: str | Path, kind: str, p: DecodeParams) -> dict:
+    """Open the input and read its first selected frame: kind, model-resolution size, frame estimate.
+
+    Used to validate a job before anything runs (a missing file, a file that is not a video, a video with
+    no frames, a selection that is empty all fail here with one line)."""
+    source, kind = open_source(path, kind)
+    try:
+        frame = next(iter_selected(source, p))
+    except StopIteration:
+        raise DatasetError(path, f"no frames selected (start={p.start}, end={p.end}, stride={p.stride}, "
+                                 f"{len(source)} source frames)") from None
+    height, width = model_size(frame.width, frame.height, p)
+    estimate = len(select_indices(len(source), p))
+    return {"kind": kind, "height": height, "width": width, "frames_estimate": estimate}
+
+
+def preprocess(frame: Frame, p: DecodeParams) -> torch.Tensor:
+    """One source frame -> the float [3, H, W] model input of the job's preprocessing mode."""
+    if p.mode == "eval":
+        from ghost_pipe.datasets.crop_resize import crop_resize_frame
+        height, width = model_size(frame.width, frame.height, p)
+        rgb = crop_resize_frame(frame, width, height).rgb
+        return torch.from_numpy(np.ascontiguousarray(rgb)).permute(2, 0, 1).float() / 255.0
+    return preprocess_image(frame.rgb, mode=p.mode, target=p.width)
+
+
+def quantise(image: torch.Tensor) -> np.ndarray:
+    """float [3, H, W] in {k / 255} -> uint8 H x W x 3 (exact: the preprocessing's values are k / 255)."""
+    return (image * 255.0).round().clamp(0, 255).to(torch.uint8).permute(1, 2, 0).contiguous().numpy()
+
+
+def load_frame(path: str | Path) -> torch.Tensor:
+    """A decoded frame PNG -> the float [3, H, W] tensor the model sees (as `preprocess_image` made it)."""
+    bgr = cv2.imread(str(path), cv2.IMREAD_COLOR)
+    if bgr is None:
+        raise StageError(f"{path}: cannot read decoded frame (deleted or corrupt; re-run decode)")
+    rgb = cv2.cvtColor(bgr, cv2.COLOR_BGR2RGB)
+    return torch.from_numpy(rgb).permute(2, 0, 1).float() / 255.0
+
+
+def load_rgb(path: str | Path) -> np.ndarray:
+    bgr = cv2.imread(str(path), cv2.IMREAD_COLOR)
+    if bgr is None:
+        raise StageError(f"{path}: cannot read decoded frame (deleted or corrupt; re-run decode)")
+    return cv2.cvtColor(bgr, cv2.COLOR_BGR2RGB)
+
+
+def run_decode(ctx: StageContext, input_path: str | Path, kind: str, p: DecodeParams) -> dict:
+    """Write frames/ (PNG per frame + frames.parquet). Returns a summary for the stage manifest."""
+    p.validate()
+    source, kind = open_source(input_path, kind)
+    final = ctx.path(FRAMES_DIR)
+    tmp = ctx.path(f".{FRAMES_DIR}.tmp-{os.getpid()}")
+    if tmp.exists():
+        shutil.rmtree(tmp)
+    (tmp / "images").mkdir(parents=True)
+    columns: dict[str, list] = {name: [] for name in FRAMES_SCHEMA.names}
+    size: tuple[int, int] | None = None
+    total = len(select_indices(len(source), p)) if len(source) else None
+    bar = ctx.progress(total=total, desc="decode")
+    try:
+        for frame in iter_selected(source, p):
+            ctx.check_stop()
+            image = preprocess(frame, p)
+            if size is None:
+                size = (image.shape[1], image.shape[2])
+            elif (image.shape[1], image.shape[2]) != size:
+                raise StageError(f"{frame.path}: frame {frame.source_index} is {image.shape[2]}x{image.shape[1]} "
+                                 f"after preprocessing, the first frame {size[1]}x{size[0]}: mixed frame sizes "
+                                 "are not supported")
+            name = f"images/{frame.index:06d}.png"
+            # PNG level 1: lossless and fast; the frames are read back once per later stage.
+            if not cv2.imwrite(str(tmp / name), cv2.cvtColor(quantise(image), cv2.COLOR_RGB2BGR),
+                               [cv2.IMWRITE_PNG_COMPRESSION, 1]):
+                raise StageError(f"{tmp / name}: cannot write frame (disk full?)")
+            columns["frame_index"].append(frame.index)
+            columns["source_frame_index"].append(frame.source_index)
+            columns["timestamp_s"].append(frame.timestamp)
+            columns["image_path"].append(f"{FRAMES_DIR}/{name}")
+            columns["width_px"].append(size[1])
+            columns["height_px"].append(size[0])
+            columns["orig_width_px"].append(frame.width)
+            columns["orig_height_px"].append(frame.height)
+            bar.update(1)
+            ctx.on_progress("decode", len(columns["frame_index"]), total or 0)
+    except DatasetError as exc:
+        shutil.rmtree(tmp, ignore_errors=True)
+        raise StageError(str(exc)) from None
+    except BaseException:
+        shutil.rmtree(tmp, ignore_errors=True)
+        raise
+    finally:
+        bar.close()
+    n = len(columns["frame_index"])
+    if n == 0:
+        shutil.rmtree(tmp, ignore_errors=True)
+        raise StageError(f"{input_path}: no frames decoded (selection {asdict(p)})")
+    meta = {"source_path": str(Path(input_path).resolve()), "source_kind": kind,
+            "source_frames": len(source), "fps": getattr(source, "fps", None),
+            "preprocess_mode": p.mode, "target_width": p.width}
+    write_table_atomic(make_table(columns, FRAMES_SCHEMA, meta), tmp / "frames.parquet")
+    commit_dir(tmp, final)
+    return {"frames": n, "height": size[0], "width": size[1], "kind": kind, "source_frames": len(source)}

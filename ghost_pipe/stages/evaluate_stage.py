@@ -1,0 +1,190 @@
+"""Evaluate stage: metrics.json for inputs with ground truth, from a finished run folder.
+
+The metrics and alignments are helper functions of `ghost_pipe.stages.metrics` (EVALUATION.md); this module
+only gathers what they need from the run folder and the input:
+- 7-Scenes / NRGBD (and the synthetic scenes, written in the 7-Scenes layout): predicted point maps of the
+  evaluated frames against GT point maps of the same pixels (section 2a alignment), Acc / Comp / NC; plus
+  depth AbsRel / delta < 1.25.
+- Bonn: depth AbsRel / delta < 1.25 (section 5).
+- Long3D: every frame's points (sub-sampled to at most `long3d_max_points`) against the GT map (section 2b),
+  Acc / Comp / NC and Chamfer.
+GT depth is brought to the model's pixel grid by the same geometric transform the decode stage applied to
+the colour (nearest neighbour), with the intrinsics adjusted to match.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+from pathlib import Path
+
+import cv2
+import numpy as np
+import pyarrow.parquet as pq
+
+from ghost_pipe.datasets.frame import DatasetError, Frame, IndexedFrameSource
+from ghost_pipe.io.atomic import write_json_atomic
+from ghost_pipe.model.preprocess import target_size
+from ghost_pipe.stages.context import StageContext, StageError
+from ghost_pipe.stages.decode import FRAMES_TABLE, GT_KINDS, DecodeParams, open_source
+from ghost_pipe.stages.stream import open_chunk, read_stream_table
+
+METRICS_JSON = "metrics.json"
+RECONSTRUCTION_KINDS = ("7scenes", "nrgbd")
+
+
+@dataclass(frozen=True)
+class EvaluateParams:
+    run: str = "auto"                  # auto: when the input has ground truth; on: required; off: never
+    max_frames: int = 0                # evaluate at most this many frames, spread evenly; 0 = all
+    long3d_max_points: int = 1_200_000
+
+    def validate(self) -> None:
+        if self.run not in ("auto", "on", "off"):
+            raise ValueError(f"[evaluate] run must be auto, on or off, got {self.run!r}")
+        if self.max_frames < 0 or self.long3d_max_points < 1:
+            raise ValueError("[evaluate] max_frames must be >= 0 and long3d_max_points >= 1")
+
+
+def wants_evaluation(p: EvaluateParams, kind: str) -> bool:
+    return p.run == "on" or (p.run == "auto" and kind in GT_KINDS)
+
+
+def gt_at_model_resolution(frame: Frame, p: DecodeParams, height: int, width: int) -> tuple[np.ndarray, np.ndarray | None]:
+    """GT depth (H x W, metres, 0 = invalid) and intrinsics on the model's pixel grid."""
+    if frame.depth is None:
+        raise StageError(f"{frame.path}: the input has no GT depth for frame {frame.source_index}")
+    if p.mode == "eval":
+        from ghost_pipe.datasets.crop_resize import crop_resize_frame
+        moved = crop_resize_frame(frame, width, height)
+        return moved.depth, moved.intrinsic
+    w, h = frame.depth.shape[1], frame.depth.shape[0]
+    new_w, new_h = target_size(w, h, mode=p.mode, target=p.width)
+    # Centre-aligned nearest neighbour, the same pixel mapping as PIL's resize of the colour.
+    depth = cv2.resize(frame.depth, (new_w, new_h), interpolation=cv2.INTER_NEAREST_EXACT)
+    K = None
+    if frame.intrinsic is not None:
+        sx, sy = new_w / w, new_h / h
+        K = frame.intrinsic.astype(np.float64).copy()
+        K[0, 0] *= sx
+        K[1, 1] *= sy
+        K[0, 2] = (K[0, 2] + 0.5) * sx - 0.5      # pixel centres at integer coordinates
+        K[1, 2] = (K[1, 2] + 0.5) * sy - 0.5
+    if p.mode == "crop" and new_h > height:
+        top = (new_h - height) // 2
+        depth = depth[top: top + height]
+        if K is not None:
+            K[1, 2] -= top
+    elif p.mode == "pad":
+        top, left = (height - new_h) // 2, (width - new_w) // 2
+        padded = np.zeros((height, width), np.float32)
+        padded[top: top + new_h, left: left + new_w] = depth
+        depth = padded
+        if K is not None:
+            K[0, 2] += left
+            K[1, 2] += top
+    if depth.shape != (height, width):
+        raise StageError(f"GT depth mapped to {depth.shape}, model frames are {(height, width)}")
+    return depth, K
+
+
+def _evaluated_rows(run_dir: Path, p: EvaluateParams) -> list[dict]:
+    rows = read_stream_table(run_dir).select(
+        ["frame_index", "source_frame_index", "chunk_index", "row_in_chunk"]).to_pylist()
+    if p.max_frames and len(rows) > p.max_frames:
+        rows = [rows[i] for i in np.linspace(0, len(rows) - 1, p.max_frames, dtype=int)]
+    return rows
+
+
+def _pred(run_dir: Path, rows: list[dict], name: str) -> np.ndarray:
+    cache: dict[int, dict] = {}
+    out = []
+    for r in rows:
+        if r["chunk_index"] not in cache:
+            cache[r["chunk_index"]] = open_chunk(run_dir, r["chunk_index"])
+        out.append(np.asarray(cache[r["chunk_index"]][name][r["row_in_chunk"]], dtype=np.float32))
+    return np.stack(out)
+
+
+def run_evaluate(ctx: StageContext, input_path: str | Path, kind: str, decode: DecodeParams,
+                 p: EvaluateParams, extra: dict | None = None) -> dict:
+    """Write metrics.json; returns the metrics (or a `skipped` reason when there is nothing to evaluate)."""
+    from ghost_pipe.stages.metrics import (align_long3d, align_reconstruction, chamfer_long3d, depth_metrics,
+                                           gt_point_maps, reconstruction_metrics)
+    p.validate()
+    frames_meta = pq.read_schema(ctx.path(FRAMES_TABLE)).metadata or {}
+    kind = frames_meta.get(b"source_kind", kind.encode()).decode()
+    if not wants_evaluation(p, kind):
+        ctx.path(METRICS_JSON).unlink(missing_ok=True)
+        return {"skipped": f"input kind {kind!r} has no ground truth" if p.run == "auto" else "evaluate.run = off"}
+    if kind not in GT_KINDS:
+        raise StageError(f"[evaluate] run = on, but input kind {kind!r} has no ground truth")
+    try:
+        source, kind = open_source(input_path, kind)
+    except DatasetError as exc:
+        raise StageError(str(exc)) from None
+    rows = _evaluated_rows(ctx.run_dir, p)
+    table = pq.read_table(ctx.path(FRAMES_TABLE), columns=["height_px", "width_px"])
+    height, width = table.column("height_px")[0].as_py(), table.column("width_px")[0].as_py()
+    metrics: dict = {"kind": kind, "frames_evaluated": len(rows), "decode_mode": decode.mode,
+                     "model_resolution": [width, height], **(extra or {})}
+    ctx.emit("evaluate_start", kind=kind, frames=len(rows))
+    try:
+        if kind == "long3d":
+            metrics.update(_long3d(ctx, source, rows, p, align_long3d, reconstruction_metrics, chamfer_long3d))
+        else:
+            if not isinstance(source, IndexedFrameSource):
+                raise StageError(f"{input_path}: cannot read GT frames of kind {kind!r} by index")
+            gt_depths, gt_K, gt_pose, full_res = [], [], [], []
+            bar = ctx.progress(total=len(rows), desc="evaluate")
+            for r in rows:
+                ctx.check_stop()
+                frame = source[r["source_frame_index"]]
+                depth, K = gt_at_model_resolution(frame, decode, height, width)
+                gt_depths.append(depth)
+                gt_K.append(K)
+                gt_pose.append(frame.cam_from_world)
+                full_res.append(frame.depth)
+                bar.update(1)
+            bar.close()
+            pred_depth = _pred(ctx.run_dir, rows, "depth")
+            gt_h, gt_w = full_res[0].shape
+            pure_resize = decode.mode == "crop" and target_size(gt_w, gt_h, "crop", decode.width)[1] <= decode.width
+            # Bonn protocol: predictions are resized to the GT size; exact when decode only resized.
+            depth_gt = full_res if pure_resize else gt_depths
+            metrics["depth"] = depth_metrics(list(pred_depth), list(depth_gt))
+            metrics["depth"]["gt_resolution"] = "source" if pure_resize else "model"
+            if kind in RECONSTRUCTION_KINDS:
+                if any(K is None for K in gt_K) or any(T is None for T in gt_pose):
+                    raise StageError(f"{input_path}: GT poses or intrinsics missing")
+                gt_points, valid = gt_point_maps(np.stack(gt_depths), np.stack(gt_K), np.stack(gt_pose))
+                pred_points = _pred(ctx.run_dir, rows, "points")
+                aligned = align_reconstruction(pred_points, gt_points, valid)
+                metrics["reconstruction"] = reconstruction_metrics(aligned.pred, aligned.gt)
+                metrics["alignment"] = aligned.parameters()
+    except ValueError as exc:
+        raise StageError(f"evaluation failed: {exc}") from None
+    write_json_atomic(ctx.path(METRICS_JSON), metrics)
+    return metrics
+
+
+def _long3d(ctx, source, rows, p, align_long3d, reconstruction_metrics, chamfer_long3d) -> dict:
+    gt = source.gt_points()
+    if gt is None or len(gt) == 0:
+        raise StageError("Long3D input has no GT cloud")
+    per_frame = max(1, math.ceil(p.long3d_max_points / max(len(rows), 1)))
+    rng = np.random.default_rng(42)
+    chunks = []
+    cache: dict[int, dict] = {}
+    for r in rows:
+        if r["chunk_index"] not in cache:
+            cache = {r["chunk_index"]: open_chunk(ctx.run_dir, r["chunk_index"])}
+        pts = np.asarray(cache[r["chunk_index"]]["points"][r["row_in_chunk"]], np.float64).reshape(-1, 3)
+        pts = pts[np.isfinite(pts).all(axis=1)]
+        if len(pts) > per_frame:   # bounded memory: a per-frame share of the evaluator's 1.2 M sample
+            pts = pts[np.sort(rng.choice(len(pts), per_frame, replace=False))]
+        chunks.append(pts)
+    aligned = align_long3d(np.concatenate(chunks), np.asarray(gt), max_points=p.long3d_max_points)
+    out = {"reconstruction": reconstruction_metrics(aligned.pred, aligned.gt), "alignment": aligned.parameters()}
+    out["reconstruction"]["chamfer"] = chamfer_long3d(aligned.pred, aligned.gt)
+    return out

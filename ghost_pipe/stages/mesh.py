@@ -1,0 +1,189 @@
+"""Mesh stage: a triangle mesh, `mesh.ply`.
+
+- `tsdf` (default): TSDF fusion of the predicted depth with the predicted poses and intrinsics in Open3D's
+  `VoxelBlockGrid` (the legacy `ScalableTSDFVolume` integrates nothing on Open3D 0.20). Low-confidence depth
+  pixels are dropped first. Voxel size and depth cut-off are relative to the scene scale (model units).
+- `poisson`: screened Poisson on `fused.ply`, normals estimated and oriented toward the mean camera centre,
+  the least-supported vertices trimmed by density.
+
+Open3D's multi-threaded extraction returns vertices in a varying order; the mesh is put in a canonical order
+(vertices sorted, faces sorted) so that identical inputs give identical files. An empty mesh is an error.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Iterable
+from dataclasses import dataclass
+
+import numpy as np
+
+from ghost_pipe.io.ply import write_mesh
+from ghost_pipe.stages.context import StageContext, StageError
+from ghost_pipe.stages.decode import load_rgb
+from ghost_pipe.stages.fuse import FUSED_PLY, FuseParams, frame_mask, image_paths, scene_scale
+from ghost_pipe.stages.stream import chunk_indices, open_chunk, read_stream_table
+
+MESH_PLY = "mesh.ply"
+
+
+@dataclass(frozen=True)
+class MeshParams:
+    method: str = "tsdf"               # tsdf | poisson | none
+    voxel_size: float = 0.0            # TSDF voxel, model units; 0 = voxel_fraction x median frame depth
+    voxel_fraction: float = 1 / 256
+    trunc_voxels: float = 4.0          # TSDF truncation in voxels
+    depth_max: float = 0.0             # ignore depth beyond this; 0 = depth_max_factor x median frame depth
+    depth_max_factor: float = 3.0
+    conf_percentile: float = 20.0      # drop each frame's lowest depth-confidence pixels before integrating
+    weight_threshold: float = 3.0      # voxels seen by fewer frames than this are not surfaced
+    block_resolution: int = 8
+    poisson_depth: int = 8
+    poisson_density_quantile: float = 0.02
+
+    def validate(self) -> None:
+        if self.method not in ("tsdf", "poisson", "none"):
+            raise ValueError(f"[mesh] method must be tsdf, poisson or none, got {self.method!r}")
+        if not 0 <= self.conf_percentile < 100:
+            raise ValueError(f"[mesh] conf_percentile must be in [0, 100), got {self.conf_percentile}")
+        if self.voxel_size < 0 or self.voxel_fraction <= 0 or self.trunc_voxels <= 0:
+            raise ValueError("[mesh] voxel_size >= 0, voxel_fraction > 0 and trunc_voxels > 0 are required")
+        if not 0 <= self.poisson_density_quantile < 1:
+            raise ValueError("[mesh] poisson_density_quantile must be in [0, 1)")
+
+
+def canonical_mesh(vertices: np.ndarray, colors: np.ndarray, faces: np.ndarray,
+                   normals: np.ndarray | None = None) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray | None]:
+    """The same mesh in an order that does not depend on thread scheduling.
+
+    Identical vertex records are merged, vertices sorted lexicographically, each face rotated so that its
+    smallest index comes first (orientation kept), faces sorted, degenerate faces dropped.
+    """
+    columns = [vertices.astype(np.float32), colors.astype(np.float32)]
+    if normals is not None:
+        columns.append(normals.astype(np.float32))
+    records = np.ascontiguousarray(np.concatenate(columns, axis=1))
+    uniq, inverse = np.unique(records, axis=0, return_inverse=True)
+    inverse = inverse.reshape(-1)
+    f = inverse[faces.reshape(-1)].reshape(-1, 3)
+    f = f[(f[:, 0] != f[:, 1]) & (f[:, 1] != f[:, 2]) & (f[:, 0] != f[:, 2])]
+    shift = np.argmin(f, axis=1)
+    rows = np.arange(len(f))[:, None]
+    f = f[rows, (shift[:, None] + np.arange(3)[None, :]) % 3]
+    f = np.unique(f, axis=0)
+    v, c = uniq[:, :3], uniq[:, 3:6]
+    n = uniq[:, 6:9] if normals is not None else None
+    return v, c, f, n
+
+
+def _to_u8(colors: np.ndarray) -> np.ndarray:
+    return np.clip(np.rint(colors * 255.0), 0, 255).astype(np.uint8)
+
+
+def integrate_tsdf(views: Iterable[tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]], voxel: float,
+                   depth_max: float, trunc_voxels: float = 4.0, block_resolution: int = 8,
+                   weight_threshold: float = 3.0) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray | None, int]:
+    """TSDF fusion in Open3D's VoxelBlockGrid of (depth H x W float, colour H x W x 3 in [0, 1],
+    K 3 x 3, cam_from_world 4 x 4) views; depth <= 0 is ignored. Returns vertices, colours, faces, normals
+    and the number of views integrated."""
+    import open3d as o3d
+    grid = o3d.t.geometry.VoxelBlockGrid(
+        attr_names=("tsdf", "weight", "color"), attr_dtypes=(o3d.core.float32, o3d.core.float32, o3d.core.float32),
+        attr_channels=((1), (1), (3)), voxel_size=voxel, block_resolution=block_resolution,
+        block_count=10000, device=o3d.core.Device("CPU:0"))   # the block hash map grows on demand
+    count = 0
+    for depth, color, K, cam_from_world in views:
+        intrinsic = o3d.core.Tensor(np.asarray(K, dtype=np.float64))
+        extrinsic = o3d.core.Tensor(np.asarray(cam_from_world, dtype=np.float64))   # world -> camera
+        depth_img = o3d.t.geometry.Image(o3d.core.Tensor(np.ascontiguousarray(depth, dtype=np.float32)))
+        color_img = o3d.t.geometry.Image(o3d.core.Tensor(np.ascontiguousarray(color, dtype=np.float32)))
+        blocks = grid.compute_unique_block_coordinates(depth_img, intrinsic, extrinsic, 1.0, depth_max, trunc_voxels)
+        grid.integrate(blocks, depth_img, color_img, intrinsic, intrinsic, extrinsic, 1.0, depth_max, trunc_voxels)
+        count += 1
+    mesh = grid.extract_triangle_mesh(weight_threshold=weight_threshold)
+    vertices = mesh.vertex.positions.numpy() if "positions" in mesh.vertex else np.empty((0, 3), np.float32)
+    faces = mesh.triangle.indices.numpy() if "indices" in mesh.triangle else np.empty((0, 3), np.int32)
+    colors = mesh.vertex.colors.numpy() if "colors" in mesh.vertex else np.full_like(vertices, 0.5)
+    normals = mesh.vertex.normals.numpy() if "normals" in mesh.vertex else None
+    return vertices, colors, faces, normals, count
+
+
+def _tsdf(ctx: StageContext, p: MeshParams, scale: float) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray, dict]:
+    voxel = p.voxel_size or p.voxel_fraction * scale
+    depth_max = p.depth_max or p.depth_max_factor * scale
+    table = read_stream_table(ctx.run_dir)
+    images = image_paths(ctx.run_dir)
+    rows = table.select(["frame_index", "chunk_index", "row_in_chunk"]).to_pylist()
+    conf_filter = FuseParams(conf_filter="percentile", conf_percentile=p.conf_percentile)
+    bar = ctx.progress(total=len(rows), desc="mesh")
+
+    def views():
+        done = 0
+        for c in chunk_indices(ctx.run_dir):
+            arrays = open_chunk(ctx.run_dir, c)
+            for r in sorted((r for r in rows if r["chunk_index"] == c), key=lambda r: r["row_in_chunk"]):
+                ctx.check_stop()
+                i = r["row_in_chunk"]
+                depth = np.array(arrays["depth"][i], dtype=np.float32)
+                mask, _ = frame_mask(np.asarray(arrays["depth_conf"][i], dtype=np.float64), conf_filter)
+                depth[~mask | ~np.isfinite(depth)] = 0.0
+                color = load_rgb(ctx.path(images[r["frame_index"]])).astype(np.float32) / 255.0
+                yield depth, color, arrays["intrinsic"][i], arrays["cam_from_world"][i]
+                done += 1
+                bar.update(1)
+                ctx.on_progress("mesh", done, len(rows))
+
+    try:
+        vertices, colors, faces, normals, done = integrate_tsdf(
+            views(), voxel, depth_max, p.trunc_voxels, p.block_resolution, p.weight_threshold)
+    finally:
+        bar.close()
+    info = {"voxel_size": voxel, "depth_max": depth_max, "frames_integrated": done}
+    if len(faces) == 0:
+        raise StageError(f"TSDF mesh is empty after integrating {done} frames (voxel {voxel:.4g}, depth_max "
+                         f"{depth_max:.4g}, weight_threshold {p.weight_threshold}, conf_percentile "
+                         f"{p.conf_percentile}); try a larger voxel_size or a lower weight_threshold")
+    return vertices, colors, faces, normals, info
+
+
+def _poisson(ctx: StageContext, p: MeshParams) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray, dict]:
+    import open3d as o3d
+    if not ctx.path(FUSED_PLY).is_file():
+        raise StageError(f"{ctx.path(FUSED_PLY)}: missing; Poisson meshing needs the fuse stage")
+    cloud = o3d.io.read_point_cloud(str(ctx.path(FUSED_PLY)))
+    if len(cloud.points) < 4:
+        raise StageError(f"{ctx.path(FUSED_PLY)}: {len(cloud.points)} points, too few for Poisson meshing")
+    table = read_stream_table(ctx.run_dir)
+    centres = np.asarray(table.column("world_from_cam").to_pylist()).reshape(-1, 4, 4)[:, :3, 3]
+    extent = np.linalg.norm(np.asarray(cloud.get_max_bound()) - np.asarray(cloud.get_min_bound()))
+    cloud.estimate_normals(o3d.geometry.KDTreeSearchParamHybrid(radius=0.05 * extent, max_nn=30))
+    cloud.orient_normals_towards_camera_location(centres.mean(axis=0))
+    mesh, densities = o3d.geometry.TriangleMesh.create_from_point_cloud_poisson(cloud, depth=p.poisson_depth)
+    densities = np.asarray(densities)
+    if len(densities) and p.poisson_density_quantile > 0:
+        mesh.remove_vertices_by_mask(densities < np.quantile(densities, p.poisson_density_quantile))
+    vertices, faces = np.asarray(mesh.vertices), np.asarray(mesh.triangles)
+    colors = np.asarray(mesh.vertex_colors) if mesh.has_vertex_colors() else np.full_like(vertices, 0.5)
+    mesh.compute_vertex_normals()
+    info = {"poisson_depth": p.poisson_depth, "input_points": len(cloud.points)}
+    if len(faces) == 0:
+        raise StageError(f"Poisson mesh is empty (depth {p.poisson_depth}, {len(cloud.points)} input points)")
+    return vertices, colors, faces, np.asarray(mesh.vertex_normals), info
+
+
+def run_mesh(ctx: StageContext, p: MeshParams) -> dict:
+    p.validate()
+    if p.method == "none":
+        ctx.path(MESH_PLY).unlink(missing_ok=True)
+        return {"method": "none"}
+    scale = scene_scale(read_stream_table(ctx.run_dir))
+    if p.method == "tsdf":
+        vertices, colors, faces, normals, info = _tsdf(ctx, p, scale)
+    else:
+        vertices, colors, faces, normals, info = _poisson(ctx, p)
+    v, c, f, n = canonical_mesh(vertices, colors, faces, normals)
+    if len(f) == 0:
+        raise StageError("mesh is empty after removing degenerate faces")
+    write_mesh(ctx.path(MESH_PLY), v, _to_u8(c), f, normals=n,
+               comments=["ghost-pipe mesh", f"method {p.method}", "scale_units normalized",
+                         "world_frame camera of frame 0 (OpenCV axes)"])
+    return {"method": p.method, "vertices": int(len(v)), "faces": int(len(f)), "scene_scale": scale, **info}

@@ -1,0 +1,344 @@
+"""Stream stage: decoded frames through StreamVGGT one step at a time, in chunks, resumable.
+
+    stream/chunk-00000/depth.npy        [n, H, W]     camera z-depth (model units)
+                       depth_conf.npy   [n, H, W]
+                       points.npy       [n, H, W, 3]  world points (point head), world = frame 0's camera
+                       points_conf.npy  [n, H, W]
+                       cam_from_world.npy [n, 4, 4] float64, intrinsic.npy [n, 3, 3] float64 (pixels)
+    stream/parts/part-00000.parquet     one row per frame (schema: ghost_pipe.io.parquet_schemas)
+    snapshots/snap-00000/               the full streaming state after chunk 0 (ghost_pipe.io.snapshot)
+
+Order per chunk: arrays (temporary folder, renamed), then its Parquet part, then the snapshot. A snapshot
+therefore implies its chunk's outputs; a kill anywhere leaves at most a chunk to recompute. Resume loads
+the newest valid snapshot made with the same stage key, deletes outputs of later chunks, and continues; the
+model is deterministic and the state round-trips bit-exactly, so the outputs equal an uninterrupted run's.
+"""
+
+from __future__ import annotations
+
+import math
+import os
+import shutil
+import time
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import pyarrow.parquet as pq
+import torch
+
+from ghost_pipe.io.atomic import commit_dir
+from ghost_pipe.io.parquet_schemas import STREAM_SCHEMA, make_table, write_table_atomic
+from ghost_pipe.io.snapshot import latest_valid_snapshot, prune_snapshots, write_snapshot
+from ghost_pipe.model.pose_encoding import rotation_to_quat
+from ghost_pipe.stages.context import StageContext, StageError
+from ghost_pipe.stages.decode import FRAMES_TABLE, load_frame
+
+STREAM_DIR = "stream"
+PARTS_DIR = "stream/parts"
+SNAPSHOT_DIR = "snapshots"
+FRAME_ARRAYS = ("depth", "depth_conf", "points", "points_conf")
+POSE_ARRAYS = ("cam_from_world", "intrinsic")
+KNOWN_POLICIES = ("full", "ghost", "keysim", "recent", "ghost-reference")
+
+
+@dataclass(frozen=True)
+class ModelParams:
+    preset: str = "vggt-1b"
+    checkpoint: str = ""          # official checkpoints.pth / model.pt / .safetensors; "" = fixed random weights
+    device: str = "auto"          # auto = cuda, then mps, then cpu
+    seed: int = 0                 # random-weight seed (only without a checkpoint)
+    threads: int = 0              # CPU threads for torch; 0 = torch's default. Not part of the stage key:
+                                  # bit-identical resume on a CPU also needs the same thread count
+
+
+@dataclass(frozen=True)
+class StreamParams:
+    chunk_size: int = 256
+    policy: str = "full"          # eviction policy of the KV cache
+    budget: int = 0               # total KV positions over all global layers (B_total); 0 with policy full
+    allocation: str = ""          # how the budget is split over layers: uniform, cosine, a profile path,
+                                  # dynamic (keysim); "" = the policy's default
+    camera_frames: int = 0        # camera-head cache: 0 = keep all (official), N = anchor + newest N frames
+    policy_params: dict = field(default_factory=dict)   # extra keyword arguments of the policy (weights, tau)
+    array_dtype: str = "float32"  # float32 (exact) or float16 (half the disk) for the per-frame maps
+    keep_snapshots: int = 2
+
+
+def chunk_name(index: int) -> str:
+    return f"chunk-{index:05d}"
+
+
+def part_name(index: int) -> str:
+    return f"part-{index:05d}.parquet"
+
+
+def resolve_device(device: str) -> str:
+    if device != "auto":
+        return device
+    if torch.cuda.is_available():
+        return "cuda"
+    if getattr(torch.backends, "mps", None) is not None and torch.backends.mps.is_available():
+        return "mps"
+    return "cpu"
+
+
+def load_model(m: ModelParams):
+    """The model of a job; CheckpointError (wrong keys, unreadable file) becomes a one-line StageError."""
+    from ghost_pipe.model import CheckpointError, load_streamvggt
+    try:
+        return load_streamvggt(m.checkpoint or None, preset=m.preset, device=resolve_device(m.device), seed=m.seed)
+    except CheckpointError as exc:
+        raise StageError(str(exc)) from None
+
+
+def state_kwargs(p: StreamParams, image_size: tuple[int, int] | None = None) -> dict:
+    """`model.new_state` keyword arguments for the job's eviction settings (none for the plain full cache)."""
+    kwargs: dict[str, Any] = {}
+    if p.policy != "full":
+        kwargs.update(policy=p.policy, budget=p.budget, allocation=p.allocation or None, **p.policy_params)
+    if p.camera_frames:
+        kwargs["camera_cache"] = p.camera_frames
+    if kwargs and image_size is not None:
+        kwargs["image_size"] = image_size
+    return kwargs
+
+
+def new_state(model, p: StreamParams, image_size: tuple[int, int] | None = None):
+    """A fresh streaming state with the job's eviction settings."""
+    kwargs = state_kwargs(p, image_size)
+    if not kwargs:
+        return model.new_state()
+    try:
+        return model.new_state(**kwargs)
+    except TypeError as exc:
+        raise StageError(f"eviction policy {p.policy!r} with {dict(p.policy_params)} is not available "
+                         f"in this build ({exc})") from None
+    except ValueError as exc:
+        raise StageError(f"eviction settings rejected: {exc}") from None
+
+
+def _kv_tokens(state) -> int:
+    layers = getattr(getattr(state, "cache", None), "layers", None)
+    if layers is None:
+        return -1
+    return int(sum(getattr(layer, "length", 0) for layer in layers))
+
+
+def _chunk_complete(stream_dir: Path, index: int) -> bool:
+    cdir = stream_dir / chunk_name(index)
+    return (all((cdir / f"{name}.npy").is_file() for name in FRAME_ARRAYS + POSE_ARRAYS)
+            and (stream_dir / "parts" / part_name(index)).is_file())
+
+
+def _clear_after(stream_dir: Path, last_kept: int) -> None:
+    """Delete chunk folders and parts of chunks > last_kept, and temporary leftovers of killed writes."""
+    if not stream_dir.is_dir():
+        return
+    for child in list(stream_dir.iterdir()):
+        if child.name.startswith(".") and ".tmp-" in child.name:
+            shutil.rmtree(child, ignore_errors=True) if child.is_dir() else child.unlink()
+        elif child.name.startswith("chunk-") and int(child.name[6:]) > last_kept:
+            shutil.rmtree(child)
+    parts = stream_dir / "parts"
+    if parts.is_dir():
+        for child in list(parts.iterdir()):
+            if child.name.startswith("."):
+                child.unlink()
+            elif child.name.startswith("part-") and int(child.name[5:10]) > last_kept:
+                child.unlink()
+
+
+def _frame_row(out, frame: dict, chunk: int, row: int, step_ms: float, kv_bytes: int, kv_tokens: int) -> dict:
+    ext = out.extrinsic.detach().double().cpu()
+    cam_from_world = torch.eye(4, dtype=torch.float64)
+    cam_from_world[:3, :4] = ext
+    rot, trans = cam_from_world[:3, :3], cam_from_world[:3, 3]
+    # The exact inverse: the predicted rotation is orthonormal only to float32 precision, so R^T is not.
+    world_from_cam = torch.linalg.inv(cam_from_world)
+    qx, qy, qz, qw = rotation_to_quat(rot).tolist()
+    K = out.intrinsic.detach().double().cpu()
+    depth = out.depth.detach().float().cpu().numpy()
+    depth_conf = out.depth_conf.detach().float().cpu().numpy()
+    pconf = out.points_conf.detach().float().cpu().numpy()
+    p10, p50, p90 = np.percentile(pconf, [10, 50, 90])
+    return {
+        "frame_index": frame["frame_index"], "source_frame_index": frame["source_frame_index"],
+        "timestamp_s": frame["timestamp_s"], "chunk_index": chunk, "row_in_chunk": row,
+        "arrays_dir": f"{STREAM_DIR}/{chunk_name(chunk)}",
+        "cam_from_world_qw": qw, "cam_from_world_qx": qx, "cam_from_world_qy": qy, "cam_from_world_qz": qz,
+        "cam_from_world_tx": float(trans[0]), "cam_from_world_ty": float(trans[1]), "cam_from_world_tz": float(trans[2]),
+        "cam_from_world": cam_from_world.reshape(16).tolist(), "world_from_cam": world_from_cam.reshape(16).tolist(),
+        "fx_px": float(K[0, 0]), "fy_px": float(K[1, 1]), "cx_px": float(K[0, 2]), "cy_px": float(K[1, 2]),
+        "width_px": frame["width_px"], "height_px": frame["height_px"],
+        "pose_enc": out.pose_enc.detach().float().cpu().tolist(),
+        "depth_min": float(depth.min()), "depth_median": float(np.median(depth)), "depth_max": float(depth.max()),
+        "depth_conf_median": float(np.median(depth_conf)),
+        "points_conf_mean": float(pconf.mean()), "points_conf_median": float(p50),
+        "points_conf_p10": float(p10), "points_conf_p90": float(p90),
+        "kv_bytes": kv_bytes, "kv_tokens": kv_tokens, "step_ms": step_ms,
+    }
+
+
+def run_stream(ctx: StageContext, m: ModelParams, p: StreamParams, stage_key: str,
+               table_meta: dict[str, Any] | None = None) -> dict:
+    """Stream every decoded frame; resumes from the newest valid snapshot made with `stage_key`."""
+    if p.chunk_size < 1:
+        raise StageError(f"[stream] chunk_size must be >= 1, got {p.chunk_size}")
+    dtype = {"float32": np.float32, "float16": np.float16}.get(p.array_dtype)
+    if dtype is None:
+        raise StageError(f"[stream] array_dtype must be float32 or float16, got {p.array_dtype!r}")
+    frames = pq.read_table(ctx.path(FRAMES_TABLE)).to_pylist()
+    stream_dir, snap_dir = ctx.path(STREAM_DIR), ctx.path(SNAPSHOT_DIR)
+    threads = torch.get_num_threads()
+    if m.threads:
+        torch.set_num_threads(m.threads)
+    try:
+        return _stream(ctx, m, p, stage_key, table_meta, frames, dtype, stream_dir, snap_dir)
+    finally:
+        torch.set_num_threads(threads)
+
+
+def _stream(ctx: StageContext, m: ModelParams, p: StreamParams, stage_key: str, table_meta: dict[str, Any] | None,
+            frames: list[dict], dtype, stream_dir: Path, snap_dir: Path) -> dict:
+    n = len(frames)
+    n_chunks = math.ceil(n / p.chunk_size)
+    height, width = frames[0]["height_px"], frames[0]["width_px"]
+    model = load_model(m)
+    state = new_state(model, p, (height, width))
+    device = str(model.device)
+
+    def accept(meta: dict) -> str | None:
+        if meta.get("stage_key") != stage_key:
+            return "made with other inputs or parameters"
+        c = meta.get("chunk_index", -1)
+        if meta.get("frames_done") != min((c + 1) * p.chunk_size, n):
+            return "frame count does not match the chunking"
+        if not all(_chunk_complete(stream_dir, i) for i in range(c + 1)):
+            return "outputs of its chunks are missing"
+        return None
+
+    def warn(path: Path, reason: str) -> None:
+        ctx.warn(f"snapshot {path.name} not used: {reason}")
+        ctx.emit("snapshot_skipped", snapshot=path.name, reason=reason)
+
+    found = latest_valid_snapshot(snap_dir, accept=accept, warn=warn)
+    start_chunk = 0
+    if found is not None:
+        index, sd, meta = found
+        try:
+            state.load_state_dict(sd)
+        except Exception as exc:  # noqa: BLE001 - a state from another model/preset: start over
+            warn(snap_dir / f"snap-{index:05d}", f"does not load into this model ({exc})")
+            found = None
+            state = new_state(model, p, (height, width))
+        else:
+            start_chunk = index + 1
+            ctx.emit("resume", from_snapshot=f"snap-{index:05d}", frames_done=meta["frames_done"])
+    if found is None:
+        shutil.rmtree(stream_dir, ignore_errors=True)
+        shutil.rmtree(snap_dir, ignore_errors=True)
+    _clear_after(stream_dir, start_chunk - 1)
+    prune_snapshots(snap_dir, keep=p.keep_snapshots, above=start_chunk - 1)
+    (stream_dir / "parts").mkdir(parents=True, exist_ok=True)
+
+    meta_common = {"model_preset": m.preset, "policy": p.policy, "budget": p.budget,
+                   "allocation": p.allocation or "default", "camera_frames": p.camera_frames,
+                   "device": device, "array_dtype": p.array_dtype, "cpu_threads": torch.get_num_threads(),
+                   "compute_dtype": "bf16/fp16 autocast (heads fp32)" if device.startswith("cuda") else "float32",
+                   **(table_meta or {})}
+    done = start_chunk * p.chunk_size
+    session_frames, session_start = 0, time.perf_counter()
+    step_total = 0.0
+    bar = ctx.progress(total=n, desc="stream", initial=done)
+    try:
+        for c in range(start_chunk, n_chunks):
+            chunk_frames = frames[c * p.chunk_size: (c + 1) * p.chunk_size]
+            k = len(chunk_frames)
+            tmp = stream_dir / f".{chunk_name(c)}.tmp-{os.getpid()}"
+            if tmp.exists():
+                shutil.rmtree(tmp)
+            tmp.mkdir()
+            shapes = {"depth": (k, height, width), "depth_conf": (k, height, width),
+                      "points": (k, height, width, 3), "points_conf": (k, height, width)}
+            # Memory-mapped outputs: a chunk never needs to fit in RAM.
+            arrays = {name: np.lib.format.open_memmap(tmp / f"{name}.npy", mode="w+", dtype=dtype, shape=shape)
+                      for name, shape in shapes.items()}
+            poses = np.zeros((k, 4, 4)), np.zeros((k, 3, 3))
+            rows = []
+            t_chunk = time.perf_counter()
+            try:
+                for r, frame in enumerate(chunk_frames):
+                    ctx.check_stop()
+                    image = load_frame(ctx.path(frame["image_path"]))
+                    if tuple(image.shape[1:]) != (height, width):
+                        raise StageError(f"{frame['image_path']}: size {tuple(image.shape[1:])} != {(height, width)}")
+                    t0 = time.perf_counter()
+                    out = model.step(image, state)
+                    if out.depth.is_cuda:
+                        torch.cuda.synchronize()
+                    step_ms = (time.perf_counter() - t0) * 1000.0
+                    step_total += step_ms / 1000.0
+                    arrays["depth"][r] = out.depth.detach().float().cpu().numpy()
+                    arrays["depth_conf"][r] = out.depth_conf.detach().float().cpu().numpy()
+                    arrays["points"][r] = out.points.detach().float().cpu().numpy()
+                    arrays["points_conf"][r] = out.points_conf.detach().float().cpu().numpy()
+                    row = _frame_row(out, frame, c, r, step_ms, state.kv_bytes(), _kv_tokens(state))
+                    poses[0][r] = np.asarray(row["cam_from_world"]).reshape(4, 4)
+                    poses[1][r] = out.intrinsic.detach().double().cpu().numpy()
+                    rows.append(row)
+                    done += 1
+                    session_frames += 1
+                    bar.update(1)
+                    ctx.on_progress("stream", done, n)
+                for name in FRAME_ARRAYS:
+                    arrays[name].flush()
+                arrays.clear()
+                np.save(tmp / "cam_from_world.npy", poses[0])
+                np.save(tmp / "intrinsic.npy", poses[1])
+                commit_dir(tmp, stream_dir / chunk_name(c))
+            except BaseException:
+                arrays.clear()
+                shutil.rmtree(tmp, ignore_errors=True)
+                raise
+            columns = {name: [row[name] for row in rows] for name in STREAM_SCHEMA.names}
+            write_table_atomic(make_table(columns, STREAM_SCHEMA, {**meta_common, "chunk_index": c}),
+                               stream_dir / "parts" / part_name(c))
+            chunk_s = time.perf_counter() - t_chunk
+            ctx.emit("chunk_done", chunk=c, frames_done=done, frames_total=n, seconds=round(chunk_s, 4))
+            t_snap = time.perf_counter()
+            snap = write_snapshot(snap_dir, c, state.state_dict(),
+                                  {"stage_key": stage_key, "chunk_index": c, "frames_done": done})
+            snap_s = time.perf_counter() - t_snap
+            prune_snapshots(snap_dir, keep=p.keep_snapshots)
+            snap_bytes = sum(f.stat().st_size for f in snap.iterdir())
+            ctx.emit("snapshot", snapshot=snap.name, chunk=c, frames_done=done, bytes=snap_bytes,
+                     write_s=round(snap_s, 4), chunk_s=round(chunk_s, 4), kv_bytes=state.kv_bytes())
+    finally:
+        bar.close()
+    elapsed = time.perf_counter() - session_start
+    return {"frames": n, "chunks": n_chunks, "resumed_from_chunk": start_chunk if start_chunk else None,
+            "frames_this_session": session_frames,
+            "session_fps": round(session_frames / elapsed, 3) if elapsed > 0 and session_frames else None,
+            "model_fps": round(session_frames / step_total, 3) if step_total > 0 else None,
+            "kv_bytes_final": state.kv_bytes(), "device": device, "height": height, "width": width}
+
+
+def read_stream_table(run_dir: str | Path):
+    """All Parquet parts of a run's stream stage as one pyarrow Table, ordered by frame."""
+    import pyarrow.dataset as ds
+    table = ds.dataset(Path(run_dir) / PARTS_DIR, format="parquet").to_table()
+    return table.sort_by("frame_index")
+
+
+def open_chunk(run_dir: str | Path, chunk: int, mmap: bool = True) -> dict[str, np.ndarray]:
+    """The arrays of one chunk, memory-mapped (read-only) by default."""
+    cdir = Path(run_dir) / STREAM_DIR / chunk_name(chunk)
+    return {name: np.load(cdir / f"{name}.npy", mmap_mode="r" if mmap else None)
+            for name in FRAME_ARRAYS + POSE_ARRAYS}
+
+
+def chunk_indices(run_dir: str | Path) -> list[int]:
+    sdir = Path(run_dir) / STREAM_DIR
+    return sorted(int(c.name[6:]) for c in sdir.iterdir() if c.is_dir() and c.name.startswith("chunk-"))

@@ -1,0 +1,83 @@
+"""Shared helpers of the pipeline and jobs tests: job files, in-process CLI calls, run-folder comparison."""
+
+from __future__ import annotations
+
+import json
+import subprocess
+import sys
+from pathlib import Path
+
+import numpy as np
+import pyarrow.parquet as pq
+from click.testing import CliRunner
+
+from ghost_pipe.io.toml_writer import dumps
+
+DATA = Path(__file__).parent / "data"
+BUILDING = DATA / "example_building"
+# Only columns that are wall-clock measurements may differ between two runs of the same job.
+TIMING_COLUMNS = ("step_ms",)
+
+
+def job_dict(name: str, input_path: Path, kind: str = "images", **sections: dict) -> dict:
+    data = {
+        "job": {"name": name},
+        "input": {"path": str(input_path), "kind": kind},
+        "decode": {"width": 126},
+        # One torch thread: bit-identical across processes, and fast on a shared 2-core machine.
+        "model": {"preset": "tiny", "device": "cpu", "seed": 1, "threads": 1},
+        "stream": {"chunk_size": 2},
+        "mesh": {"weight_threshold": 1.0},
+    }
+    for section, values in sections.items():
+        data.setdefault(section, {}).update(values)
+    return data
+
+
+def write_job(path: Path, data: dict) -> Path:
+    path.parent.mkdir(parents=True, exist_ok=True)
+    path.write_text(dumps(data))
+    return path
+
+
+def cli(*args: str):
+    """Run the CLI in-process; returns click's Result."""
+    from ghost_pipe.cli import main
+    return CliRunner().invoke(main, list(args), catch_exceptions=False)
+
+
+def cli_subprocess(*args: str, env: dict | None = None, timeout: float = 120) -> subprocess.CompletedProcess:
+    import os
+    full_env = {**os.environ, "OMP_NUM_THREADS": "1", **(env or {})}
+    return subprocess.run([sys.executable, "-c", "from ghost_pipe.cli import main; main()", *args],
+                          capture_output=True, text=True, env=full_env, timeout=timeout)
+
+
+def output_files(run_dir: Path) -> list[str]:
+    """Every product of a run (not its bookkeeping: events, state, lock, manifests, job.toml)."""
+    names = []
+    for sub in ("frames", "stream"):
+        names += [str(p.relative_to(run_dir)) for p in sorted((run_dir / sub).rglob("*")) if p.is_file()]
+    names += [n for n in ("fused.ply", "mesh.ply", "metrics.json") if (run_dir / n).is_file()]
+    return names
+
+
+def assert_same_outputs(a: Path, b: Path) -> None:
+    """Arrays exactly equal, Parquet tables equal (timing columns aside), PLY and PNG files byte-equal."""
+    files = output_files(a)
+    assert files == output_files(b)
+    assert any(f.endswith(".npy") for f in files) and "fused.ply" in files
+    for rel in files:
+        fa, fb = a / rel, b / rel
+        if rel.endswith(".npy"):
+            x, y = np.load(fa), np.load(fb)
+            assert x.dtype == y.dtype and x.shape == y.shape and np.array_equal(x, y), rel
+            assert fa.read_bytes() == fb.read_bytes(), rel
+        elif rel.endswith(".parquet"):
+            ta, tb = pq.read_table(fa), pq.read_table(fb)
+            keep = [c for c in ta.column_names if c not in TIMING_COLUMNS]
+            assert ta.select(keep).equals(tb.select(keep), check_metadata=True), rel
+        elif rel.endswith(".json"):
+            assert json.loads(fa.read_text()) == json.loads(fb.read_text()), rel
+        else:
+            assert fa.read_bytes() == fb.read_bytes(), rel

@@ -1,0 +1,186 @@
+"""The jobs CLI: bad inputs fail with one line and the right exit code, locks, the worker, cancel, export."""
+
+from __future__ import annotations
+
+import json
+
+import cv2
+import numpy as np
+import open3d as o3d
+import pyarrow.dataset as ds
+import pytest
+import torch
+from safetensors.torch import save_file
+
+from ghost_pipe.jobs.lock import JobLock
+from ghost_pipe.jobs.queue import cancel, job_status
+from ghost_pipe.jobs.spec import load_job
+
+from pipeline_support import BUILDING, cli, job_dict, write_job
+
+
+def _fails(result, code: int, *needles: str) -> str:
+    """Exit code, a last line that is the error, no traceback; returns the error line."""
+    assert result.exit_code == code, result.output
+    assert "Traceback" not in result.output
+    line = result.output.strip().splitlines()[-1]
+    assert line.startswith("Error: ")
+    for needle in needles:
+        assert needle in line, line
+    return line
+
+
+def _run(tmp_path, data: dict, *extra: str):
+    job = write_job(tmp_path / f"{data['job']['name']}.toml", data)
+    return cli("run", str(job), "--root", str(tmp_path / "out"), *extra)
+
+
+def test_missing_input(tmp_path):
+    _fails(_run(tmp_path, job_dict("a", tmp_path / "nope.mp4", "video")), 2, "nope.mp4", "does not exist")
+    assert not (tmp_path / "out" / "a" / "frames").exists()
+
+
+def test_file_that_is_not_a_video(tmp_path):
+    (tmp_path / "notes.mp4").write_text("not a video\n")
+    _fails(_run(tmp_path, job_dict("a", tmp_path / "notes.mp4", "auto")), 2, "notes.mp4", "cannot open video")
+
+
+def test_video_with_zero_frames(tmp_path):
+    writer = cv2.VideoWriter(str(tmp_path / "empty.avi"), cv2.VideoWriter_fourcc(*"MJPG"), 30, (64, 48))
+    writer.release()
+    _fails(_run(tmp_path, job_dict("a", tmp_path / "empty.avi", "auto")), 2, "empty.avi", "no frame")
+
+
+@pytest.mark.parametrize("section,values,needle", [
+    ("model", {"preset": "huge"}, "unknown model preset 'huge'"),
+    ("stream", {"policy": "lru", "budget": 1000}, "policy 'lru' is unknown"),
+    ("stream", {"policy": "ghost", "budget": 300}, "budget"),
+    ("stream", {"policy": "ghost"}, "needs a budget"),
+    ("fuse", {"conf_percentil": 3}, "unknown key [fuse] conf_percentil"),
+    ("decode", {"width": 100}, "multiple of 14"),
+    ("decode", {"stride": "2"}, "must be an integer"),
+])
+def test_bad_parameters(tmp_path, section, values, needle):
+    _fails(_run(tmp_path, job_dict("a", BUILDING, **{section: values})), 2, needle)
+
+
+def test_budget_below_two_frames_names_the_frame_size(tmp_path):
+    # tiny model, 126 x 98 frames: 5 + 9 x 7 = 68 tokens; 4 layers x 2 frames x 68 = 544 at least.
+    line = _fails(_run(tmp_path, job_dict("a", BUILDING, stream={"policy": "recent", "budget": 543,
+                                                                  "allocation": "uniform"})), 2, "544")
+    assert "68 tokens" in line
+    assert _run(tmp_path, job_dict("b", BUILDING, stream={"policy": "recent", "budget": 544, "allocation": "uniform"}),
+                "--until", "decode").exit_code == 0
+
+
+def test_bad_job_files(tmp_path):
+    _fails(cli("run", str(tmp_path / "missing.toml")), 2, "job file not found")
+    (tmp_path / "bad.toml").write_text("[input\npath = 1")
+    _fails(cli("run", str(tmp_path / "bad.toml")), 2, "not valid TOML")
+    (tmp_path / "nopath.toml").write_text("[job]\nname = 'x'\n")
+    _fails(cli("run", str(tmp_path / "nopath.toml")), 2, "[input] path is required")
+
+
+def test_checkpoint_with_wrong_keys_fails_without_complete_looking_output(tmp_path):
+    save_file({"not.a.streamvggt.key": torch.zeros(2)}, str(tmp_path / "wrong.safetensors"))
+    data = job_dict("a", BUILDING, model={"checkpoint": str(tmp_path / "wrong.safetensors")})
+    _fails(_run(tmp_path, data), 1, "failed in stream", "missing key")
+    run_dir = tmp_path / "out" / "a"
+    assert json.loads((run_dir / "state.json").read_text())["state"] == "failed"
+    assert not (run_dir / "manifests" / "stream.json").exists() and not (run_dir / "fused.ply").exists()
+    assert not list((run_dir / "stream").glob("chunk-*")) if (run_dir / "stream").exists() else True
+
+
+def test_run_folder_of_a_different_job(tmp_path):
+    assert _run(tmp_path, job_dict("a", BUILDING), "--until", "decode").exit_code == 0
+    other = tmp_path / "other"
+    other.mkdir()
+    for name in ("0.jpg", "1.jpg"):
+        (other / name).write_bytes((BUILDING / name).read_bytes())
+    _fails(_run(tmp_path, job_dict("a", other)), 2, "different job")
+    (tmp_path / "out" / "junk").mkdir(parents=True)
+    (tmp_path / "out" / "junk" / "file.txt").write_text("x")
+    _fails(_run(tmp_path, job_dict("junk", BUILDING)), 2, "not a ghost-pipe run folder")
+
+
+def test_two_workers_on_one_job(tmp_path):
+    job = write_job(tmp_path / "a.toml", job_dict("a", BUILDING))
+    assert cli("submit", str(job), "--root", str(tmp_path / "out")).exit_code == 0
+    run_dir = tmp_path / "out" / "a"
+    with JobLock(run_dir):                 # the first worker holds the job
+        _fails(cli("run", str(job), "--root", str(tmp_path / "out")), 1, "being run by pid")
+        _fails(cli("resume", "a", "--root", str(tmp_path / "out")), 1, "being run by pid")
+        assert "0 done" in cli("worker", "--root", str(tmp_path / "out")).output   # skips it
+        assert job_status(run_dir)["state"] == "queued"
+    # Released: the job runs.
+    assert cli("run", str(job), "--root", str(tmp_path / "out"), "--until", "decode").exit_code == 0
+    assert job_status(run_dir)["state"] == "stopped"
+
+
+def test_worker_runs_the_queue_and_survives_a_failing_job(tmp_path):
+    root = tmp_path / "out"
+    save_file({"bad": torch.zeros(1)}, str(tmp_path / "bad.safetensors"))
+    jobs = {
+        "good": job_dict("good", BUILDING, decode={"max_frames": 4}),
+        "broken": job_dict("broken", BUILDING, model={"checkpoint": str(tmp_path / "bad.safetensors")}),
+        "dropped": job_dict("dropped", BUILDING),
+    }
+    for name, data in jobs.items():
+        result = cli("submit", str(write_job(tmp_path / f"{name}.toml", data)), "--root", str(root))
+        assert result.exit_code == 0 and f"queued {name}" in result.output
+    assert "cancelled" in cli("cancel", "dropped", "--root", str(root)).output
+    result = cli("worker", "--root", str(root))
+    assert result.exit_code == 0, result.output
+    assert "1 done, 1 failed, 0 cancelled" in result.output
+    rows = {r["job"]: r for r in json.loads(cli("status", "--json", "--root", str(root)).output)}
+    assert rows["good"]["state"] == "done" and rows["good"]["frames_done"] == 4
+    assert rows["broken"]["state"] == "failed" and "missing key" in rows["broken"]["error"]
+    assert rows["dropped"]["state"] == "cancelled"
+    table = cli("status", "--root", str(root)).output
+    assert "good" in table and "failed" in table and "4/4" in table
+
+    # Export the finished job in all three formats.
+    run_dir = root / "good"
+    parts = ds.dataset(run_dir / "stream/parts").to_table().sort_by("frame_index")
+    assert cli("export", "good", "--format", "colmap", "--root", str(root)).exit_code == 0
+    sparse = run_dir / "export/colmap/sparse/0"
+    images = [l for l in (sparse / "images.txt").read_text().splitlines() if l and not l.startswith("#")]
+    assert len(images) == 4 and len(list((run_dir / "export/colmap/images").iterdir())) == 4
+    first = images[0].split()
+    np.testing.assert_allclose([float(v) for v in first[1:8]],
+                               [parts.column(f"cam_from_world_{c}")[0].as_py() for c in
+                                ("qw", "qx", "qy", "qz", "tx", "ty", "tz")])
+    cams = [l.split() for l in (sparse / "cameras.txt").read_text().splitlines() if not l.startswith("#")]
+    assert cams[0][1] == "PINHOLE" and float(cams[0][6]) == parts.column("cx_px")[0].as_py() + 0.5
+    points = [l for l in (sparse / "points3D.txt").read_text().splitlines() if not l.startswith("#")]
+    assert len(points) == len(o3d.io.read_point_cloud(str(run_dir / "fused.ply")).points)
+
+    assert cli("export", "good", "--format", "nerfstudio", "--root", str(root)).exit_code == 0
+    transforms = json.loads((run_dir / "export/nerfstudio/transforms.json").read_text())
+    assert len(transforms["frames"]) == 4 and transforms["ply_file_path"] == "sparse_pc.ply"
+    c2w = np.asarray(parts.column("world_from_cam")[1].as_py()).reshape(4, 4)
+    np.testing.assert_allclose(transforms["frames"][1]["transform_matrix"], c2w @ np.diag([1.0, -1, -1, 1]))
+
+    assert cli("export", "good", "--format", "ply", "--root", str(root)).exit_code == 0
+    assert len(o3d.io.read_point_cloud(str(run_dir / "export/ply/cameras.ply")).points) == 4
+    _fails(cli("export", "broken", "--format", "ply", "--root", str(root)), 1, "has not finished")
+    _fails(cli("export", "nobody", "--format", "ply", "--root", str(root)), 2, "no job 'nobody'")
+
+
+def test_cancel_a_running_job_then_resume(tmp_path):
+    from ghost_pipe.jobs.runner import JobCancelled, Runner
+    root = tmp_path / "out"
+    job = write_job(tmp_path / "a.toml", job_dict("a", BUILDING))
+    messages = []
+
+    def cancel_after_first_snapshot(event, fields):
+        if event == "snapshot" and fields["chunk"] == 0:
+            messages.append(cancel(root, "a"))
+    with pytest.raises(JobCancelled):
+        Runner(root / "a", load_job(job), on_event=cancel_after_first_snapshot).run()
+    assert "cancel requested" in messages[0]
+    assert job_status(root / "a")["state"] == "cancelled"
+    assert not (root / "a" / "manifests" / "stream.json").exists()
+    result = cli("resume", "a", "--root", str(root))
+    assert result.exit_code == 0 and "done:" in result.output
+    assert job_status(root / "a")["state"] == "done"

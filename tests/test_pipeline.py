@@ -1,0 +1,179 @@
+"""End to end on a short synthetic scene with exact GT: every output exists, opens in Open3D / pyarrow, has
+the documented schema, and agrees with expectations computed here independently of the pipeline."""
+
+from __future__ import annotations
+
+import json
+
+import cv2
+import numpy as np
+import open3d as o3d
+import pyarrow.dataset as ds
+import pyarrow.parquet as pq
+import pytest
+import torch
+from scipy.spatial.transform import Rotation
+
+from ghost_pipe.datasets.synthetic import write_scene
+from ghost_pipe.io.parquet_schemas import FRAMES_SCHEMA, STREAM_SCHEMA, WORLD_FRAME
+from ghost_pipe.io.ply import read_ply_header
+from ghost_pipe.jobs.queue import run_job
+from ghost_pipe.jobs.spec import load_job
+from ghost_pipe.model.preprocess import preprocess_image
+
+from pipeline_support import job_dict, write_job
+
+FRAMES = 10
+
+
+@pytest.fixture(scope="module")
+def scene(tmp_path_factory):
+    root = tmp_path_factory.mktemp("scene") / "room"
+    return write_scene(root, FRAMES, seed=3, width=168, height=126, video=True, gt_stride=4)
+
+
+@pytest.fixture(scope="module")
+def run(scene, tmp_path_factory):
+    tmp = tmp_path_factory.mktemp("synthetic_run")
+    job = write_job(tmp / "room.toml", job_dict("room", scene.sequence_dir, "7scenes", stream={"chunk_size": 4},
+                                               evaluate={"max_frames": 4}))
+    run_dir, summaries = run_job(tmp / "outputs", load_job(job))
+    return run_dir, summaries
+
+
+def test_every_output_exists(run):
+    run_dir, summaries = run
+    for rel in ("job.toml", "events.jsonl", "state.json", "frames/frames.parquet", "stream/parts/part-00000.parquet",
+                "stream/chunk-00002/points.npy", "snapshots/snap-00002/MANIFEST.json", "fused.ply", "mesh.ply",
+                "metrics.json", "manifests/evaluate.json"):
+        assert (run_dir / rel).is_file(), rel
+    assert sorted(p.name for p in (run_dir / "snapshots").iterdir()) == ["snap-00001", "snap-00002"]  # the last two
+    assert json.loads((run_dir / "state.json").read_text())["state"] == "done"
+    events = [json.loads(line)["event"] for line in (run_dir / "events.jsonl").read_text().splitlines()]
+    assert events.count("snapshot") == 3 and events.count("stage_done") == 5 and events[-1] == "job_done"
+
+
+def test_frames_are_the_official_preprocessing_losslessly(run, scene):
+    run_dir, _ = run
+    table = pq.read_table(run_dir / "frames/frames.parquet")
+    assert table.schema.equals(FRAMES_SCHEMA, check_metadata=False)
+    assert table.column("source_frame_index").to_pylist() == list(range(FRAMES))
+    for row in table.to_pylist()[:3]:
+        rgb = cv2.cvtColor(cv2.imread(str(scene.sequence_dir / f"frame-{row['source_frame_index']:06d}.color.png")),
+                           cv2.COLOR_BGR2RGB)
+        expected = preprocess_image(rgb, mode="crop", target=126)
+        png = cv2.cvtColor(cv2.imread(str(run_dir / row["image_path"])), cv2.COLOR_BGR2RGB)
+        stored = torch.from_numpy(png).permute(2, 0, 1).float() / 255.0
+        assert torch.equal(stored, expected)
+        assert (row["width_px"], row["height_px"], row["orig_width_px"]) == (126, 98, 168)
+
+
+def test_stream_outputs_equal_a_plain_model_loop(run):
+    """Chunking, memory maps and Parquet change nothing: the arrays are what model.step returns."""
+    from ghost_pipe.model import load_streamvggt
+    run_dir, _ = run
+    threads = torch.get_num_threads()
+    torch.set_num_threads(1)
+    try:
+        model = load_streamvggt(None, preset="tiny", seed=1)
+        state = model.new_state()
+        frames = pq.read_table(run_dir / "frames/frames.parquet").column("image_path").to_pylist()
+        outs = []
+        for rel in frames:
+            png = cv2.cvtColor(cv2.imread(str(run_dir / rel)), cv2.COLOR_BGR2RGB)
+            outs.append(model.step(torch.from_numpy(png).permute(2, 0, 1).float() / 255.0, state))
+    finally:
+        torch.set_num_threads(threads)
+    depth = np.concatenate([np.load(run_dir / f"stream/chunk-{c:05d}/depth.npy") for c in range(3)])
+    points = np.concatenate([np.load(run_dir / f"stream/chunk-{c:05d}/points.npy") for c in range(3)])
+    assert depth.shape == (FRAMES, 98, 126) and points.shape == (FRAMES, 98, 126, 3)
+    np.testing.assert_array_equal(depth, np.stack([o.depth.numpy() for o in outs]))
+    np.testing.assert_array_equal(points, np.stack([o.points.numpy() for o in outs]))
+    table = ds.dataset(run_dir / "stream/parts").to_table().sort_by("frame_index")
+    assert table.column("kv_bytes").to_pylist()[-1] == state.kv_bytes()
+    ext = np.stack([o.extrinsic.double().numpy() for o in outs])
+    np.testing.assert_array_equal(np.asarray(table.column("cam_from_world").to_pylist()).reshape(-1, 4, 4)[:, :3], ext)
+
+
+def test_stream_parquet_schema_and_pose_conventions(run):
+    run_dir, _ = run
+    table = ds.dataset(run_dir / "stream/parts", format="parquet").to_table().sort_by("frame_index")
+    assert table.num_rows == FRAMES
+    assert table.schema.remove_metadata().equals(STREAM_SCHEMA)
+    meta = {k.decode(): v.decode() for k, v in pq.read_schema(run_dir / "stream/parts/part-00001.parquet").metadata.items()}
+    assert meta["world_frame"] == WORLD_FRAME and meta["scale_units"] == "normalized"
+    assert meta["chunk_index"] == "1" and meta["model_preset"] == "tiny" and "pixels" in meta["intrinsics_units"]
+    rows = table.to_pylist()
+    for row in rows:
+        T = np.asarray(row["cam_from_world"]).reshape(4, 4)
+        q = [row[f"cam_from_world_q{c}"] for c in "xyzw"]
+        np.testing.assert_allclose(Rotation.from_quat(q).as_matrix(), T[:3, :3], atol=1e-6)
+        np.testing.assert_allclose([row[f"cam_from_world_t{c}"] for c in "xyz"], T[:3, 3])
+        np.testing.assert_allclose(np.asarray(row["world_from_cam"]).reshape(4, 4) @ T, np.eye(4), atol=1e-9)
+        assert row["cam_from_world_qw"] >= 0 and row["kv_bytes"] > 0 and row["step_ms"] > 0
+        arrays = run_dir / row["arrays_dir"]
+        np.testing.assert_array_equal(np.load(arrays / "cam_from_world.npy")[row["row_in_chunk"]], T)
+        K = np.load(arrays / "intrinsic.npy")[row["row_in_chunk"]]
+        assert (K[0, 0], K[1, 1], K[0, 2], K[1, 2]) == (row["fx_px"], row["fy_px"], row["cx_px"], row["cy_px"])
+        depth = np.load(arrays / "depth.npy")[row["row_in_chunk"]]
+        assert row["depth_median"] == np.float32(np.median(depth))
+    kv = [r["kv_bytes"] for r in rows]
+    assert kv == sorted(kv) and kv[-1] > kv[0]       # full cache: grows with every frame
+
+
+def test_fused_cloud_matches_an_independent_voxelisation(run):
+    run_dir, summaries = run
+    voxel = summaries["fuse"]["voxel_size"]
+    expected_keys = []
+    for c in range(3):
+        points = np.load(run_dir / f"stream/chunk-{c:05d}/points.npy").astype(np.float64)
+        conf = np.load(run_dir / f"stream/chunk-{c:05d}/points_conf.npy").astype(np.float64)
+        for p, w in zip(points, conf):
+            keep = w.reshape(-1) >= np.percentile(w, 20.0)
+            expected_keys.append(np.floor(p.reshape(-1, 3)[keep] / voxel).astype(np.int64))
+    cells = np.unique(np.concatenate(expected_keys), axis=0)
+    cloud = o3d.t.io.read_point_cloud(str(run_dir / "fused.ply"))
+    assert len(cloud.point.positions) == len(cells) == summaries["fuse"]["points"]
+    # Every output point is a voxel mean, so it lies inside one of the occupied cells.
+    xyz = cloud.point.positions.numpy().astype(np.float64)
+    got = np.unique(np.floor(xyz / voxel).astype(np.int64), axis=0)
+    assert len(np.setdiff1d(got.view([("", np.int64)] * 3), cells.view([("", np.int64)] * 3))) <= len(cells) // 1000
+    assert cloud.point.colors.numpy().dtype == np.uint8
+    assert cloud.point.scalar_confidence.numpy().min() >= 1.0           # confidences are 1 + exp(x)
+    assert "property float scalar_confidence" in read_ply_header(run_dir / "fused.ply")
+
+
+def test_mesh_opens_with_its_declared_counts(run):
+    run_dir, summaries = run
+    mesh = o3d.io.read_triangle_mesh(str(run_dir / "mesh.ply"))
+    header = read_ply_header(run_dir / "mesh.ply")
+    assert f"element vertex {len(mesh.vertices)}" in header and f"element face {len(mesh.triangles)}" in header
+    assert len(mesh.triangles) == summaries["mesh"]["faces"] > 0
+    tri = np.asarray(mesh.triangles)
+    assert tri.max() < len(mesh.vertices) and len(np.unique(tri)) > 3
+
+
+def test_metrics_json(run):
+    run_dir, _ = run
+    metrics = json.loads((run_dir / "metrics.json").read_text())
+    assert metrics["kind"] == "7scenes" and metrics["frames_evaluated"] == 4
+    for key in ("acc", "acc_med", "comp", "comp_med", "nc", "nc_med"):
+        assert np.isfinite(metrics["reconstruction"][key]) and metrics["reconstruction"][key] >= 0
+    assert 0 <= metrics["reconstruction"]["nc"] <= 1
+    assert metrics["depth"]["valid_pixels"] > 0 and metrics["alignment"]["scale"] > 0
+    assert "random" in metrics["weights"]
+
+
+def test_video_input_with_stride_and_timestamps(scene, tmp_path):
+    from ghost_pipe.stages.context import StageContext
+    from ghost_pipe.stages.decode import DecodeParams, run_decode
+    summary = run_decode(StageContext(tmp_path), scene.video, "auto", DecodeParams(width=126, stride=3, start=1))
+    table = pq.read_table(tmp_path / "frames/frames.parquet")
+    assert summary["kind"] == "video"
+    assert table.column("source_frame_index").to_pylist() == [1, 4, 7]
+    times = table.column("timestamp_s").to_pylist()
+    np.testing.assert_allclose(times, [1 / 30, 4 / 30, 7 / 30], atol=1e-3)   # write_scene's 30 fps
+    linspace = run_decode(StageContext(tmp_path / "b"), scene.video, "video",
+                          DecodeParams(width=126, max_frames=4, reduce="linspace"))
+    assert linspace["frames"] == 4
+    assert pq.read_table(tmp_path / "b/frames/frames.parquet").column("source_frame_index").to_pylist() == [0, 3, 6, 9]
