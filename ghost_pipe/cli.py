@@ -6,7 +6,14 @@ Expected problems (bad input files, bad configuration) are raised as `click.Usag
 
 from __future__ import annotations
 
+import os
+
 import click
+
+# OpenMP workers that spin while waiting make torch and Open3D up to ~50x slower on a machine whose cores are
+# busy with anything else (measured on 2 shared cores); sleeping workers cost little when the machine is idle.
+# Set before torch or Open3D is imported (both are imported lazily, inside the commands).
+os.environ.setdefault("OMP_WAIT_POLICY", "PASSIVE")
 
 
 @click.group()
@@ -417,3 +424,31 @@ def train_demo_model_cmd(ctx: click.Context, out_dir: str, preset: str, steps: i
     click.echo(f"weights {result.weights}; model card {result.card_md}")
     if not result.complete:
         click.echo(f"schedule not finished: continue with  ghost-pipe train-demo-model --out {out_dir} --resume")
+
+
+@main.command("demo")
+@click.option("--out", "out_dir", type=click.Path(file_okay=False, path_type=str), default="outputs/demo",
+              show_default=True, help="Folder for the scene, the job file and the run folder.")
+@click.option("--frames", type=click.IntRange(min=2), default=240, show_default=True, help="Frames to render and stream.")
+@click.option("--checkpoint", type=click.Path(exists=True, dir_okay=False, path_type=str), default=None,
+              help="The official checkpoints.pth: runs the full-size model (use with --video).")
+@click.option("--video", type=click.Path(exists=True, dir_okay=False, path_type=str), default=None,
+              help="A real video instead of the synthetic room (no ground truth, so no metrics).")
+@click.option("--width", type=int, default=None, help="Model input width (multiple of 14) [252 on the built-in model, 518 with --checkpoint].")
+@click.option("--progress/--no-progress", default=None, help="tqdm bars [default: only on a terminal].")
+@_job_errors
+def demo_cmd(out_dir: str, frames: int, checkpoint: str | None, video: str | None, width: int | None,
+             progress: bool | None) -> None:
+    """The whole pipeline on a synthetic room with ground truth: scene -> decode -> stream (GHOST) -> fuse ->
+    mesh -> evaluate, then a summary. No downloads, no GPU; a few minutes on two cores."""
+    from ghost_pipe.jobs.demo import run_demo
+
+    if width is not None and width % 14:
+        raise click.UsageError(f"--width {width} is not a multiple of 14")
+    if checkpoint and not video:
+        click.echo("note: --checkpoint without --video runs the official model on the synthetic room", err=True)
+    result = run_demo(out_dir, frames=frames, checkpoint=checkpoint, video=video, width=width,
+                      show_progress=progress, log=_log)
+    click.echo("")
+    for line in result.lines:
+        click.echo(line)

@@ -1,0 +1,154 @@
+"""`ghost-pipe demo`: the whole product on a fresh machine in minutes, on a CPU, with nothing to download.
+
+A synthetic room with exact ground truth (and its MP4) -> the pipeline with the built-in small model and
+GHOST at a budget that evicts for most of the video -> metrics against the ground truth -> a short summary.
+With `checkpoint` and `video`, the same path runs the official model on a real video (no ground truth).
+"""
+
+from __future__ import annotations
+
+import json
+import time
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any, Callable
+
+from ghost_pipe.io.toml_writer import dumps
+from ghost_pipe.jobs.queue import run_job
+from ghost_pipe.jobs.spec import load_job
+
+DEMO_FRAMES = 240
+SCENE_SIZE = (336, 252)         # rendered frames (4:3); decode brings them to the model width below
+CPU_WIDTH = 252                 # 252 x 196: 18 x 14 patches, 257 tokens per frame
+BUDGET_FRAMES_PER_LAYER = 12    # GHOST keeps ~12 frames' tokens per layer: eviction from frame 12 on
+
+
+@dataclass
+class DemoResult:
+    run_dir: Path
+    lines: list[str]
+    summary: dict[str, Any]
+
+
+def demo_job(out: Path, frames: int, checkpoint: Path | None, video: Path | None, width: int | None,
+             scene_dir: Path | None) -> dict[str, Any]:
+    """The job spec (as a TOML-ready dict) the demo runs."""
+    from ghost_pipe.model import get_config
+
+    preset = "vggt-1b" if checkpoint else "small"
+    width = width or (518 if checkpoint else CPU_WIDTH)
+    cfg = get_config(preset)
+    height = round(width * 3 / 4 / 14) * 14          # 4:3 input, as the synthetic scene and most videos
+    tokens = cfg.tokens_per_frame(height, width)
+    budget = BUDGET_FRAMES_PER_LAYER * tokens * cfg.depth
+    spec: dict[str, Any] = {
+        "job": {"name": "demo", "description": "ghost-pipe demo"},
+        "input": ({"path": str(video), "kind": "video"} if video else {"path": str(scene_dir / "seq-01"), "kind": "7scenes"}),
+        "decode": {"width": width, "max_frames": frames},
+        "model": {"preset": preset, "checkpoint": str(checkpoint) if checkpoint else "", "seed": 0},
+        "stream": {"policy": "ghost", "budget": budget, "allocation": "uniform", "chunk_size": 64},
+        # Coarser voxels than the default keep the demo's cloud (and its evaluation) quick on a CPU.
+        "fuse": {"voxel_fraction": 1 / 96},
+        # Random weights give inconsistent depth that TSDF fusion cannot surface; Poisson meshes any cloud.
+        "mesh": {"method": "tsdf" if checkpoint else "poisson", "poisson_depth": 8},
+        "evaluate": {"max_frames": 4},   # 4 frames spread over the video keep ICP and the metrics quick
+    }
+    return spec
+
+
+def run_demo(out: str | Path, frames: int = DEMO_FRAMES, checkpoint: str | Path | None = None,
+             video: str | Path | None = None, width: int | None = None, show_progress: bool | None = None,
+             log: Callable[[str], None] | None = None) -> DemoResult:
+    out = Path(out).resolve()
+    out.mkdir(parents=True, exist_ok=True)
+    checkpoint = Path(checkpoint).resolve() if checkpoint else None
+    video = Path(video).resolve() if video else None
+    say = log or (lambda _msg: None)
+    scene_dir = None
+    if video is None:
+        scene_dir = out / "scene"
+        if not (scene_dir / "scene.json").is_file() or _scene_frames(scene_dir) < frames:
+            from ghost_pipe.datasets.synthetic import write_scene
+            if scene_dir.exists():
+                import shutil
+                shutil.rmtree(scene_dir)
+            say(f"rendering a synthetic room: {frames} frames at {SCENE_SIZE[0]}x{SCENE_SIZE[1]} with ground truth")
+            write_scene(scene_dir, frames, seed=0, width=SCENE_SIZE[0], height=SCENE_SIZE[1], video=True, gt_stride=4)
+    spec_dict = demo_job(out, frames, checkpoint, video, width, scene_dir)
+    job_file = out / "demo.toml"
+    job_file.write_text("# Written by `ghost-pipe demo`; re-run with `ghost-pipe run " + str(job_file)
+                        + " --root " + str(out) + "`\n" + dumps(spec_dict))
+    spec = load_job(job_file)
+    start = time.perf_counter()
+    run_dir, summaries = run_job(out, spec, show_progress=show_progress, log=log)
+    wall = time.perf_counter() - start
+    summary = summarise(run_dir, summaries, wall, checkpoint, scene_dir)
+    return DemoResult(run_dir, summary_lines(summary), summary)
+
+
+def _scene_frames(scene_dir: Path) -> int:
+    try:
+        return int(json.loads((scene_dir / "scene.json").read_text()).get("num_frames", 0))
+    except (OSError, ValueError):
+        return 0
+
+
+def full_cache_bytes(kv_bytes_per_token_layer: int, tokens_per_frame: int, layers: int, frames: int) -> int:
+    """KV bytes a full (StreamVGGT) cache would hold after `frames` frames, global layers only."""
+    return kv_bytes_per_token_layer * tokens_per_frame * layers * frames
+
+
+def summarise(run_dir: Path, summaries: dict, wall: float, checkpoint: Path | None, scene_dir: Path | None) -> dict:
+    from ghost_pipe.model import get_config
+    from ghost_pipe.stages.stream import read_stream_table
+
+    spec = load_job(run_dir / "job.toml").data
+    table = read_stream_table(run_dir)
+    frames = table.num_rows
+    kv = table.column("kv_bytes").to_pylist()
+    tokens = table.column("kv_tokens").to_pylist()
+    preset = spec.get("model", {}).get("preset", "small")
+    cfg = get_config(preset)
+    s = summaries.get("stream") or {}
+    height, width = s.get("height"), s.get("width")
+    per_frame = cfg.tokens_per_frame(height, width) if height else None
+    # Bytes per (position, layer): K and V, fp32 on a CPU, bf16 under CUDA autocast.
+    bytes_per_token_layer = 2 * cfg.embed_dim * (2 if str(s.get("device", "cpu")).startswith("cuda") else 4)
+    camera_bytes = kv[-1] - tokens[-1] * bytes_per_token_layer if tokens[-1] else 0
+    full = full_cache_bytes(bytes_per_token_layer, per_frame, cfg.depth, frames) + camera_bytes if per_frame else None
+    metrics = {}
+    if (run_dir / "metrics.json").is_file():
+        metrics = json.loads((run_dir / "metrics.json").read_text())
+    step_s = sum(table.column("step_ms").to_pylist()) / 1000.0
+    return {
+        "model": (f"{preset} from {checkpoint}" if checkpoint else
+                  f"{preset} preset with FIXED RANDOM weights (untrained)"),
+        "trained": bool(checkpoint),
+        "frames": frames, "resolution": f"{width}x{height}", "wall_s": wall,
+        "model_fps": frames / step_s if step_s else None, "pipeline_fps": frames / wall if wall else None,
+        "kv_bytes_peak": max(kv), "kv_bytes_final": kv[-1], "kv_bytes_full_cache": full,
+        "metrics": metrics, "run_dir": str(run_dir), "scene_dir": str(scene_dir) if scene_dir else None,
+        "policy": spec.get("stream", {}).get("policy"), "budget": spec.get("stream", {}).get("budget"),
+    }
+
+
+def summary_lines(s: dict) -> list[str]:
+    mib = 2 ** 20
+    lines = [f"model     {s['model']}"]
+    if not s["trained"]:
+        lines.append("          its geometry means nothing: this run shows the machinery (streaming, eviction, "
+                     "snapshots, fusion, meshing, evaluation), not a reconstruction")
+    lines.append(f"frames    {s['frames']} at {s['resolution']}: model {s['model_fps']:.2f} frames/s, "
+                 f"whole pipeline {s['pipeline_fps']:.2f} frames/s ({s['wall_s']:.0f} s)")
+    if s["kv_bytes_full_cache"]:
+        lines.append(f"KV cache  {s['policy']} at {s['budget']:,} tokens: peak {s['kv_bytes_peak'] / mib:.1f} MiB held; "
+                     f"a full cache would hold {s['kv_bytes_full_cache'] / mib:.1f} MiB "
+                     f"({s['kv_bytes_full_cache'] / max(s['kv_bytes_peak'], 1):.1f}x)")
+    rec = (s["metrics"] or {}).get("reconstruction")
+    if rec:
+        tag = "" if s["trained"] else "  (untrained model: not a reconstruction quality)"
+        lines.append(f"metrics   Acc {rec['acc']:.4f}  Comp {rec['comp']:.4f}  NC {rec['nc']:.3f}{tag}")
+    run = Path(s["run_dir"])
+    lines.append(f"outputs   {run}: fused.ply, mesh.ply, metrics.json, stream/parts/*.parquet, events.jsonl"
+                 + (f"; scene and its video.mp4 in {s['scene_dir']}" if s["scene_dir"] else ""))
+    return lines

@@ -1,0 +1,107 @@
+"""Training and held-out clips, rendered on the training device as they are needed (no files).
+
+Each clip comes from a fresh synthetic scene. What a clip is (scene seed, start frame, stride, focal length)
+is drawn from a numpy generator keyed by (stream, run seed, step, item), so clip k of a run is the same
+whether the run was interrupted or not: resuming needs only the step counter, no sampler state.
+
+Seed ranges keep the sets apart:
+    scenes below 500 000          demos, tests, `make-scene` (seed 0 by default): never trained on
+    HELD_OUT_SEED_BASE + i        held-out evaluation clip i (the same for every run, so runs compare)
+    [TRAIN_SEED_LOW, 2**31)       training scenes
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import asdict, dataclass
+
+import numpy as np
+import torch
+
+from ghost_pipe.datasets.synthetic import SyntheticScene
+from ghost_pipe.training.config import TrainConfig
+
+TRAIN_SEED_LOW = 1_000_000
+TRAIN_SEED_HIGH = 2**31
+HELD_OUT_SEED_BASE = 500_000
+MAX_START_FRAME = 1000      # paths are defined for any frame; starts spread over 2-3 loops of the room
+# Stream tags make the generators of different uses independent even for equal (seed, step, item).
+_TRAIN_STREAM, _HELD_OUT_STREAM, _CALIBRATION_STREAM = 1, 2, 3
+
+
+@dataclass(frozen=True)
+class ClipSpec:
+    """Which frames of which scene a clip is, and through which lens."""
+
+    scene_seed: int
+    start: int
+    stride: int
+    fov_w_deg: float        # horizontal field of view; square pixels, principal point at the centre
+
+    def to_dict(self) -> dict:
+        return asdict(self)
+
+
+@dataclass
+class TrainingClip:
+    """A clip with its ground truth in the first frame's camera (metres; not yet scale-normalised)."""
+
+    images: torch.Tensor           # [S, 3, H, W] in [0, 1]
+    depth: torch.Tensor            # [S, H, W] camera z of each frame
+    points: torch.Tensor           # [S, H, W, 3] in the first frame's camera coordinates
+    valid: torch.Tensor            # [S, H, W] bool: pixels with a finite positive depth
+    cam_from_first: torch.Tensor   # [S, 4, 4] camera i from camera 0 (OpenCV axes); [0] is the identity
+    intrinsic: torch.Tensor        # [3, 3] pixels
+    spec: ClipSpec
+
+
+def _draw_spec(rng: np.random.Generator, scene_seed: int, cfg: TrainConfig) -> ClipSpec:
+    lo, hi = cfg.stride_range
+    return ClipSpec(
+        scene_seed=scene_seed,
+        start=int(rng.integers(0, MAX_START_FRAME)),
+        stride=int(rng.integers(lo, hi + 1)),
+        fov_w_deg=float(rng.uniform(*cfg.fov_range_deg)),
+    )
+
+
+def train_clip_spec(cfg: TrainConfig, step: int, item: int) -> ClipSpec:
+    """Clip `item` of optimizer step `step` of the run seeded `cfg.seed`."""
+    rng = np.random.default_rng([_TRAIN_STREAM, cfg.seed, step, item])
+    return _draw_spec(rng, int(rng.integers(TRAIN_SEED_LOW, TRAIN_SEED_HIGH)), cfg)
+
+
+def calibration_clip_spec(cfg: TrainConfig, index: int) -> ClipSpec:
+    """Clips for timing steps before training (a stream of their own, so training clips are untouched)."""
+    rng = np.random.default_rng([_CALIBRATION_STREAM, cfg.seed, index])
+    return _draw_spec(rng, int(rng.integers(TRAIN_SEED_LOW, TRAIN_SEED_HIGH)), cfg)
+
+
+def held_out_clip_spec(cfg: TrainConfig, index: int) -> ClipSpec:
+    """Held-out clip `index`: independent of the run seed, so every run is measured on the same scenes."""
+    rng = np.random.default_rng([_HELD_OUT_STREAM, index])
+    return _draw_spec(rng, HELD_OUT_SEED_BASE + index, cfg)
+
+
+def render_training_clip(spec: ClipSpec, cfg: TrainConfig, device: str | torch.device) -> TrainingClip:
+    """Ray-cast the clip on `device` and re-base its ground truth on the first frame's camera."""
+    focal = (cfg.width / 2.0) / math.tan(math.radians(spec.fov_w_deg) / 2.0)
+    scene = SyntheticScene(spec.scene_seed, width=cfg.width, height=cfg.height, focal=focal, device=device)
+    view = scene.render_clip(spec.start, cfg.frames, stride=spec.stride)
+    # The renderer runs under inference mode; clones are ordinary tensors that autograd may save.
+    cam_from_world = view.cam_from_world.clone().double()                     # [S, 4, 4]
+    first_from_world = cam_from_world[0]
+    world_from_first = torch.linalg.inv(first_from_world)
+    cam_from_first = cam_from_world @ world_from_first                          # world' = cam0_from_world
+    rotation, translation = first_from_world[:3, :3], first_from_world[:3, 3]
+    points = (view.points.clone().double() @ rotation.T + translation).float()  # [S, H, W, 3]
+    depth = view.depth.clone()
+    return TrainingClip(
+        images=view.rgb.clone().permute(0, 3, 1, 2).contiguous(),
+        depth=depth,
+        points=points,
+        valid=torch.isfinite(depth) & (depth > 0),
+        cam_from_first=cam_from_first.float(),
+        intrinsic=view.intrinsic.clone(),
+        spec=spec,
+    )

@@ -1,0 +1,340 @@
+"""The training loop: AdamW, warmup + cosine, gradient clipping, checkpoints, resume, held-out evaluation.
+
+    OUT/model.safetensors           the model's weights only (load_streamvggt(path, preset=...))
+    OUT/model_card.{md,json}        what it is, how it was trained, held-out metrics against baselines
+    OUT/checkpoints/snap-NNNNN/     resumable training state (see checkpointing.py)
+    OUT/events.jsonl                one line per step, checkpoint and stage
+
+Determinism: the initialisation comes from the seed, clip k of the run is a function of (seed, step, item)
+(data.py), and a checkpoint holds every other piece of state, so a run resumed from step k computes what the
+uninterrupted run computes: bit for bit on a CPU; on a GPU as far as its kernels are deterministic.
+"""
+
+from __future__ import annotations
+
+import copy
+import math
+import platform
+import statistics
+import time
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+import torch
+from safetensors.torch import save_file
+from tqdm import tqdm
+
+from ghost_pipe.datasets.synthetic import GENERATOR_VERSION
+from ghost_pipe.io.atomic import commit_file, sha256_file, tmp_name
+from ghost_pipe.jobs.events import EventLog
+from ghost_pipe.model import StreamVGGT, build_model, get_config
+from ghost_pipe.training.checkpointing import (
+    has_checkpoints,
+    load_latest_checkpoint,
+    restore_training_state,
+    run_record,
+    save_checkpoint,
+)
+from ghost_pipe.training.config import TrainConfig, TrainConfigError
+from ghost_pipe.training.data import (
+    HELD_OUT_SEED_BASE,
+    TRAIN_SEED_HIGH,
+    TRAIN_SEED_LOW,
+    TrainingClip,
+    calibration_clip_spec,
+    render_training_clip,
+    train_clip_spec,
+)
+from ghost_pipe.training.device import autocast, autocast_dtype, resolve_device
+from ghost_pipe.training.evaluation import evaluate_held_out, mean_depth_map
+from ghost_pipe.training.init import init_for_training
+from ghost_pipe.training.losses import FOV_WEIGHT, LossWeights, clip_loss
+from ghost_pipe.training.model_card import held_out_summary, write_model_card
+from ghost_pipe.training.schedule import make_scheduler
+
+WEIGHTS_FILE = "model.safetensors"
+CALIBRATION_STEPS = 4       # the first is discarded (one-off kernel and allocator set-up); median of the rest
+BUDGET_FILL = 0.95          # fraction of the remaining time budget the fitted schedule plans to use
+
+
+class TrainingError(RuntimeError):
+    """A run that cannot start or continue: nothing to resume, an occupied output folder, a diverged loss."""
+
+
+@dataclass
+class TrainResult:
+    out_dir: Path
+    weights: Path
+    card_md: Path
+    card_json: Path
+    config: TrainConfig
+    steps_done: int
+    complete: bool
+    stop_reason: str
+    wall_time_s: float
+    losses: list[float] = field(default_factory=list)
+    held_out: dict[str, Any] = field(default_factory=dict)
+
+
+def build_training_model(cfg: TrainConfig) -> StreamVGGT:
+    """The preset's architecture with the training initialisation (made on the CPU, so it is device-independent)."""
+    model = build_model(cfg.preset, device="cpu")
+    init_for_training(model, cfg.seed)
+    return model
+
+
+def loss_weights(cfg: TrainConfig) -> LossWeights:
+    return LossWeights(alpha=cfg.alpha, camera=cfg.camera_weight, depth=cfg.depth_weight, points=cfg.points_weight,
+                       gradient=cfg.gradient_weight)
+
+
+def make_optimizer(model: StreamVGGT, cfg: TrainConfig) -> torch.optim.AdamW:
+    """AdamW with weight decay on matrices and kernels only; norms, biases, LayerScales, tokens and position
+    embeddings are not decayed (decaying them pulls the model towards zero features, not simpler ones)."""
+    decay, no_decay = [], []
+    for name, param in model.named_parameters():
+        if not param.requires_grad:
+            continue
+        leaf = name.rsplit(".", 1)[-1]
+        plain = param.ndim < 2 or leaf.endswith(("token", "tokens")) or leaf == "pos_embed"
+        (no_decay if plain else decay).append(param)
+    groups = [{"params": decay, "weight_decay": cfg.weight_decay}, {"params": no_decay, "weight_decay": 0.0}]
+    return torch.optim.AdamW(groups, lr=cfg.lr, betas=cfg.betas)
+
+
+def train_step(model: StreamVGGT, optimizer: torch.optim.Optimizer, clips: list[TrainingClip],
+               weights: LossWeights, grad_clip: float, device: torch.device) -> dict[str, float]:
+    """One optimizer step over `clips` (gradients accumulated clip by clip); the mean loss parts and grad norm."""
+    optimizer.zero_grad(set_to_none=True)
+    total: dict[str, float] = {}
+    for clip in clips:
+        with autocast(device):
+            pred = model.forward_clip(clip.images)
+        loss, parts = clip_loss(pred, clip, weights)
+        (loss / len(clips)).backward()
+        for key, value in parts.items():
+            total[key] = total.get(key, 0.0) + value / len(clips)
+    grad_norm = torch.nn.utils.clip_grad_norm_(model.parameters(), grad_clip)
+    optimizer.step()
+    return {**total, "grad_norm": float(grad_norm)}
+
+
+def measure_step_seconds(model: StreamVGGT, cfg: TrainConfig, device: torch.device) -> float:
+    """Seconds per optimizer step (clip rendering included), timed on a throw-away copy of the model so the run
+    itself starts untouched; the RNG state is restored afterwards."""
+    probe = copy.deepcopy(model)
+    optimizer = make_optimizer(probe, cfg)
+    weights = loss_weights(cfg)
+    times = []
+    with torch.random.fork_rng(devices=[device] if device.type == "cuda" else []):
+        for k in range(CALIBRATION_STEPS):
+            start = time.perf_counter()
+            clips = [render_training_clip(calibration_clip_spec(cfg, k * cfg.batch + i), cfg, device)
+                     for i in range(cfg.batch)]
+            train_step(probe, optimizer, clips, weights, cfg.grad_clip, device)
+            if device.type == "cuda":
+                torch.cuda.synchronize(device)
+            times.append(time.perf_counter() - start)
+    return statistics.median(times[1:])
+
+
+def train(
+    out_dir: str | Path,
+    config: TrainConfig | None = None,
+    *,
+    resume: bool = False,
+    explicit: dict[str, Any] | None = None,
+    minutes: float | None = None,
+    checkpoint_minutes: float | None = 5.0,
+    device: str | None = None,
+    eval_clips: int = 8,
+    baseline_clips: int = 8,
+    max_session_steps: int | None = None,
+    progress: bool = True,
+) -> TrainResult:
+    """Train (or, with `resume`, continue training) a demo model into `out_dir`.
+
+    config: the recipe of a new run (ignored with `resume`, which continues the checkpoint's recipe; `explicit`
+    names options the user gave again, checked against it). minutes: this session's time budget; it stops
+    training (after a checkpoint) when spent, and with `config.steps` None the schedule is fitted to it.
+    checkpoint_minutes: checkpoint interval (0: after every step; None: only at the end). max_session_steps:
+    stop this session after that many steps (an interruption at a known point, for tests).
+    """
+    session_start = time.perf_counter()
+    out_dir = Path(out_dir)
+    out_dir.mkdir(parents=True, exist_ok=True)
+    dev = resolve_device(device)
+    if dev.type == "cuda":
+        torch.backends.cudnn.benchmark = False       # benchmark picks kernels by timing: not reproducible
+        torch.backends.cudnn.deterministic = True
+    events = EventLog(out_dir, "train-demo-model")
+
+    state: dict[str, Any] | None = None
+    run: dict[str, Any] = {}
+    step = 0
+    if resume:
+        found = load_latest_checkpoint(
+            out_dir, warn=lambda path, why: events.emit("checkpoint_skipped", path=str(path), reason=why))
+        if found is None:
+            raise TrainingError(f"{out_dir / 'checkpoints'}: no usable training checkpoint to resume")
+        step, state = found
+        run = run_record(state)
+        cfg = TrainConfig.from_dict(run["config"]).for_resume(explicit or {})
+    else:
+        if has_checkpoints(out_dir):
+            raise TrainingError(f"{out_dir}: already holds training checkpoints; pass --resume to continue "
+                                "that run, or choose another --out")
+        cfg = config or TrainConfig()
+
+    torch.manual_seed(cfg.seed)
+    model = build_training_model(cfg).to(dev).train()
+    if cfg.steps is None:
+        if minutes is None:
+            raise TrainConfigError("give --steps, or --minutes to fit the schedule to a time budget")
+        step_s = measure_step_seconds(model, cfg, dev)
+        remaining = minutes * 60.0 - (time.perf_counter() - session_start)
+        cfg = cfg.resolved(max(1, int(BUDGET_FILL * remaining / step_s)))
+        events.emit("calibrated", step_seconds=step_s, steps=cfg.steps)
+    elif cfg.warmup_steps is None:
+        cfg = cfg.resolved(cfg.steps)
+    optimizer = make_optimizer(model, cfg)
+    scheduler = make_scheduler(optimizer, cfg.warmup_steps, cfg.steps, cfg.min_lr_ratio)
+    if state is not None:
+        restore_training_state(state, model, optimizer, scheduler)
+        state = None     # the checkpoint's tensors are no longer needed
+    losses: list[float] = list(run.get("losses", []))
+    lrs: list[float] = list(run.get("lrs", []))
+    prior_wall_s = float(run.get("wall_time_s", 0.0))
+    sessions = int(run.get("sessions", 0)) + 1
+    weights = loss_weights(cfg)
+
+    def record() -> dict[str, Any]:
+        return {"config": cfg.to_dict(), "losses": losses, "lrs": lrs, "sessions": sessions, "device": str(dev),
+                "wall_time_s": prior_wall_s + time.perf_counter() - session_start}
+
+    def checkpoint() -> None:
+        path = save_checkpoint(out_dir, step, model, optimizer, scheduler, record())
+        events.emit("checkpoint", step=step, path=str(path))
+
+    events.emit("start", step=step, steps=cfg.steps, device=str(dev), resumed=resume, config=cfg.to_dict())
+    saved_step = step if resume else None
+    last_checkpoint = time.perf_counter()
+    stop_reason = "schedule complete"
+    session_steps = 0
+    bar = tqdm(total=cfg.steps, initial=step, desc="train", unit="step", disable=None if progress else True)
+    try:
+        while step < cfg.steps:
+            if max_session_steps is not None and session_steps >= max_session_steps:
+                stop_reason = f"session limit of {max_session_steps} steps"
+                break
+            if minutes is not None and time.perf_counter() - session_start >= minutes * 60.0:
+                stop_reason = f"time budget of {minutes:g} min spent"
+                break
+            clips = [render_training_clip(train_clip_spec(cfg, step, item), cfg, dev) for item in range(cfg.batch)]
+            lr = scheduler.get_last_lr()[0]
+            parts = train_step(model, optimizer, clips, weights, cfg.grad_clip, dev)
+            if not math.isfinite(parts["loss"]):
+                raise TrainingError(f"loss is {parts['loss']} at step {step + 1}: training diverged "
+                                    f"(try a lower --lr than {cfg.lr:g})")
+            scheduler.step()
+            step += 1
+            session_steps += 1
+            losses.append(parts["loss"])
+            lrs.append(lr)
+            events.emit("step", step=step, lr=lr, **parts)
+            bar.update()
+            bar.set_postfix(loss=f"{parts['loss']:.4f}", lr=f"{lr:.2e}")
+            if checkpoint_minutes is not None and time.perf_counter() - last_checkpoint >= checkpoint_minutes * 60.0:
+                checkpoint()
+                saved_step, last_checkpoint = step, time.perf_counter()
+    finally:
+        bar.close()
+    if saved_step != step:
+        checkpoint()
+    wall_time_s = record()["wall_time_s"]
+
+    if eval_clips > 0:
+        events.emit("evaluate", clips=eval_clips, baseline_clips=baseline_clips)
+        mean_depth = mean_depth_map(cfg, max(1, baseline_clips), dev)
+        held_out = held_out_summary(evaluate_held_out(model, cfg, eval_clips, mean_depth, dev))
+    else:
+        held_out = held_out_summary({"clips": 0})
+    weights_path = out_dir / WEIGHTS_FILE
+    save_weights(model, weights_path, cfg.preset)
+    card = model_card(cfg, model, weights_path, dev, step, stop_reason, wall_time_s, sessions, losses,
+                      held_out, baseline_clips)
+    card_md, card_json = write_model_card(out_dir, card)
+    events.emit("done", step=step, complete=step >= cfg.steps, weights=str(weights_path),
+                held_out={k: held_out[k] for k in ("model", "baseline")})
+    return TrainResult(out_dir=out_dir, weights=weights_path, card_md=card_md, card_json=card_json, config=cfg,
+                       steps_done=step, complete=step >= cfg.steps, stop_reason=stop_reason,
+                       wall_time_s=wall_time_s, losses=losses, held_out=held_out)
+
+
+def save_weights(model: StreamVGGT, path: Path, preset: str) -> None:
+    """The model's state dict alone (fp32), the layout `load_streamvggt` reads; atomically."""
+    tensors = {k: v.detach().to("cpu", torch.float32).contiguous() for k, v in model.state_dict().items()}
+    tmp = tmp_name(path)
+    save_file(tensors, str(tmp), metadata={"format": "ghost-pipe-weights/1", "preset": preset})
+    tmp.chmod(0o644)     # a shipped artefact, readable by everyone (the writer creates it owner-only)
+    commit_file(tmp, path)
+
+
+def _mean_of(values: list[float], first: bool) -> float | None:
+    if not values:
+        return None
+    n = max(1, len(values) // 10)
+    part = values[:n] if first else values[-n:]
+    return sum(part) / len(part)
+
+
+def model_card(cfg: TrainConfig, model: StreamVGGT, weights_path: Path, device: torch.device, steps_done: int,
+               stop_reason: str, wall_time_s: float, sessions: int, losses: list[float], held_out: dict,
+               baseline_clips: int) -> dict[str, Any]:
+    dtype = autocast_dtype(device)
+    device_name = (torch.cuda.get_device_name(device) if device.type == "cuda"
+                   else f"{platform.processor() or platform.machine()}, {torch.get_num_threads()} threads")
+    return {
+        "name": f"ghost-pipe demo StreamVGGT ({cfg.preset})",
+        "preset": cfg.preset,
+        "parameters": sum(p.numel() for p in model.parameters()),
+        "architecture": get_config(cfg.preset).to_dict(),
+        "weights": {"file": weights_path.name, "bytes": weights_path.stat().st_size,
+                    "sha256": sha256_file(weights_path), "dtype": "float32"},
+        "load": f"load_streamvggt('{weights_path.name}', preset='{cfg.preset}')",
+        "training_data": {
+            "description": ("synthetic indoor rooms from ghost_pipe.datasets.synthetic (analytic ray casting), "
+                            "rendered on the training device, one fresh scene per clip; ground truth in the "
+                            "first frame's camera"),
+            "generator_version": GENERATOR_VERSION,
+            "train_scene_seeds": [TRAIN_SEED_LOW, TRAIN_SEED_HIGH - 1],
+            "held_out_scene_seeds": ([HELD_OUT_SEED_BASE, HELD_OUT_SEED_BASE + held_out["clips"] - 1]
+                                     if held_out["clips"] else None),
+            "frames": cfg.frames, "height": cfg.height, "width": cfg.width,
+            "stride_range": list(cfg.stride_range), "fov_range_deg": list(cfg.fov_range_deg),
+            "clips_seen": steps_done * cfg.batch,
+            "mean_depth_baseline_clips": baseline_clips,
+        },
+        "recipe": cfg.to_dict(),
+        "training": {
+            "steps_done": steps_done, "steps_planned": cfg.steps, "complete": steps_done >= cfg.steps,
+            "stop_reason": stop_reason,
+            "schedule": (f"AdamW (betas {cfg.betas[0]}, {cfg.betas[1]}; weight decay {cfg.weight_decay} on "
+                         f"matrices), peak lr {cfg.lr:g}, linear warmup {cfg.warmup_steps} steps, cosine to "
+                         f"{cfg.lr * cfg.min_lr_ratio:g} at step {cfg.steps}; grad-norm clip {cfg.grad_clip}"),
+            "losses": (f"confidence-weighted depth and first-frame points (alpha {cfg.alpha}, gradient term "
+                       f"x{cfg.gradient_weight}) + camera L1 (translation + sign-invariant quaternion + "
+                       f"{FOV_WEIGHT} fov) x{cfg.camera_weight}; GT scale = mean range of frame 0's points"),
+            "device": str(device), "device_name": device_name,
+            "precision": f"{str(dtype).replace('torch.', '')} autocast" if dtype else "float32",
+            "torch": torch.__version__,
+            "wall_time_s": round(wall_time_s, 1), "sessions": sessions,
+            "first_loss": _mean_of(losses, first=True), "last_loss": _mean_of(losses, first=False),
+        },
+        "held_out": held_out,
+    }
+
+
+__all__ = ["TrainResult", "TrainingError", "build_training_model", "make_optimizer", "measure_step_seconds",
+           "save_weights", "train", "train_step"]

@@ -1,0 +1,41 @@
+"""`ghost-pipe demo` end to end with a small frame count: every output is there and readable, and the summary
+names the model and says plainly that it is untrained."""
+
+from __future__ import annotations
+
+import json
+
+import numpy as np
+import open3d as o3d
+import pyarrow.dataset as ds
+from click.testing import CliRunner
+
+from ghost_pipe.cli import main
+
+
+def test_demo_end_to_end(tmp_path):
+    out = tmp_path / "demo"
+    result = CliRunner().invoke(main, ["demo", "--out", str(out), "--frames", "16", "--width", "126",
+                                       "--no-progress"])
+    assert result.exit_code == 0, result.output
+    text = result.output
+    assert "small preset with FIXED RANDOM weights (untrained)" in text
+    assert "its geometry means nothing" in text and "not a reconstruction" in text
+    run = out / "demo"
+    for name in ("job.toml", "fused.ply", "mesh.ply", "metrics.json", "events.jsonl", "frames/frames.parquet"):
+        assert (run / name).is_file(), name
+    assert (out / "scene" / "video.mp4").stat().st_size > 0
+    cloud = o3d.io.read_point_cloud(str(run / "fused.ply"))
+    assert len(cloud.points) > 0 and cloud.has_colors()
+    mesh = o3d.io.read_triangle_mesh(str(run / "mesh.ply"))
+    assert len(mesh.triangles) > 0
+    table = ds.dataset(run / "stream" / "parts").to_table()
+    assert table.num_rows == 16
+    tokens = np.array(table.column("kv_tokens").to_pylist())
+    # GHOST at 12 frames per layer: the global cache stops growing at frame 12 although 16 frames were streamed.
+    per_frame = 5 + 9 * 7                      # 126 x 98 input: 9 x 7 patches
+    assert tokens[-1] == tokens[12] == 12 * per_frame * 8 and tokens[5] == 6 * per_frame * 8
+    metrics = json.loads((run / "metrics.json").read_text())
+    assert {"acc", "comp", "nc"} <= set(metrics["reconstruction"])
+    assert f"Acc {metrics['reconstruction']['acc']:.4f}" in text
+    assert "full cache would hold" in text
