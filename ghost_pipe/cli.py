@@ -37,7 +37,6 @@ def stream_cmd(images: str, preset: str, checkpoint: str | None, device: str | N
     import time
     from pathlib import Path
 
-    import torch
     from tqdm import tqdm
 
     from ghost_pipe.model import CheckpointError, get_config, load_streamvggt
@@ -50,7 +49,8 @@ def stream_cmd(images: str, preset: str, checkpoint: str | None, device: str | N
     paths = sorted(p for p in Path(images).iterdir() if p.suffix.lower() in IMAGE_SUFFIXES)[:max_frames]
     if not paths:
         raise click.UsageError(f"{images}: no images ({', '.join(IMAGE_SUFFIXES)}) in this folder")
-    device = device or ("cuda" if torch.cuda.is_available() else "mps" if torch.backends.mps.is_available() else "cpu")
+    from ghost_pipe.stages.stream import resolve_device
+    device = resolve_device(device or "auto")
     try:
         model = load_streamvggt(checkpoint, preset=preset, device=device)
     except CheckpointError as exc:
@@ -94,7 +94,6 @@ def profile_layers_cmd(inputs, out_path, preset, checkpoint, total_budget, tau, 
     import json
     from pathlib import Path
 
-    import torch
     from tqdm import tqdm
 
     from ghost_pipe.cache.profiling import profile_layers
@@ -115,7 +114,8 @@ def profile_layers_cmd(inputs, out_path, preset, checkpoint, total_budget, tau, 
         for frame in source:
             yield preprocess_image(frame.rgb, target=width)
 
-    device = device or ("cuda" if torch.cuda.is_available() else "cpu")
+    from ghost_pipe.stages.stream import resolve_device
+    device = resolve_device(device or "auto")
     try:
         model = load_streamvggt(checkpoint, preset=preset, device=device)
     except (CheckpointError, ValueError) as exc:
@@ -180,10 +180,21 @@ def _root_option(func):
                         help="Run root holding one folder per job [default: $GHOST_PIPE_ROOT or ./outputs].")(func)
 
 
-def _root(root: str | None):
+def _root(root: str | None, spec=None):
+    """--root, else the job's [job] root, else $GHOST_PIPE_ROOT, else ./outputs."""
     from ghost_pipe.jobs.queue import default_root
     from pathlib import Path
-    return Path(root) if root else default_root()
+    return Path(root) if root else default_root(spec)
+
+
+def _backend_options(func):
+    """--backend local|ray and --address (issue 9)."""
+    func = click.option("--address", default=None, metavar="ADDR",
+                        help="Ray cluster address (host:port, ray://host:port or auto) [default: $RAY_ADDRESS, "
+                             "a running local cluster, else a new local Ray instance]. Ray backend only.")(func)
+    return click.option("--backend", type=click.Choice(["local", "ray"]), default="local", show_default=True,
+                        help="Where stages run: in this process, or as Ray tasks on a cluster "
+                             "(pip install 'ghost-pipe[ray]'; the run root must be on storage every node sees).")(func)
 
 
 def _job_errors(func):
@@ -265,7 +276,8 @@ def run_cmd(job_file: str, root: str | None, force: tuple[str, ...], until: str 
     its last snapshot. Outputs go to ROOT/<job name>/.
     """
     from ghost_pipe.jobs.queue import run_job
-    run_dir, summaries = run_job(_root(root), _load(job_file), show_progress=progress, log=_log,
+    spec = _load(job_file)
+    run_dir, summaries = run_job(_root(root, spec), spec, show_progress=progress, log=_log,
                                  force=force, until=until)
     _print_summary(run_dir, summaries)
 
@@ -273,12 +285,17 @@ def run_cmd(job_file: str, root: str | None, force: tuple[str, ...], until: str 
 @main.command("submit")
 @click.argument("job_file", type=click.Path(dir_okay=False, path_type=str))
 @_root_option
+@_backend_options
 @_job_errors
-def submit_cmd(job_file: str, root: str | None) -> None:
-    """Validate JOB_FILE and queue it for `ghost-pipe worker`."""
+def submit_cmd(job_file: str, root: str | None, backend: str, address: str | None) -> None:
+    """Validate JOB_FILE and queue it for `ghost-pipe worker` (of the same --backend). With --backend ray the
+    cluster is first checked for the resources every stage asks for (a GPU for the stream stage)."""
+    from ghost_pipe.jobs.executor import make_executor
     from ghost_pipe.jobs.queue import submit
-    run_dir = submit(_root(root), _load(job_file))
-    click.echo(f"queued {run_dir.name} ({run_dir})")
+    spec = _load(job_file)
+    with make_executor(backend, address=address) as executor:
+        run_dir = submit(_root(root, spec), spec, executor=executor)
+    click.echo(f"queued {run_dir.name} ({run_dir})" + (f" for the {backend} backend" if backend != "local" else ""))
 
 
 @main.command("worker")
@@ -288,12 +305,25 @@ def submit_cmd(job_file: str, root: str | None) -> None:
               help="Seconds between polls with --watch.")
 @click.option("--max-jobs", type=click.IntRange(min=1), default=None, help="Exit after this many jobs.")
 @click.option("--progress/--no-progress", default=None, help="tqdm bars [default: only on a terminal].")
+@_backend_options
+@click.option("--parallel", type=click.IntRange(min=0), default=0,
+              help="Jobs run at once (ray backend) [default: the cluster's GPU count; local: 1].")
+@click.option("--max-retries", type=click.IntRange(min=0), default=3, show_default=True,
+              help="Ray backend: times a task whose worker or node died is retried (the stream from its last snapshot).")
 @_job_errors
-def worker_cmd(root: str | None, watch: bool, poll_s: float, max_jobs: int | None, progress: bool | None) -> None:
+def worker_cmd(root: str | None, watch: bool, poll_s: float, max_jobs: int | None, progress: bool | None,
+               backend: str, address: str | None, parallel: int, max_retries: int) -> None:
     """Run queued (and interrupted) jobs one after another. A failed job is marked failed with its error
-    and the worker goes on to the next (overnight mode)."""
+    and the worker goes on to the next (overnight mode). With --backend ray this process is the driver: it
+    runs the jobs queued for ray, each stage a Ray task (the stream stage holding one GPU)."""
+    from ghost_pipe.jobs.executor import make_executor
     from ghost_pipe.jobs.queue import run_worker
-    counts = run_worker(_root(root), watch=watch, poll_s=poll_s, log=_log, show_progress=progress, max_jobs=max_jobs)
+    if backend == "local" and parallel > 1:
+        raise click.UsageError("--parallel is for --backend ray; the local worker runs one job at a time")
+    options = {"max_retries": max_retries} if backend == "ray" else {}
+    with make_executor(backend, address=address, **options) as executor:
+        counts = run_worker(_root(root), watch=watch, poll_s=poll_s, log=_log, show_progress=progress,
+                            max_jobs=max_jobs, executor=executor, parallel=parallel or executor.default_parallel())
     click.echo(f"worker: {counts['done']} done, {counts['failed']} failed, {counts['cancelled']} cancelled")
 
 
@@ -310,7 +340,7 @@ def _duration(seconds) -> str:
 @click.option("--json", "as_json", is_flag=True, help="Machine-readable output.")
 @_job_errors
 def status_cmd(job: str | None, root: str | None, as_json: bool) -> None:
-    """Show every job (or JOB): state, stage, frames done / total, rate, ETA, last error."""
+    """Show every job (or JOB): state, backend, stage, frames done / total, rate, ETA, retries, last error."""
     import json
 
     from ghost_pipe.jobs.queue import job_status, list_jobs, run_dir_of
@@ -322,13 +352,14 @@ def status_cmd(job: str | None, root: str | None, as_json: bool) -> None:
     if not rows:
         click.echo(f"no jobs under {root_path}")
         return
-    click.echo(f"{'job':<24} {'state':<12} {'stage':<9} {'frames':>13} {'rate/s':>8} {'ETA':>9}  last error")
+    click.echo(f"{'job':<24} {'state':<12} {'backend':<7} {'stage':<9} {'frames':>13} {'rate/s':>8} {'ETA':>9} "
+               f"{'retries':>7}  last error")
     for r in rows:
         frames = f"{r['frames_done'] or 0}/{r['frames_total']}" if r.get("frames_total") else "-"
         rate = f"{r['rate_fps']:.2f}" if r.get("rate_fps") else "-"
         error = (r.get("error") or "").splitlines()[0][:80] if r.get("error") else ""
-        click.echo(f"{r['job']:<24} {r['state']:<12} {r.get('stage') or '-':<9} {frames:>13} {rate:>8} "
-                   f"{_duration(r.get('eta_s')):>9}  {error}")
+        click.echo(f"{r['job']:<24} {r['state']:<12} {r.get('backend') or 'local':<7} {r.get('stage') or '-':<9} "
+                   f"{frames:>13} {rate:>8} {_duration(r.get('eta_s')):>9} {r.get('retries') or 0:>7}  {error}")
 
 
 @main.command("resume")
@@ -452,3 +483,83 @@ def demo_cmd(out_dir: str, frames: int, checkpoint: str | None, video: str | Non
     click.echo("")
     for line in result.lines:
         click.echo(line)
+
+
+# ---- evaluation and benchmarks: eval / bench (issue 5) ---------------------------------------------------
+
+@main.command("eval")
+@click.argument("run_dir", type=click.Path(file_okay=False, path_type=str))
+@click.option("--dataset", type=click.Choice(["7scenes", "nrgbd", "bonn", "long3d"]), default=None,
+              help="Dataset kind of the ground truth [default: the run's input kind].")
+@click.option("--root", "data_root", type=click.Path(file_okay=False, path_type=str), default=None,
+              help="The dataset's root folder (with --sequence) [default: the run's own input].")
+@click.option("--sequence", default=None, help="Sequence folder under --root, e.g. chess/seq-03 (7-Scenes).")
+@click.option("--progress/--no-progress", default=None, help="tqdm bars [default: only on a terminal].")
+@_job_errors
+def eval_cmd(run_dir: str, dataset: str | None, data_root: str | None, sequence: str | None,
+             progress: bool | None) -> None:
+    """Evaluate the finished run RUN_DIR against a sequence's ground truth (by default its own input, as
+    job.toml names it); print the metrics and write RUN_DIR/metrics.json."""
+    from pathlib import Path
+
+    from ghost_pipe.jobs.evaluation import evaluate_run, metrics_lines, summary_line
+    metrics = evaluate_run(run_dir, dataset, data_root, sequence, show_progress=progress)
+    click.echo(summary_line(metrics))
+    for line in metrics_lines(metrics):
+        click.echo(line)
+    if "random" in str(metrics.get("weights", "")):
+        click.echo("note: fixed random weights (no checkpoint): the numbers only exercise the machinery")
+    click.echo(f"wrote {Path(run_dir) / 'metrics.json'}")
+
+
+@main.command("bench")
+@click.argument("matrix_file", type=click.Path(dir_okay=False, path_type=str))
+@click.option("--out", "out_dir", type=click.Path(file_okay=False, path_type=str), default=None,
+              help="Bench folder: a run folder per cell, results.md, results.parquet "
+                   "[default: $GHOST_PIPE_ROOT or ./outputs, then bench/<name>].")
+@click.option("--dry-run", is_flag=True, help="List the cells the matrix expands to, run nothing.")
+@click.option("--progress/--no-progress", default=None, help="tqdm bars [default: only on a terminal].")
+@_job_errors
+def bench_cmd(matrix_file: str, out_dir: str | None, dry_run: bool, progress: bool | None) -> None:
+    """Run MATRIX_FILE's policies x budgets x sequences (one job per cell; cells already done are skipped)
+    and write a results table laid out like the paper's: Acc / Comp / NC, KV GiB, frames/s."""
+    from ghost_pipe.jobs.bench import default_out, describe, load_matrix, mean_table, run_bench
+
+    matrix = load_matrix(matrix_file)
+    if dry_run:
+        for line in describe(matrix):
+            click.echo(line)
+        click.echo(f"out: {out_dir or default_out(matrix)}")
+        return
+    result = run_bench(matrix, out_dir, show_progress=progress, log=_log)
+    for line in mean_table(matrix, result.rows):
+        click.echo(line)
+    click.echo(f"wrote {result.markdown} and {result.parquet} ({len(matrix.cells)} cells: "
+               f"{sum(s == 'done' for s in result.status.values())} run, "
+               f"{sum(s == 'cached' for s in result.status.values())} up to date, {len(result.failed)} failed)")
+    if result.failed:
+        raise click.ClickException(f"{len(result.failed)} of {len(matrix.cells)} cells failed: "
+                                   + "; ".join(f"{c}: {result.errors[c]}" for c in result.failed[:3]))
+
+
+# ---- report (issue 8) -------------------------------------------------------------------------------------
+
+@main.command("report")
+@click.argument("job")
+@_root_option
+@click.option("--out", "out_dir", type=click.Path(file_okay=False, path_type=str), default=None,
+              help="Output folder [default: <run>/report].")
+@click.option("--progress/--no-progress", default=None, help="tqdm bar [default: only on a terminal].")
+@_job_errors
+def report_cmd(job: str, root: str | None, out_dir: str | None, progress: bool | None) -> None:
+    """Draw JOB's run report (a name under the root, or a run folder): PNG figures and one offline index.html
+    (KV memory and retained positions per layer, retention map, token importance, trajectory, depth, metrics,
+    parameters). Works on a running job too: it draws the chunks written so far."""
+    from ghost_pipe.jobs.queue import run_dir_of
+    from ghost_pipe.report import write_report
+    result = write_report(run_dir_of(_root(root), job), out_dir, show_progress=progress)
+    for problem in result.failed:
+        _log(f"warning: figure {problem}")
+    for note in result.skipped:
+        _log(f"note: not drawn: {note}")
+    click.echo(f"report: {result.index} ({len(result.figures)} figures)")

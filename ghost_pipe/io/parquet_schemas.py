@@ -1,5 +1,7 @@
-"""The Parquet tables of a run folder: `frames/frames.parquet` (decode) and `stream/parts/part-NNNNN.parquet`
-(stream, one part per chunk, read them together with `pyarrow.dataset`).
+"""The Parquet tables of a run folder: `frames/frames.parquet` (decode) and, from the stream stage, one part
+per chunk of each of `stream/parts/` (one row per frame), `stream/retention/` (what each global layer retains at
+the chunk's end, by source-frame bin) and `stream/signals/` (GHOST's per-frame signals); read a folder's parts
+together with `pyarrow.dataset`.
 
 Conventions (USERS_AND_CONVENTIONS.md s.4): one world frame, the first processed frame's camera, OpenCV axes;
 poses camera-from-world as a Hamilton quaternion (w, x, y, z) + translation and as row-major 4 x 4; intrinsics
@@ -67,8 +69,38 @@ STREAM_SCHEMA = pa.schema([
     pa.field("points_conf_p90", _F32, nullable=False),
     pa.field("kv_bytes", pa.int64(), nullable=False),              # all KV held after this step (camera head incl.)
     pa.field("kv_tokens", pa.int64(), nullable=False),             # positions held by the global layers; -1 unknown
+    pa.field("camera_kv_bytes", pa.int64(), nullable=False),       # of kv_bytes: the camera head's trunk cache
+    pa.field("kv_layer_tokens", pa.list_(pa.int64()), nullable=False),  # positions held by each global layer
     pa.field("step_ms", _F64, nullable=False),                     # model step wall time; the one column that
 ])                                                                  # differs between two identical runs
+
+
+# One row per (global layer, source-frame bin) at the end of a chunk: ghost_pipe.cache.retention.retention_record.
+# Bins split frames [0, frames_seen) into at most `num_bins` (file metadata) equal ranges.
+RETENTION_SCHEMA = pa.schema([
+    pa.field("frames_seen", pa.int64(), nullable=False),          # the moment: frames streamed so far
+    pa.field("layer", pa.int32(), nullable=False),
+    pa.field("bin", pa.int32(), nullable=False),
+    pa.field("frame_start", pa.int64(), nullable=False),          # the bin's source frames [start, end)
+    pa.field("frame_end", pa.int64(), nullable=False),
+    pa.field("retained", pa.int64(), nullable=False),             # positions (over all heads) from the bin
+    pa.field("share", _F64, nullable=False),                       # retained / positions of the layer
+    pa.field("layer_positions", pa.int64(), nullable=False),      # positions the layer holds (per head)
+    pa.field("budget", pa.int64(), nullable=False),                # the layer's budget; -1 = unbounded
+])
+
+# GHOST's per-frame signals (ghost_pipe.cache.signals.FrameSignals), one row per frame: what the ghost policy
+# stored, or for other policies the same functions applied to the same outputs (file metadata `signals_source`).
+SIGNALS_SCHEMA = pa.schema([
+    pa.field("frame_index", pa.int64(), nullable=False),
+    pa.field("s_cam", _F32, nullable=False),                       # pose change to the previous frame
+    pa.field("s_geo", _F32, nullable=False),                       # variance of the depth-gradient magnitude
+    pa.field("grid_h", pa.int32(), nullable=False),                # patch grid (rows x columns)
+    pa.field("grid_w", pa.int32(), nullable=False),
+    pa.field("s_sal", pa.list_(_F32), nullable=False),             # [grid_h * grid_w] row-major, per patch
+    pa.field("conf_depth", pa.list_(_F32), nullable=False),        # depth confidence in [0, 1], patch mean
+    pa.field("conf_points", pa.list_(_F32), nullable=False),       # point confidence in [0, 1], patch mean
+])
 
 
 def file_metadata(extra: dict[str, Any] | None = None) -> dict[str, str]:

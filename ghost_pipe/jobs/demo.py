@@ -1,7 +1,8 @@
 """`ghost-pipe demo`: the whole product on a fresh machine in minutes, on a CPU, with nothing to download.
 
 A synthetic room with exact ground truth (and its MP4) -> the pipeline with the built-in small model and
-GHOST at a budget that evicts for most of the video -> metrics against the ground truth -> a short summary.
+GHOST at a budget that evicts for most of the video -> metrics against the ground truth -> the run report
+(`report/index.html`) -> a short summary.
 With `checkpoint` and `video`, the same path runs the official model on a real video (no ground truth).
 """
 
@@ -82,7 +83,12 @@ def run_demo(out: str | Path, frames: int = DEMO_FRAMES, checkpoint: str | Path 
     start = time.perf_counter()
     run_dir, summaries = run_job(out, spec, show_progress=show_progress, log=log)
     wall = time.perf_counter() - start
+    from ghost_pipe.report import write_report
+    report = write_report(run_dir, show_progress=show_progress)
+    for problem in report.failed:
+        say(f"warning: report figure {problem}")
     summary = summarise(run_dir, summaries, wall, checkpoint, scene_dir)
+    summary["report"] = str(report.index)
     return DemoResult(run_dir, summary_lines(summary), summary)
 
 
@@ -151,4 +157,6 @@ def summary_lines(s: dict) -> list[str]:
     run = Path(s["run_dir"])
     lines.append(f"outputs   {run}: fused.ply, mesh.ply, metrics.json, stream/parts/*.parquet, events.jsonl"
                  + (f"; scene and its video.mp4 in {s['scene_dir']}" if s["scene_dir"] else ""))
+    if s.get("report"):
+        lines.append(f"report    {s['report']} (open in a browser; PNG figures beside it)")
     return lines

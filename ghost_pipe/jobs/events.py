@@ -4,6 +4,8 @@ Each line has `time` (ISO 8601, UTC), `t` (Unix seconds), `job`, `event`, and th
 
 Fault injection for tests: with `GHOST_PIPE_FAULT=<event>:<n>` in the environment the process kills itself
 with SIGKILL right after writing its n-th `<event>` line (e.g. `snapshot:1`), a real crash at a known point.
+With the Ray backend the process is the one that writes the event: a stage's events (chunk_done, snapshot,
+resume) are written by its task's worker process, so `snapshot:2` kills the stream task's worker.
 """
 
 from __future__ import annotations
@@ -20,11 +22,14 @@ EVENTS_FILE = "events.jsonl"
 
 
 class EventLog:
-    def __init__(self, run_dir: str | Path, job: str) -> None:
+    def __init__(self, run_dir: str | Path, job: str, fault: str | None = None) -> None:
+        """`fault`: a `<event>:<n>` spec overriding $GHOST_PIPE_FAULT ("" = none); a backend passes the
+        driver's value to a task's first attempt only, so that its retry runs clean."""
         self.path = Path(run_dir) / EVENTS_FILE
         self.job = job
         self._counts: dict[str, int] = {}
-        fault = os.environ.get("GHOST_PIPE_FAULT", "")
+        if fault is None:
+            fault = os.environ.get("GHOST_PIPE_FAULT", "")
         self._fault: tuple[str, int] | None = None
         if ":" in fault:
             name, _, count = fault.rpartition(":")

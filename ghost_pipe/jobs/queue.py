@@ -1,6 +1,10 @@
 """The job queue is the run root itself: every `<root>/<job>/` with a `job.toml` is a job, its `state.json`
 says where it stands. `submit` writes the folder in state `queued`; a worker takes queued and interrupted
 jobs, oldest submission first, one at a time; `status` lists them all.
+
+Backends (`ghost_pipe.jobs.executor`): a job is queued for one (`state.json` `backend`, `local` when absent)
+and a worker takes only the jobs of its own backend, so a cluster's jobs are not run by someone's laptop
+worker and the other way round. A `ray` worker runs several jobs at once (`parallel`).
 """
 
 from __future__ import annotations
@@ -8,10 +12,12 @@ from __future__ import annotations
 import os
 import time
 from collections.abc import Callable
+from concurrent.futures import FIRST_COMPLETED, Future, ThreadPoolExecutor, wait
 from pathlib import Path
 from typing import Any
 
 from ghost_pipe.jobs.lock import STALE_AFTER_S, JobLock, JobLockedError, heartbeat_age, read_holder
+from ghost_pipe.jobs.executor import Executor
 from ghost_pipe.jobs.runner import JOB_FILE, STAGES, JobCancelled, JobFailed, Runner
 from ghost_pipe.jobs.spec import JobSpec, JobSpecError, load_job
 from ghost_pipe.jobs.state import CANCEL_FILE, read_state, write_state
@@ -20,7 +26,10 @@ from ghost_pipe.io.atomic import write_text_atomic
 DEFAULT_ROOT = "outputs"
 
 
-def default_root() -> Path:
+def default_root(spec: JobSpec | None = None) -> Path:
+    """The run root: the job's `[job] root` when it has one, else $GHOST_PIPE_ROOT, else ./outputs."""
+    if spec is not None and spec.data["job"].get("root"):
+        return Path(spec.data["job"]["root"])
     return Path(os.environ.get("GHOST_PIPE_ROOT", DEFAULT_ROOT))
 
 
@@ -56,18 +65,23 @@ def run_dir_of(root: Path, job: str) -> Path:
     return run_dir
 
 
-def submit(root: Path, spec: JobSpec) -> Path:
-    """Validate a job and queue it (a folder with job.toml and state `queued`)."""
+def submit(root: Path, spec: JobSpec, executor: Executor | None = None) -> Path:
+    """Validate a job and queue it (a folder with job.toml and state `queued`) for a worker of `executor`'s
+    backend (local when None), after checking that the backend can run it (a cluster's resources)."""
     run_dir = root / spec.name
     check_run_dir(run_dir, spec)
     runner = Runner(run_dir, spec)
     runner.validate()
+    backend = "local"
+    if executor is not None:
+        executor.check(spec)
+        backend = executor.name
     run_dir.mkdir(parents=True, exist_ok=True)
     # Holding the lock while job.toml is replaced: a running job never sees its spec change under it.
     with JobLock(run_dir):
         write_text_atomic(run_dir / JOB_FILE, spec.to_toml())
         (run_dir / CANCEL_FILE).unlink(missing_ok=True)
-        write_state(run_dir, state="queued", submitted=time.time(), error=None)
+        write_state(run_dir, state="queued", submitted=time.time(), error=None, backend=backend)
     return run_dir
 
 
@@ -106,11 +120,14 @@ def job_status(run_dir: Path) -> dict[str, Any]:
     row: dict[str, Any] = {"job": name, "state": status, "stage": state.get("stage"),
                            "frames_done": state.get("frames_done"), "frames_total": state.get("frames_total"),
                            "rate_fps": None, "eta_s": None, "error": state.get("error"),
-                           "updated": state.get("updated"), "submitted": state.get("submitted"), "path": str(run_dir)}
+                           "updated": state.get("updated"), "submitted": state.get("submitted"), "path": str(run_dir),
+                           "backend": state.get("backend") or "local", "retries": state.get("retries") or 0}
     if is_live and holder:
         row.update({k: holder.get(k) for k in ("stage", "frames_done", "frames_total", "rate_fps", "eta_s")
                     if holder.get(k) is not None})
         row["pid"], row["host"] = holder.get("pid"), holder.get("host")
+        if holder.get("node"):              # a stage running as a task elsewhere: the node it runs on
+            row["node"] = holder["node"]
     return row
 
 
@@ -135,49 +152,98 @@ def cancel(root: Path, job: str) -> str:
 
 
 def run_worker(root: Path, *, watch: bool = False, poll_s: float = 10.0, log: Callable[[str], None] = print,
-               show_progress: bool | None = None, max_jobs: int | None = None) -> dict[str, int]:
+               show_progress: bool | None = None, max_jobs: int | None = None, executor: Executor | None = None,
+               parallel: int = 1) -> dict[str, int]:
     """Run queued (and interrupted) jobs one after another until none is left (`watch`: keep polling).
 
     Overnight mode: a job that fails is marked failed with its error and the worker goes on to the next.
+    `executor`: where the stages run (local when None); the worker takes only jobs queued for its backend.
+    `parallel` > 1 runs that many jobs at once, each driven from its own thread (for executors whose stages
+    run elsewhere, such as Ray's).
     """
+    backend = executor.name if executor is not None else "local"
     counts = {"done": 0, "failed": 0, "cancelled": 0}
     tried_locked: set[str] = set()
-    while True:
-        candidates = []
-        for row in list_jobs(root):
-            if row["state"] in ("queued", "interrupted") and row["job"] not in tried_locked:
-                candidates.append(row)
-        candidates.sort(key=lambda r: (r.get("submitted") or 0, r["job"]))
-        if not candidates or (max_jobs is not None and sum(counts.values()) >= max_jobs):
-            if watch and (max_jobs is None or sum(counts.values()) < max_jobs):
-                tried_locked.clear()
-                time.sleep(poll_s)
-                continue
-            return counts
-        row = candidates[0]
+    active: set[str] = set()
+
+    def candidates() -> list[dict[str, Any]]:
+        rows = [row for row in list_jobs(root) if row["state"] in ("queued", "interrupted")
+                and row["backend"] == backend and row["job"] not in tried_locked and row["job"] not in active]
+        rows.sort(key=lambda r: (r.get("submitted") or 0, r["job"]))
+        return rows
+
+    def run_one(row: dict[str, Any]) -> str | None:
+        """Run one job; the outcome counted (None: another worker holds it)."""
         run_dir = Path(row["path"])
         try:
             spec = load_job(run_dir / JOB_FILE)
             log(f"worker: job {spec.name} ({row['state']})")
-            Runner(run_dir, spec, show_progress=show_progress, log=lambda m: log(f"  {m}")).run()
-            counts["done"] += 1
+            Runner(run_dir, spec, show_progress=show_progress, log=lambda m: log(f"  {spec.name}: {m}"
+                                                                                  if parallel > 1 else f"  {m}"),
+                   executor=executor).run()
             log(f"worker: job {spec.name} done")
+            return "done"
         except JobLockedError:
             tried_locked.add(row["job"])   # another worker has it
+            return None
         except JobCancelled as exc:
-            counts["cancelled"] += 1
             log(f"worker: {exc}")
+            return "cancelled"
         except (JobFailed, JobSpecError) as exc:
-            counts["failed"] += 1
             if read_state(run_dir).get("state") != "failed":
                 write_state(run_dir, state="failed", error=str(exc))
             log(f"worker: {exc}")
+            return "failed"
         except KeyboardInterrupt:
             raise
         except Exception as exc:  # noqa: BLE001 - overnight mode: record and go on
-            counts["failed"] += 1
             write_state(run_dir, state="failed", error=f"{type(exc).__name__}: {exc}")
             log(f"worker: job {row['job']} failed: {type(exc).__name__}: {exc}")
+            return "failed"
+
+    def budget_left() -> bool:
+        return max_jobs is None or sum(counts.values()) + len(active) < max_jobs
+
+    if parallel <= 1:
+        while True:
+            queue = candidates()
+            if not queue or not budget_left():
+                if watch and budget_left():
+                    tried_locked.clear()
+                    time.sleep(poll_s)
+                    continue
+                return counts
+            outcome = run_one(queue[0])
+            if outcome:
+                counts[outcome] += 1
+
+    running: dict[Future, str] = {}
+    with ThreadPoolExecutor(max_workers=parallel, thread_name_prefix="ghost-pipe-job") as pool:
+        try:
+            while True:
+                for row in candidates():
+                    if len(running) >= parallel or not budget_left():
+                        break
+                    active.add(row["job"])
+                    running[pool.submit(run_one, row)] = row["job"]
+                if not running:
+                    if watch and budget_left():
+                        tried_locked.clear()
+                        time.sleep(poll_s)
+                        continue
+                    return counts
+                finished, _ = wait(running, timeout=poll_s if watch else None, return_when=FIRST_COMPLETED)
+                for future in finished:
+                    active.discard(running.pop(future))
+                    outcome = future.result()
+                    if outcome:
+                        counts[outcome] += 1
+        except KeyboardInterrupt:
+            # Every running job stops as at Ctrl-C (state interrupted, resumable), then the worker exits.
+            if executor is not None:
+                executor.interrupt()
+            wait(running)
+            raise
 
 
 __all__ = ["DEFAULT_ROOT", "STAGES", "cancel", "check_run_dir", "default_root", "job_status", "list_jobs",

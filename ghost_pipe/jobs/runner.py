@@ -6,6 +6,10 @@ input's fingerprint), so changing a parameter re-runs that stage and the ones af
 Before a stage runs, its manifest and the outputs of the later stages are removed: a folder never holds an
 output that looks complete but belongs to other parameters. The stream stage resumes inside itself from
 its snapshots; the others are short and re-run whole.
+
+Where a stage runs is the executor's business (`ghost_pipe.jobs.executor`): in this process (`local`, the
+default) or as a Ray task (`ray`). The runner itself, with the job's lock, heartbeat, manifests, state and
+job-level events, always runs in the process that called `run()` (the worker, the driver of a Ray job).
 """
 
 from __future__ import annotations
@@ -20,6 +24,7 @@ from typing import Any
 from ghost_pipe.datasets.frame import DatasetError
 from ghost_pipe.io.atomic import remove, sha256_file, sha256_json, write_json_atomic, write_text_atomic
 from ghost_pipe.jobs.events import EventLog
+from ghost_pipe.jobs.executor import Executor, StageCall
 from ghost_pipe.jobs.lock import JobLock
 from ghost_pipe.jobs.spec import JobSpec, JobSpecError, check_budget
 from ghost_pipe.jobs.state import CANCEL_FILE, cancel_requested, write_state
@@ -78,7 +83,7 @@ class Runner:
 
     def __init__(self, run_dir: str | Path, spec: JobSpec, *, show_progress: bool | None = None,
                  log: Callable[[str], None] | None = None, force: Iterable[str] = (), until: str | None = None,
-                 on_event: Callable[[str, dict], None] | None = None) -> None:
+                 on_event: Callable[[str, dict], None] | None = None, executor: Executor | None = None) -> None:
         self.run_dir = Path(run_dir)
         self.spec = spec
         self.show_progress = show_progress
@@ -89,6 +94,10 @@ class Runner:
             raise JobSpecError(f"unknown stage {sorted(unknown) or until}; stages: {', '.join(STAGES)}")
         self.until = until
         self.on_event = on_event
+        if executor is None:
+            from ghost_pipe.jobs.backends.local import LocalExecutor
+            executor = LocalExecutor()
+        self.executor = executor
         self.events = EventLog(self.run_dir, spec.name)
         self.progress: dict[str, Any] = {}
         self._rate_origin: dict[str, tuple[float, int]] = {}
@@ -139,7 +148,6 @@ class Runner:
         return digest
 
     def stage_keys(self) -> dict[str, str]:
-        from ghost_pipe.stages.stream import resolve_device
         d = self.spec.data
         keys: dict[str, str] = {}
         keys["decode"] = sha256_json({"stage": "decode", "v": STAGE_VERSION["decode"], "params": d["decode"],
@@ -148,7 +156,7 @@ class Runner:
         model = {"preset": d["model"]["preset"], "seed": d["model"]["seed"] if not d["model"]["checkpoint"] else None,
                  "checkpoint_sha256": self._checkpoint_sha256(),
                  # Numerics differ between devices: a resume on another device starts the stream over.
-                 "device": resolve_device(d["model"]["device"])}
+                 "device": self.executor.stream_device(self.spec)}
         keys["stream"] = sha256_json({"stage": "stream", "v": STAGE_VERSION["stream"], "up": keys["decode"],
                                       "model": model, "params": d["stream"]})
         previous = keys["stream"]
@@ -203,30 +211,14 @@ class Runner:
                             warn=lambda message: self.log(f"warning: {message}"))
 
     def _run_stage(self, stage: str, ctx: StageContext, key: str) -> dict[str, Any]:
-        from ghost_pipe.stages.decode import run_decode
-        from ghost_pipe.stages.evaluate_stage import run_evaluate
-        from ghost_pipe.stages.fuse import run_fuse
-        from ghost_pipe.stages.mesh import run_mesh
-        from ghost_pipe.stages.stream import run_stream
-        s = self.spec
-        if stage == "decode":
-            return run_decode(ctx, s.input_path, s.input_kind, s.params("decode"))
-        if stage == "stream":
-            meta = {"job": s.name, "checkpoint_sha256": self._checkpoint_sha256() or "none (fixed random weights)"}
-            return run_stream(ctx, s.params("model"), s.params("stream"), key, table_meta=meta)
-        if stage == "fuse":
-            return run_fuse(ctx, s.params("fuse"))
-        if stage == "mesh":
-            return run_mesh(ctx, s.params("mesh"))
-        extra = {"weights": s.data["model"]["checkpoint"] or "fixed random weights (no checkpoint): "
-                 "the numbers only exercise the machinery", "model_preset": s.data["model"]["preset"],
-                 "policy": s.data["stream"]["policy"], "budget": s.data["stream"]["budget"]}
-        return run_evaluate(ctx, s.input_path, s.input_kind, s.params("decode"), s.params("evaluate"), extra)
+        call = StageCall(str(self.run_dir), self.spec, stage, key, self._checkpoint_sha256())
+        return self.executor.run_stage(call, ctx)
 
     def run(self) -> dict[str, Any]:
         """Run every stage that is not done. Raises JobSpecError, JobLockedError, JobFailed, JobCancelled."""
         self.run_dir.mkdir(parents=True, exist_ok=True)
-        lock = JobLock(self.run_dir, info=lambda: dict(self.progress))
+        # The heartbeat's live numbers: this process's, or those a stage running elsewhere reports.
+        lock = JobLock(self.run_dir, info=lambda: {**self.progress, **self.executor.live_progress(self.run_dir)})
         lock.acquire()
         try:
             return self._run_locked(lock)
@@ -242,9 +234,11 @@ class Runner:
         start = time.time()
         summaries: dict[str, Any] = {}
         stage = "validate"
-        write_state(self.run_dir, state="running", stage=stage, started=start, error=None, pid=os.getpid())
+        write_state(self.run_dir, state="running", stage=stage, started=start, error=None, pid=os.getpid(),
+                    backend=self.executor.name)
         try:
             self.validate()
+            self.executor.check(self.spec)
             keys = self.stage_keys()
             self._emit("job_start", input=str(self.spec.input_path), keys={k: v[:12] for k, v in keys.items()})
             ctx = self._context()

@@ -1,7 +1,8 @@
 """Job specs: a TOML file -> a validated, fully resolved job (every parameter explicit, paths absolute).
 
     include = ["../configs/tiny-cpu.toml"]   # optional: partial specs merged first, in order
-    [job]      name, description
+    [job]      name, description, root (the run root, e.g. storage every Ray node sees; relative to the job
+               file; `--root` overrides it; "" = $GHOST_PIPE_ROOT or ./outputs)
     [input]    path (relative to the job file), kind (auto | video | images | 7scenes | nrgbd | bonn | long3d)
     [decode]   [model]   [stream] (+ [stream.policy_params])   [fuse]   [mesh]   [evaluate]
 
@@ -37,7 +38,7 @@ class JobSpecError(ValueError):
 
 
 def defaults() -> dict[str, dict[str, Any]]:
-    out: dict[str, dict[str, Any]] = {"job": {"name": "", "description": "", "spec_version": SPEC_VERSION},
+    out: dict[str, dict[str, Any]] = {"job": {"name": "", "description": "", "root": "", "spec_version": SPEC_VERSION},
                                       "input": {"path": "", "kind": "auto"}}
     for section, cls in PARAMS.items():
         out[section] = asdict(cls())
@@ -161,6 +162,8 @@ def parse(data: dict, origin: str, base_dir: Path, default_name: str = "") -> Jo
     if not inp["path"]:
         raise JobSpecError(f"{origin}: [input] path is required")
     inp["path"] = str((base_dir / inp["path"]).resolve())
+    if job["root"]:
+        job["root"] = str((base_dir / job["root"]).resolve())
     if inp["kind"] not in INPUT_KINDS:
         raise JobSpecError(f"{origin}: [input] kind {inp['kind']!r} is unknown; known: {', '.join(INPUT_KINDS)}")
     if model["checkpoint"]:

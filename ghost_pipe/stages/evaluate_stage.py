@@ -107,13 +107,16 @@ def _pred(run_dir: Path, rows: list[dict], name: str) -> np.ndarray:
 
 
 def run_evaluate(ctx: StageContext, input_path: str | Path, kind: str, decode: DecodeParams,
-                 p: EvaluateParams, extra: dict | None = None) -> dict:
-    """Write metrics.json; returns the metrics (or a `skipped` reason when there is nothing to evaluate)."""
+                 p: EvaluateParams, extra: dict | None = None, *, source_kind: str | None = None) -> dict:
+    """Write metrics.json; returns the metrics (or a `skipped` reason when there is nothing to evaluate).
+
+    `source_kind` names the GT's dataset kind when it is not the one the run was decoded from (`ghost-pipe
+    eval` of a run made from, say, an image folder of a benchmark sequence); by default the decoded kind."""
     from ghost_pipe.stages.metrics import (align_long3d, align_reconstruction, chamfer_long3d, depth_metrics,
                                            gt_point_maps, reconstruction_metrics)
     p.validate()
     frames_meta = pq.read_schema(ctx.path(FRAMES_TABLE)).metadata or {}
-    kind = frames_meta.get(b"source_kind", kind.encode()).decode()
+    kind = source_kind or frames_meta.get(b"source_kind", kind.encode()).decode()
     if not wants_evaluation(p, kind):
         ctx.path(METRICS_JSON).unlink(missing_ok=True)
         return {"skipped": f"input kind {kind!r} has no ground truth" if p.run == "auto" else "evaluate.run = off"}

@@ -6,9 +6,11 @@
                        points_conf.npy  [n, H, W]
                        cam_from_world.npy [n, 4, 4] float64, intrinsic.npy [n, 3, 3] float64 (pixels)
     stream/parts/part-00000.parquet     one row per frame (schema: ghost_pipe.io.parquet_schemas)
+    stream/retention/part-00000.parquet what each global layer retains after chunk 0, by source-frame bin
+    stream/signals/part-00000.parquet   GHOST's per-frame signals (for any policy: what GHOST would use)
     snapshots/snap-00000/               the full streaming state after chunk 0 (ghost_pipe.io.snapshot)
 
-Order per chunk: arrays (temporary folder, renamed), then its Parquet part, then the snapshot. A snapshot
+Order per chunk: arrays (temporary folder, renamed), then its Parquet parts, then the snapshot. A snapshot
 therefore implies its chunk's outputs; a kill anywhere leaves at most a chunk to recompute. Resume loads
 the newest valid snapshot made with the same stage key, deletes outputs of later chunks, and continues; the
 model is deterministic and the state round-trips bit-exactly, so the outputs equal an uninterrupted run's.
@@ -28,8 +30,11 @@ import numpy as np
 import pyarrow.parquet as pq
 import torch
 
+from ghost_pipe.cache.retention import retention_record
+from ghost_pipe.cache.signals import SignalTable, compute_frame_signals
 from ghost_pipe.io.atomic import commit_dir
-from ghost_pipe.io.parquet_schemas import STREAM_SCHEMA, make_table, write_table_atomic
+from ghost_pipe.io.parquet_schemas import (RETENTION_SCHEMA, SIGNALS_SCHEMA, STREAM_SCHEMA, make_table,
+                                           write_table_atomic)
 from ghost_pipe.io.snapshot import latest_valid_snapshot, prune_snapshots, write_snapshot
 from ghost_pipe.model.pose_encoding import rotation_to_quat
 from ghost_pipe.stages.context import StageContext, StageError
@@ -37,6 +42,10 @@ from ghost_pipe.stages.decode import FRAMES_TABLE, load_frame
 
 STREAM_DIR = "stream"
 PARTS_DIR = "stream/parts"
+RETENTION_DIR = "stream/retention"
+SIGNALS_DIR = "stream/signals"
+PART_DIRS = ("parts", "retention", "signals")   # under stream/: one Parquet part per chunk in each
+RETENTION_BINS = 64
 SNAPSHOT_DIR = "snapshots"
 FRAME_ARRAYS = ("depth", "depth_conf", "points", "points_conf")
 POSE_ARRAYS = ("cam_from_world", "intrinsic")
@@ -129,7 +138,7 @@ def _kv_tokens(state) -> int:
 def _chunk_complete(stream_dir: Path, index: int) -> bool:
     cdir = stream_dir / chunk_name(index)
     return (all((cdir / f"{name}.npy").is_file() for name in FRAME_ARRAYS + POSE_ARRAYS)
-            and (stream_dir / "parts" / part_name(index)).is_file())
+            and all((stream_dir / sub / part_name(index)).is_file() for sub in PART_DIRS))
 
 
 def _clear_after(stream_dir: Path, last_kept: int) -> None:
@@ -141,13 +150,36 @@ def _clear_after(stream_dir: Path, last_kept: int) -> None:
             shutil.rmtree(child, ignore_errors=True) if child.is_dir() else child.unlink()
         elif child.name.startswith("chunk-") and int(child.name[6:]) > last_kept:
             shutil.rmtree(child)
-    parts = stream_dir / "parts"
-    if parts.is_dir():
+    for sub in PART_DIRS:
+        parts = stream_dir / sub
+        if not parts.is_dir():
+            continue
         for child in list(parts.iterdir()):
             if child.name.startswith("."):
                 child.unlink()
             elif child.name.startswith("part-") and int(child.name[5:10]) > last_kept:
                 child.unlink()
+
+
+def _frame_signals(state, out, prev_pose_enc: torch.Tensor | None) -> dict:
+    """The frame's GHOST signals as a row of SIGNALS_SCHEMA: those the ghost policy stored, else computed by
+    the same function from the same outputs (a pure function of them and the previous frame's pose)."""
+    table = state.signals
+    if isinstance(table, SignalTable) and out.frame_index in table:
+        sig = table[out.frame_index]
+    else:
+        sig = compute_frame_signals(out, prev_pose_enc)
+    H, W = out.depth.shape
+    return {"frame_index": out.frame_index, "s_cam": sig.s_cam, "s_geo": sig.s_geo, "grid_h": H // 14,
+            "grid_w": W // 14, "s_sal": sig.s_sal.float().cpu().tolist(),
+            "conf_depth": sig.conf_depth.float().cpu().tolist(), "conf_points": sig.conf_points.float().cpu().tolist()}
+
+
+def _last_pose_enc(stream_dir: Path, chunk: int, device) -> torch.Tensor:
+    """pose_enc of the last frame of `chunk` (stored exactly: float32), for the next frame's s_cam on resume."""
+    rows = pq.read_table(stream_dir / "parts" / part_name(chunk), columns=["frame_index", "pose_enc"])
+    last = rows.sort_by("frame_index").column("pose_enc")[-1].as_py()
+    return torch.tensor(last, dtype=torch.float32, device=device)
 
 
 def _frame_row(out, frame: dict, chunk: int, row: int, step_ms: float, kv_bytes: int, kv_tokens: int) -> dict:
@@ -241,7 +273,9 @@ def _stream(ctx: StageContext, m: ModelParams, p: StreamParams, stage_key: str, 
         shutil.rmtree(snap_dir, ignore_errors=True)
     _clear_after(stream_dir, start_chunk - 1)
     prune_snapshots(snap_dir, keep=p.keep_snapshots, above=start_chunk - 1)
-    (stream_dir / "parts").mkdir(parents=True, exist_ok=True)
+    for sub in PART_DIRS:
+        (stream_dir / sub).mkdir(parents=True, exist_ok=True)
+    prev_pose_enc = _last_pose_enc(stream_dir, start_chunk - 1, model.device) if start_chunk else None
 
     meta_common = {"model_preset": m.preset, "policy": p.policy, "budget": p.budget,
                    "allocation": p.allocation or "default", "camera_frames": p.camera_frames,
@@ -266,7 +300,7 @@ def _stream(ctx: StageContext, m: ModelParams, p: StreamParams, stage_key: str, 
             arrays = {name: np.lib.format.open_memmap(tmp / f"{name}.npy", mode="w+", dtype=dtype, shape=shape)
                       for name, shape in shapes.items()}
             poses = np.zeros((k, 4, 4)), np.zeros((k, 3, 3))
-            rows = []
+            rows, signal_rows = [], []
             t_chunk = time.perf_counter()
             try:
                 for r, frame in enumerate(chunk_frames):
@@ -285,6 +319,10 @@ def _stream(ctx: StageContext, m: ModelParams, p: StreamParams, stage_key: str, 
                     arrays["points"][r] = out.points.detach().float().cpu().numpy()
                     arrays["points_conf"][r] = out.points_conf.detach().float().cpu().numpy()
                     row = _frame_row(out, frame, c, r, step_ms, state.kv_bytes(), _kv_tokens(state))
+                    row["camera_kv_bytes"] = state.camera_cache.nbytes
+                    row["kv_layer_tokens"] = [layer.length for layer in state.cache.layers]
+                    signal_rows.append(_frame_signals(state, out, prev_pose_enc))
+                    prev_pose_enc = out.pose_enc.detach().float().clone()
                     poses[0][r] = np.asarray(row["cam_from_world"]).reshape(4, 4)
                     poses[1][r] = out.intrinsic.detach().double().cpu().numpy()
                     rows.append(row)
@@ -305,6 +343,15 @@ def _stream(ctx: StageContext, m: ModelParams, p: StreamParams, stage_key: str, 
             columns = {name: [row[name] for row in rows] for name in STREAM_SCHEMA.names}
             write_table_atomic(make_table(columns, STREAM_SCHEMA, {**meta_common, "chunk_index": c}),
                                stream_dir / "parts" / part_name(c))
+            # A pure function of the state after the chunk: a resumed run writes the same bytes.
+            write_table_atomic(make_table(retention_record(state, RETENTION_BINS), RETENTION_SCHEMA,
+                                          {**meta_common, "chunk_index": c, "num_bins": RETENTION_BINS}),
+                               stream_dir / "retention" / part_name(c))
+            columns = {name: [row[name] for row in signal_rows] for name in SIGNALS_SCHEMA.names}
+            source = "policy" if isinstance(state.signals, SignalTable) else "computed (not used by this policy)"
+            write_table_atomic(make_table(columns, SIGNALS_SCHEMA, {**meta_common, "chunk_index": c,
+                                                                     "signals_source": source}),
+                               stream_dir / "signals" / part_name(c))
             chunk_s = time.perf_counter() - t_chunk
             ctx.emit("chunk_done", chunk=c, frames_done=done, frames_total=n, seconds=round(chunk_s, 4))
             t_snap = time.perf_counter()

@@ -1,0 +1,701 @@
+"""`ghost-pipe bench`: a matrix file -> one job per (method, budget, sequence) cell -> a results table.
+
+A matrix file is a job file without [job] and [input], plus [bench] and [methods.*]:
+
+    include = ["../cpu-tiny.toml"]          # optional, as in job files: merged first, in order
+    [bench]
+    name = "main"                           # default: the file's stem; cells go to <run root>/bench/<name>/
+    dataset = "7scenes"                     # input kind of every sequence (7scenes, nrgbd, bonn, long3d, ...)
+    root = "${GHOST_PIPE_DATA:-../../data}/7scenes"   # the benchmark's root folder
+    sequences = ["chess/seq-03"]            # relative to root; [] or absent = every sequence it evaluates
+    budgets = [1200000]                     # total KV positions over all global layers
+    policies = ["full", "ghost"]            # shorthand: one method per policy with its defaults
+    [methods.ghost-frame]                   # a named setting (a row of the table)
+    policy = "ghost"
+    label = "GHOST, frame-level only"       # row label (default: the key)
+    allocation = "cosine"                   # default: the policy's own
+    budgets = [600000]                      # default: [bench] budgets
+    params = { w_k = 0.0, w_f = 1.0 }       # policy parameters (GhostWeights fields, tau)
+    sweep = { tau = [0.25, 0.5] }           # one method per value (cartesian product over the keys)
+    [decode] [model] [stream] [fuse] [mesh] [evaluate]   # as in job files, for every cell
+
+`${VAR}` and `${VAR:-default}` are expanded in every string; relative paths are taken relative to the
+matrix file (as in job files). A method's policy, budget, allocation and params replace the [stream] ones.
+
+Cells are ordinary jobs run with the normal runner in `<bench folder>/<cell>/`, so `ghost-pipe status --root
+<bench folder>` lists them, and re-running the bench skips every stage that is done (the runner's rule).
+The results are read back from the cells' own files (metrics.json, the stream table), never from memory,
+so a cell finished in an earlier session counts exactly like a new one. Beside the cells:
+
+    results.md       the mean over sequences (EVALUATION.md's aggregation), then one table per sequence
+    results.parquet  the same numbers, one row per cell (scope "sequence") and per method x budget ("mean")
+    bench.json       the expansion: every cell's method, budget, parameters, sequence, status and error
+    events.jsonl     bench_start, cell_done (status, seconds), bench_done
+"""
+
+from __future__ import annotations
+
+import copy
+import itertools
+import json
+import math
+import os
+import re
+import sys
+import time
+import tomllib
+from collections.abc import Callable
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+from ghost_pipe.jobs.spec import JobSpec, JobSpecError, check_budget, known_policies, parse
+
+BENCH_KEYS = ("name", "description", "dataset", "root", "sequences", "budgets", "policies")
+METHOD_KEYS = ("policy", "label", "allocation", "budgets", "camera_frames", "params", "sweep")
+JOB_SECTIONS = ("decode", "model", "stream", "fuse", "mesh", "evaluate")
+NAME = re.compile(r"^[A-Za-z0-9][A-Za-z0-9._-]*$")
+ENV = re.compile(r"\$\{([A-Za-z_][A-Za-z0-9_]*)(?::-([^}]*))?\}")
+MAX_CELL_NAME = 100                  # the job-name limit (spec.NAME)
+RESULTS_MD = "results.md"
+RESULTS_PARQUET = "results.parquet"
+BENCH_JSON = "bench.json"
+GIB = 2 ** 30
+
+RECON_KEYS = ("acc", "acc_med", "comp", "comp_med", "nc", "nc_med")
+DEPTH_KEYS = ("abs_rel", "delta_1_25")
+
+
+class MatrixError(JobSpecError):
+    """A matrix file that cannot run: one line naming the file and the key (exit code 2)."""
+
+
+@dataclass(frozen=True)
+class Method:
+    """One setting of the table's rows (before crossing with budgets)."""
+
+    name: str
+    label: str
+    policy: str
+    allocation: str = ""
+    params: dict[str, float] = field(default_factory=dict)
+    budgets: tuple[int, ...] = ()          # empty for policy full
+    camera_frames: int | None = None       # None: the [stream] value
+    where: str = ""                        # the matrix key that defines it, for error messages
+
+
+@dataclass(frozen=True)
+class Cell:
+    name: str                              # run folder (and job) name
+    method: Method
+    budget: int | None                     # None for policy full
+    sequence: str                          # as named relative to the root
+    input_path: Path
+    spec: JobSpec
+
+
+@dataclass
+class Matrix:
+    path: Path
+    name: str
+    description: str
+    dataset: str
+    root: Path
+    sequences: list[str]
+    methods: list[Method]
+    cells: list[Cell]
+    base: dict[str, dict[str, Any]]        # the job sections every cell starts from
+
+
+# ---- reading ---------------------------------------------------------------------------------------------
+
+def _merge(base: dict, top: dict) -> dict:
+    out = dict(base)
+    for key, value in top.items():
+        out[key] = _merge(out[key], value) if isinstance(value, dict) and isinstance(out.get(key), dict) else value
+    return out
+
+
+def _read(path: Path, origin: str, seen: tuple[Path, ...] = ()) -> dict:
+    if path in seen:
+        raise MatrixError(f"{origin}: include cycle ({' -> '.join(str(p) for p in seen + (path,))})")
+    if not path.is_file():
+        raise MatrixError(f"{path}: matrix file not found" if not seen else f"{origin}: included file {path} not found")
+    try:
+        data = tomllib.loads(path.read_text(encoding="utf-8"))
+    except (tomllib.TOMLDecodeError, UnicodeDecodeError) as exc:
+        raise MatrixError(f"{path}: not valid TOML ({exc})") from None
+    includes = data.pop("include", [])
+    if isinstance(includes, str):
+        includes = [includes]
+    if not isinstance(includes, list) or not all(isinstance(i, str) for i in includes):
+        raise MatrixError(f"{path}: include must be a path or a list of paths")
+    merged: dict = {}
+    for inc in includes:
+        merged = _merge(merged, _read((path.parent / inc).resolve(), origin, seen + (path,)))
+    return _merge(merged, data)
+
+
+def _expand(value: Any, where: str, origin: str) -> Any:
+    """${VAR} / ${VAR:-default} in every string (data roots and checkpoints differ between machines)."""
+    if isinstance(value, dict):
+        return {k: _expand(v, f"{where} {k}" if where else f"[{k}]", origin) for k, v in value.items()}
+    if isinstance(value, list):
+        return [_expand(v, where, origin) for v in value]
+    if not isinstance(value, str):
+        return value
+
+    def sub(m: re.Match) -> str:
+        name, default = m.group(1), m.group(2)
+        if os.environ.get(name):
+            return os.environ[name]
+        if default is not None:
+            return default
+        raise MatrixError(f"{origin}: {where}: environment variable {name} is not set")
+    return ENV.sub(sub, value)
+
+
+def _int_list(value: Any, where: str, origin: str) -> tuple[int, ...]:
+    if not isinstance(value, list) or not value or not all(isinstance(v, int) and not isinstance(v, bool) and v > 0
+                                                              for v in value):
+        raise MatrixError(f"{origin}: {where} must be a non-empty list of positive integers (KV positions), "
+                          f"got {value!r}")
+    if len(set(value)) != len(value):
+        raise MatrixError(f"{origin}: {where} lists a budget twice")
+    return tuple(value)
+
+
+def _number(value: Any, where: str, origin: str) -> float:
+    if isinstance(value, bool) or not isinstance(value, (int, float)):
+        raise MatrixError(f"{origin}: {where} must be a number, got {value!r}")
+    return float(value)
+
+
+def _tag(value: float) -> str:
+    return format(value, "g")
+
+
+def budget_tag(budget: int) -> str:
+    """A short, unambiguous folder-name form: 1200000 -> 1.2M, 600000 -> 600k, 1632 -> 1632."""
+    if budget >= 1_000_000 and budget % 100_000 == 0:
+        return f"{budget / 1_000_000:g}M"
+    if budget >= 1000 and budget % 1000 == 0:
+        return f"{budget // 1000}k"
+    return str(budget)
+
+
+def _slug(sequence: str) -> str:
+    return re.sub(r"[^A-Za-z0-9._-]+", "-", sequence).strip("-.") or "seq"
+
+
+def _methods(data: dict, budgets: tuple[int, ...] | None, origin: str) -> list[Method]:
+    policies = known_policies()
+    raw: list[tuple[str, dict, str]] = []
+    shorthand = data["bench"].get("policies", [])
+    if not isinstance(shorthand, list) or not all(isinstance(p, str) for p in shorthand):
+        raise MatrixError(f"{origin}: [bench] policies must be a list of policy names")
+    for p in shorthand:
+        raw.append((p, {"policy": p}, "[bench] policies"))
+    methods = data.get("methods", {})
+    if not isinstance(methods, dict):
+        raise MatrixError(f"{origin}: [methods] must be a table of [methods.NAME] tables")
+    for name, table in methods.items():
+        if not isinstance(table, dict):
+            raise MatrixError(f"{origin}: [methods.{name}] must be a table")
+        raw.append((name, table, f"[methods.{name}]"))
+    if not raw:
+        raise MatrixError(f"{origin}: no methods: give [bench] policies or [methods.NAME] tables")
+
+    out: list[Method] = []
+    for name, table, where in raw:
+        if not NAME.match(name):
+            raise MatrixError(f"{origin}: {where}: method name {name!r} must be letters, digits, '.', '_' or '-' "
+                              "(it names run folders)")
+        unknown = sorted(set(table) - set(METHOD_KEYS))
+        if unknown:
+            raise MatrixError(f"{origin}: unknown key {where} {unknown[0]} (known: {', '.join(METHOD_KEYS)})")
+        policy = table.get("policy")
+        if policy not in policies:
+            key = where if where.startswith("[bench]") else f"{where} policy"
+            raise MatrixError(f"{origin}: {key}: policy {policy!r} is unknown; known: {', '.join(policies)}")
+        label = table.get("label", name)
+        allocation = table.get("allocation", "")
+        if not isinstance(label, str) or not isinstance(allocation, str):
+            raise MatrixError(f"{origin}: {where} label and allocation must be strings")
+        camera = table.get("camera_frames")
+        if camera is not None and (isinstance(camera, bool) or not isinstance(camera, int) or camera < 0):
+            raise MatrixError(f"{origin}: {where} camera_frames must be an integer >= 0, got {camera!r}")
+        params = table.get("params", {})
+        sweep = table.get("sweep", {})
+        if not isinstance(params, dict) or not isinstance(sweep, dict):
+            raise MatrixError(f"{origin}: {where} params and sweep must be tables")
+        params = {k: _number(v, f"{where} params.{k}", origin) for k, v in params.items()}
+        axes: list[tuple[str, list[float]]] = []
+        for k, values in sweep.items():
+            if not isinstance(values, list) or not values:
+                raise MatrixError(f"{origin}: {where} sweep.{k} must be a non-empty list of numbers")
+            axes.append((k, [_number(v, f"{where} sweep.{k}", origin) for v in values]))
+        if policy == "full":
+            if params or sweep or "budgets" in table or allocation:
+                raise MatrixError(f"{origin}: {where}: policy 'full' keeps every position and takes no "
+                                  "budgets, allocation, params or sweep")
+            method_budgets: tuple[int, ...] = ()
+        elif "budgets" in table:
+            method_budgets = _int_list(table["budgets"], f"{where} budgets", origin)
+        elif budgets is None:
+            raise MatrixError(f"{origin}: {where}: policy {policy!r} needs budgets ([bench] budgets or "
+                              f"{where} budgets)")
+        else:
+            method_budgets = budgets
+        combos = list(itertools.product(*[values for _, values in axes])) if axes else [()]
+        for combo in combos:
+            swept = dict(zip([k for k, _ in axes], combo))
+            if len(axes) == 1:
+                suffix = f"-{_tag(combo[0])}"
+            else:
+                suffix = "".join(f"-{k}{_tag(v)}" for k, v in swept.items())
+            label_suffix = f" ({', '.join(f'{k}={_tag(v)}' for k, v in swept.items())})" if swept else ""
+            out.append(Method(name=name + suffix, label=label + label_suffix, policy=policy, allocation=allocation,
+                              params={**params, **swept}, budgets=method_budgets, camera_frames=camera,
+                              where=where))
+    names = [m.name for m in out]
+    for m in out:
+        if names.count(m.name) > 1:
+            raise MatrixError(f"{origin}: {m.where}: method {m.name!r} is defined twice")
+    return out
+
+
+def _check_params(method: Method, num_layers: int, origin: str) -> None:
+    """Parameter names and values, by the cache's own constructor (the one place that knows them)."""
+    if method.policy == "full":
+        return
+    from ghost_pipe.cache import make_policy
+    where = method.where
+    try:
+        # A huge budget and uniform layers: only the parameters are judged here, the budget per cell later.
+        make_policy(method.policy, 10 ** 12, num_layers, "uniform", **dict(method.params))
+    except TypeError:
+        raise MatrixError(f"{origin}: {where} params: policy {method.policy!r} does not take "
+                          f"{', '.join(sorted(method.params))}") from None
+    except ValueError as exc:
+        raise MatrixError(f"{origin}: {where} params: {exc}") from None
+
+
+def _sequences(bench: dict, dataset: str, root: Path, origin: str) -> list[str]:
+    from ghost_pipe.datasets.frame import DatasetError
+    from ghost_pipe.datasets.registry import list_sequences
+    sequences = bench.get("sequences", [])
+    if sequences == "all":
+        sequences = []
+    if not isinstance(sequences, list) or not all(isinstance(s, str) and s for s in sequences):
+        raise MatrixError(f"{origin}: [bench] sequences must be a list of folder names relative to the root")
+    if not sequences:
+        try:
+            listed = list_sequences(dataset, root)
+        except (DatasetError, ValueError) as exc:
+            raise MatrixError(f"{origin}: [bench] sequences: {exc}") from None
+        sequences = [p.relative_to(root).as_posix() for p in listed]
+        if not sequences:
+            raise MatrixError(f"{origin}: [bench] sequences: no {dataset} sequences under {root}")
+    for s in sequences:
+        path = root / s
+        if dataset == "video" and path.is_file():
+            continue
+        if not path.is_dir():
+            raise MatrixError(f"{origin}: [bench] sequences: no sequence {s!r} under {root}")
+    if len(set(sequences)) != len(sequences):
+        raise MatrixError(f"{origin}: [bench] sequences lists a sequence twice")
+    return sequences
+
+
+def load_matrix(path: str | Path) -> Matrix:
+    """Read, validate and expand a matrix file into its cells (each a validated job spec). Nothing runs."""
+    from ghost_pipe.datasets.registry import DATASET_KINDS
+    from ghost_pipe.model import get_config
+
+    path = Path(path).resolve()
+    origin = str(path)
+    data = _expand(_read(path, origin), "", origin)
+    for section in data:
+        if section not in ("bench", "methods", *JOB_SECTIONS):
+            hint = " (set per cell from [bench] and [methods])" if section in ("job", "input") else ""
+            raise MatrixError(f"{origin}: unknown section [{section}]{hint} (known: bench, methods, "
+                              f"{', '.join(JOB_SECTIONS)})")
+    bench = data.get("bench")
+    if not isinstance(bench, dict):
+        raise MatrixError(f"{origin}: [bench] table is required (dataset, root, budgets, ...)")
+    unknown = sorted(set(bench) - set(BENCH_KEYS))
+    if unknown:
+        raise MatrixError(f"{origin}: unknown key [bench] {unknown[0]} (known: {', '.join(BENCH_KEYS)})")
+    name = bench.get("name", path.stem)
+    if not isinstance(name, str) or not NAME.match(name):
+        raise MatrixError(f"{origin}: [bench] name {name!r} must be letters, digits, '.', '_' or '-'")
+    dataset = bench.get("dataset")
+    if dataset not in DATASET_KINDS:
+        raise MatrixError(f"{origin}: [bench] dataset {dataset!r} is unknown; known: {', '.join(DATASET_KINDS)}")
+    root_value = bench.get("root")
+    if not isinstance(root_value, str) or not root_value:
+        raise MatrixError(f"{origin}: [bench] root (the benchmark's folder) is required")
+    root = (path.parent / root_value).resolve()
+    if not root.is_dir():
+        raise MatrixError(f"{origin}: [bench] root: {root} does not exist")
+    budgets = _int_list(bench["budgets"], "[bench] budgets", origin) if "budgets" in bench else None
+    methods = _methods(data, budgets, origin)
+    sequences = _sequences(bench, dataset, root, origin)
+
+    base = {s: copy.deepcopy(data[s]) for s in JOB_SECTIONS if s in data}
+    for section, values in base.items():
+        if not isinstance(values, dict):
+            raise MatrixError(f"{origin}: [{section}] must be a table")
+    # The shared sections alone first, so that their errors name the file without a cell.
+    probe_data = copy.deepcopy(base)
+    probe_data["stream"] = {**probe_data.get("stream", {}), "policy": "full", "budget": 0, "policy_params": {}}
+    probe_data["job"] = {"name": "bench-base"}
+    probe_data["input"] = {"path": str(root), "kind": dataset}
+    spec0 = parse(probe_data, origin, path.parent)
+    num_layers = get_config(spec0.data["model"]["preset"]).depth
+    for m in methods:
+        _check_params(m, num_layers, origin)
+
+    cells: list[Cell] = []
+    names: dict[str, tuple] = {}
+    for m in methods:
+        for budget in (m.budgets or (None,)):
+            for seq in sequences:
+                cell_name = f"{m.name}__{budget_tag(budget)}__{_slug(seq)}" if budget else f"{m.name}__{_slug(seq)}"
+                if len(cell_name) > MAX_CELL_NAME:
+                    raise MatrixError(f"{origin}: cell name {cell_name!r} is longer than {MAX_CELL_NAME} characters; "
+                                      "use shorter method names")
+                if cell_name in names:
+                    raise MatrixError(f"{origin}: two cells would share the run folder {cell_name!r}")
+                names[cell_name] = (m.name, budget, seq)
+                cell_data = copy.deepcopy(base)
+                stream = cell_data.setdefault("stream", {})
+                stream.update(policy=m.policy, budget=budget or 0, allocation=m.allocation,
+                              policy_params=dict(m.params))
+                if m.camera_frames is not None:
+                    stream["camera_frames"] = m.camera_frames
+                cell_data["job"] = {"name": cell_name,
+                                    "description": f"bench {name}: {m.label}"
+                                                   + (f", budget {budget}" if budget else "") + f", {seq}"}
+                cell_data["input"] = {"path": str(root / seq), "kind": dataset}
+                where = f"{m.where}" + (f" budget {budget}" if budget else "") + f", sequence {seq}"
+                spec = parse(cell_data, f"{origin}: {where}", path.parent)
+                cells.append(Cell(cell_name, m, budget, seq, root / seq, spec))
+    description = bench.get("description", "")
+    return Matrix(path, name, description if isinstance(description, str) else "", dataset, root, sequences,
+                  methods, cells, base)
+
+
+def default_out(matrix: Matrix) -> Path:
+    from ghost_pipe.jobs.queue import default_root
+    return default_root() / "bench" / matrix.name
+
+
+def validate_cells(matrix: Matrix, out: Path) -> None:
+    """What can be checked before anything runs: every sequence opens with frames, every budget fits the
+    frame size (B_l >= 2P), the checkpoint exists, and no cell's folder belongs to another job."""
+    from ghost_pipe.datasets.frame import DatasetError
+    from ghost_pipe.jobs.queue import check_run_dir
+    from ghost_pipe.stages.decode import probe
+    origin = str(matrix.path)
+    checkpoint = matrix.cells[0].spec.data["model"]["checkpoint"] if matrix.cells else ""
+    if checkpoint and not Path(checkpoint).is_file():
+        raise MatrixError(f"{origin}: [model] checkpoint {checkpoint}: file not found")
+    sizes: dict[str, dict] = {}
+    for cell in matrix.cells:
+        if cell.sequence not in sizes:
+            try:
+                sizes[cell.sequence] = probe(cell.input_path, cell.spec.input_kind, cell.spec.params("decode"))
+            except DatasetError as exc:
+                raise MatrixError(f"{origin}: [bench] sequences: {exc}") from None
+            except ValueError as exc:
+                raise MatrixError(f"{origin}: {exc}") from None
+        info = sizes[cell.sequence]
+        check_budget(cell.spec, info["height"], info["width"])
+        check_run_dir(out / cell.name, cell.spec)
+
+
+# ---- running ---------------------------------------------------------------------------------------------
+
+@dataclass
+class BenchResult:
+    out: Path
+    rows: list[dict[str, Any]]
+    markdown: Path
+    parquet: Path
+    status: dict[str, str]                 # cell -> done | cached | failed
+    errors: dict[str, str]                 # cell -> one-line error
+
+    @property
+    def failed(self) -> list[str]:
+        return [c for c, s in self.status.items() if s == "failed"]
+
+
+def _count(n: int, noun: str) -> str:
+    return f"{n} {noun}{'' if n == 1 else 's'}"
+
+
+def describe(matrix: Matrix) -> list[str]:
+    """One line per cell (for --dry-run and the log)."""
+    budgets = sorted({c.budget for c in matrix.cells if c.budget})
+    budget_list = ", ".join(f"{b:,}" for b in budgets) or "none"
+    lines = [f"{matrix.name}: {len(matrix.cells)} cells: {_count(len(matrix.methods), 'method')} "
+             f"(budgets {budget_list}) x {_count(len(matrix.sequences), 'sequence')} "
+             f"({matrix.dataset} under {matrix.root})"]
+    for c in matrix.cells:
+        params = ", ".join(f"{k}={_tag(v)}" for k, v in c.method.params.items())
+        lines.append(f"  {c.name}: policy {c.method.policy}" + (f", budget {c.budget}" if c.budget else "")
+                     + (f", allocation {c.method.allocation}" if c.method.allocation else "")
+                     + (f", {params}" if params else ""))
+    return lines
+
+
+def run_bench(matrix: Matrix, out: str | Path | None = None, *, show_progress: bool | None = None,
+              log: Callable[[str], None] | None = None) -> BenchResult:
+    """Run every cell that is not done (overnight mode: a failed cell is recorded and the next one runs),
+    then write results.md and results.parquet. Raises MatrixError before anything runs."""
+    from tqdm import tqdm
+
+    from ghost_pipe.io.atomic import write_json_atomic
+    from ghost_pipe.jobs.events import EventLog
+    from ghost_pipe.jobs.queue import run_job
+
+    out = Path(out) if out is not None else default_out(matrix)
+    say_raw = log or (lambda message: print(message, file=sys.stderr))
+    validate_cells(matrix, out)
+    out.mkdir(parents=True, exist_ok=True)
+    events = EventLog(out, f"bench:{matrix.name}")
+    status: dict[str, str] = {}
+    errors: dict[str, str] = {}
+    seconds: dict[str, float] = {}
+
+    def record() -> None:
+        write_json_atomic(out / BENCH_JSON, {
+            "matrix": str(matrix.path), "name": matrix.name, "dataset": matrix.dataset, "root": str(matrix.root),
+            "sequences": matrix.sequences,
+            "cells": [{"cell": c.name, "method": c.method.name, "label": c.method.label, "policy": c.method.policy,
+                       "budget": c.budget, "allocation": c.method.allocation, "params": c.method.params,
+                       "sequence": c.sequence, "input": str(c.input_path), "status": status.get(c.name, "pending"),
+                       "error": errors.get(c.name), "seconds": seconds.get(c.name)} for c in matrix.cells]})
+
+    record()
+    events.emit("bench_start", matrix=str(matrix.path), cells=len(matrix.cells))
+    bar = tqdm(total=len(matrix.cells), desc="bench", unit="cell", dynamic_ncols=True,
+               disable=None if show_progress is None else not show_progress)
+
+    def say(message: str) -> None:
+        with tqdm.external_write_mode(file=sys.stderr):
+            say_raw(message)
+
+    say(f"bench {matrix.name}: {_count(len(matrix.cells), 'cell')} ({_count(len(matrix.methods), 'method')}, "
+        f"{_count(len(matrix.sequences), 'sequence')}) in {out}")
+    try:
+        for i, cell in enumerate(matrix.cells, 1):
+            bar.set_postfix_str(cell.name, refresh=True)
+            started: list[str] = []
+
+            def on_event(event: str, fields: dict) -> None:
+                if event == "stage_start":
+                    started.append(fields.get("stage", "?"))
+
+            def runner_log(message: str) -> None:
+                # Stage-by-stage lines would be five per cell; only warnings reach the bench log.
+                if message.startswith(("warning", "recovered")):
+                    say(f"  {cell.name}: {message}")
+
+            t0 = time.time()
+            try:
+                run_job(out, cell.spec, show_progress=show_progress, log=runner_log, on_event=on_event)
+            except KeyboardInterrupt:
+                raise
+            except Exception as exc:  # noqa: BLE001 - overnight mode: record the cell's error and go on
+                status[cell.name] = "failed"
+                errors[cell.name] = str(exc).splitlines()[0] if str(exc) else type(exc).__name__
+                say(f"[{i}/{len(matrix.cells)}] {cell.name}: FAILED: {errors[cell.name]}")
+            else:
+                status[cell.name] = "done" if started else "cached"
+                what = f"ran {', '.join(started)}" if started else "up to date"
+                say(f"[{i}/{len(matrix.cells)}] {cell.name}: {what} ({time.time() - t0:.1f} s)")
+            seconds[cell.name] = round(time.time() - t0, 3)
+            events.emit("cell_done", cell=cell.name, status=status[cell.name], error=errors.get(cell.name),
+                        seconds=seconds[cell.name])
+            record()
+            bar.update(1)
+    finally:
+        bar.close()
+    rows = collect_results(matrix, out, status)
+    md, pq_path = write_results(matrix, out, rows)
+    events.emit("bench_done", cells=len(matrix.cells), failed=sum(s == "failed" for s in status.values()))
+    return BenchResult(out, rows, md, pq_path, status, errors)
+
+
+# ---- results ---------------------------------------------------------------------------------------------
+
+def cell_numbers(run_dir: Path) -> dict[str, Any]:
+    """A finished cell's numbers, from its own files: metrics.json and the stream table."""
+    from ghost_pipe.stages.stream import read_stream_table
+    out: dict[str, Any] = {}
+    metrics_path = run_dir / "metrics.json"
+    metrics = json.loads(metrics_path.read_text()) if metrics_path.is_file() else {}
+    recon = metrics.get("reconstruction") or {}
+    depth = metrics.get("depth") or {}
+    for k in RECON_KEYS:
+        out[k] = recon.get(k)
+    out["chamfer"] = recon.get("chamfer")
+    for k in DEPTH_KEYS:
+        out[k] = depth.get(k)
+    out["valid_pixels"] = depth.get("valid_pixels")
+    table = read_stream_table(run_dir).select(["kv_bytes", "step_ms"])
+    kv = table.column("kv_bytes").to_pylist()
+    step_ms = table.column("step_ms").to_pylist()
+    out["frames"] = len(kv)
+    out["kv_bytes_peak"] = max(kv) if kv else None
+    out["kv_gib"] = max(kv) / GIB if kv else None
+    # Model frames/s over every frame of the run (the stream summary counts only its last session's frames).
+    total_s = sum(step_ms) / 1000.0
+    out["fps"] = len(step_ms) / total_s if total_s > 0 else None
+    out["weights"] = metrics.get("weights")
+    return out
+
+
+def _mean(values: list[float | None], weights: list[float | None] | None = None) -> float | None:
+    pairs = [(v, 1.0 if weights is None else w) for v, w in zip(values, weights or values) if v is not None]
+    if not pairs or any(w is None for _, w in pairs):
+        return None
+    total = sum(w for _, w in pairs)
+    return sum(v * w for v, w in pairs) / total if total else None
+
+
+def collect_results(matrix: Matrix, out: Path, status: dict[str, str]) -> list[dict[str, Any]]:
+    """One row per cell (scope "sequence") and one per method and budget (scope "mean"), in matrix order.
+
+    Means over sequences follow EVALUATION.md: reconstruction metrics (and Chamfer) unweighted over
+    sequences (section 1); depth metrics weighted by each sequence's valid-pixel count (section 5); KV GiB
+    and frames/s are the unweighted mean of the per-sequence numbers. A failed cell leaves its row empty and
+    the mean covers the sequences that finished (`n_sequences` says how many)."""
+    rows: list[dict[str, Any]] = []
+    groups: dict[tuple[str, int | None], list[dict[str, Any]]] = {}
+    for cell in matrix.cells:
+        ok = status.get(cell.name) in ("done", "cached")
+        numbers = cell_numbers(out / cell.name) if ok else {}
+        row = {"scope": "sequence", "row": cell.method.label, "method": cell.method.name, "policy": cell.method.policy,
+               "allocation": cell.method.allocation or "default",
+               "params": json.dumps(cell.method.params, sort_keys=True),
+               "budget": cell.budget, "sequence": cell.sequence, "cell": cell.name,
+               # done whether it ran now or in an earlier session: the table is the same either way
+               "status": "done" if ok else status.get(cell.name, "pending"), "n_sequences": 1 if ok else 0,
+               **numbers}
+        rows.append(row)
+        groups.setdefault((cell.method.name, cell.budget), []).append(row)
+    for (method, budget), members in groups.items():
+        done = [r for r in members if r["n_sequences"]]
+        first = members[0]
+        mean = {k: first[k] for k in ("row", "method", "policy", "allocation", "params", "budget")}
+        mean.update(scope="mean", sequence=None, cell=None, n_sequences=len(done),
+                    status="done" if len(done) == len(members) else f"{len(done)}/{len(members)} sequences")
+        for k in (*RECON_KEYS, "chamfer", "kv_gib", "fps"):
+            mean[k] = _mean([r.get(k) for r in done])
+        for k in DEPTH_KEYS:
+            mean[k] = _mean([r.get(k) for r in done], [r.get("valid_pixels") for r in done])
+        mean["valid_pixels"] = sum(r["valid_pixels"] for r in done if r.get("valid_pixels")) or None
+        mean["frames"] = sum(r["frames"] for r in done if r.get("frames")) or None
+        peaks = [r["kv_bytes_peak"] for r in done if r.get("kv_bytes_peak") is not None]
+        mean["kv_bytes_peak"] = max(peaks) if peaks else None
+        mean["weights"] = first.get("weights")
+        rows.append(mean)
+    return rows
+
+
+def _schema():
+    import pyarrow as pa
+    s, f, i = pa.string(), pa.float64(), pa.int64()
+    return pa.schema([
+        ("scope", s), ("row", s), ("method", s), ("policy", s), ("allocation", s), ("params", s), ("budget", i),
+        ("sequence", s), ("cell", s), ("status", s), ("n_sequences", pa.int32()), ("frames", i),
+        *[(k, f) for k in RECON_KEYS], ("chamfer", f), *[(k, f) for k in DEPTH_KEYS], ("valid_pixels", i),
+        ("kv_bytes_peak", i), ("kv_gib", f), ("fps", f),
+    ])
+
+
+def _fmt(value: float | None, digits: int = 3) -> str:
+    if value is None or (isinstance(value, float) and not math.isfinite(value)):
+        return "–"
+    if value != 0 and abs(value) < 0.1:
+        return f"{value:.{digits}g}"           # tiny models hold KiB of cache: keep 3 significant digits
+    return f"{value:.{digits}f}"
+
+
+def _columns(rows: list[dict[str, Any]]) -> list[tuple[str, str, int]]:
+    """(header, key, digits) of the Markdown tables: the paper's columns for what the dataset measures."""
+    cols: list[tuple[str, str, int]] = []
+    if any(r.get("acc") is not None for r in rows):
+        cols += [("Acc mean ↓", "acc", 3), ("Acc med ↓", "acc_med", 3), ("Comp mean ↓", "comp", 3),
+                 ("Comp med ↓", "comp_med", 3), ("NC mean ↑", "nc", 3), ("NC med ↑", "nc_med", 3)]
+        if any(r.get("chamfer") is not None for r in rows):
+            cols.append(("CD ↓", "chamfer", 3))
+    elif any(r.get("abs_rel") is not None for r in rows):
+        cols += [("AbsRel ↓", "abs_rel", 3), ("δ<1.25 ↑", "delta_1_25", 3)]
+    cols += [("KV GiB", "kv_gib", 3), ("frames/s", "fps", 2)]
+    return cols
+
+
+def _table(rows: list[dict[str, Any]], cols: list[tuple[str, str, int]]) -> list[str]:
+    lines = ["| Method | Budget | " + " | ".join(h for h, _, _ in cols) + " |",
+             "|---|---:|" + "---:|" * len(cols)]
+    for r in rows:
+        name = r["row"] + ("" if r["status"] == "done" else f" ({r['status']})")
+        budget = f"{r['budget']:,}" if r["budget"] else "–"
+        lines.append(f"| {name} | {budget} | " + " | ".join(_fmt(r.get(k), d) for _, k, d in cols) + " |")
+    return lines
+
+
+def mean_table(matrix: Matrix, rows: list[dict[str, Any]]) -> list[str]:
+    """The table of means over sequences (what the paper prints), as Markdown lines with its heading."""
+    n = len(matrix.sequences)
+    heading = f"Mean over {n} sequences" if n != 1 else f"Mean over 1 sequence ({matrix.sequences[0]})"
+    return [f"## {heading}", ""] + _table(
+        [r for r in rows if r["scope"] == "mean"], _columns(rows))
+
+
+def markdown(matrix: Matrix, rows: list[dict[str, Any]]) -> str:
+    cols = _columns(rows)
+    lines = [f"# Bench {matrix.name}", ""]
+    if matrix.description:
+        lines += [matrix.description, ""]
+    lines += [f"Matrix `{matrix.path}`; dataset `{matrix.dataset}` under `{matrix.root}`; "
+              f"{len(matrix.cells)} cells. KV GiB: peak KV cache held (camera head included) / 2^30; "
+              "frames/s: model steps only.", ""]
+    weights = {r.get("weights") for r in rows if r.get("weights")}
+    if any(w and "random" in w for w in weights):
+        lines += ["**Fixed random weights (no checkpoint): the numbers only exercise the machinery.**", ""]
+    lines += mean_table(matrix, rows) + [""]
+    for seq in matrix.sequences if len(matrix.sequences) > 1 else ():   # one sequence: the mean is its table
+        lines += [f"## {seq}", ""] + _table([r for r in rows if r["scope"] == "sequence" and r["sequence"] == seq],
+                                            cols) + [""]
+    failed = [r for r in rows if r["scope"] == "sequence" and r["status"] == "failed"]
+    if failed:
+        lines += ["Failed cells (their rows are empty; means cover the sequences that finished): "
+                  + ", ".join(r["cell"] for r in failed), ""]
+    return "\n".join(lines)
+
+
+def write_results(matrix: Matrix, out: Path, rows: list[dict[str, Any]]) -> tuple[Path, Path]:
+    """results.md and results.parquet, each written under a temporary name and renamed."""
+    import pyarrow as pa
+
+    from ghost_pipe.io.atomic import write_text_atomic
+    from ghost_pipe.io.parquet_schemas import write_table_atomic
+    schema = _schema()
+    table = pa.table({name: pa.array([r.get(name) for r in rows], type=schema.field(name).type)
+                      for name in schema.names}, schema=schema)
+    meta = {"matrix": str(matrix.path), "name": matrix.name, "dataset": matrix.dataset, "root": str(matrix.root),
+            "sequences": json.dumps(matrix.sequences), "kv_gib": "peak kv_bytes of the stream table / 2^30",
+            "fps": "frames / sum(step_ms) of the stream table",
+            "mean_rows": "scope = mean: reconstruction metrics unweighted over sequences, depth metrics weighted "
+                         "by valid pixels (EVALUATION.md sections 1 and 5)"}
+    table = table.replace_schema_metadata(meta)
+    md_path, pq_path = out / RESULTS_MD, out / RESULTS_PARQUET
+    write_table_atomic(table, pq_path)
+    write_text_atomic(md_path, markdown(matrix, rows))
+    return md_path, pq_path

@@ -1,0 +1,145 @@
+"""Where a job's stages run: the executor interface the runner routes every stage through.
+
+The runner keeps everything that is about the job (its lock and heartbeat, skip-if-done, manifests, state,
+the job-level events) and hands each stage that must run to an executor as a `StageCall`: a plain,
+picklable description (run folder, resolved spec, stage, stage key). Backends:
+
+- `local` (`ghost_pipe.jobs.backends.local`): the stage runs in this process; today's behaviour, the default.
+- `ray` (`ghost_pipe.jobs.backends.ray_backend`, extra `ghost-pipe[ray]`): the stage is a Ray task with its
+  resources declared (`STAGE_RESOURCES`); the run folder must be on storage every node sees.
+
+Either way the stage function is `execute_stage`, so a stage's outputs do not depend on the backend.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+from ghost_pipe.jobs.spec import JobSpec, JobSpecError
+from ghost_pipe.stages.context import StageContext
+
+BACKENDS = ("local", "ray")
+RAY_MISSING = "the ray backend needs Ray, which is not installed: pip install 'ghost-pipe[ray]'"
+
+
+class BackendError(JobSpecError):
+    """The chosen backend cannot run the job (not installed, no cluster, not enough resources): one line.
+    A configuration problem like a bad spec, so the CLI exits with code 2 and a worker marks the job failed."""
+
+
+@dataclass(frozen=True)
+class StageCall:
+    """One stage of one job, everything a process anywhere needs to run it (picklable)."""
+
+    run_dir: str
+    spec: JobSpec
+    stage: str
+    key: str
+    checkpoint_sha256: str | None = None
+
+    @property
+    def job(self) -> str:
+        return self.spec.name
+
+
+def stage_resources(spec: JobSpec, stage: str) -> dict[str, float]:
+    """What a stage asks of a cluster node. The stream stage holds one GPU for its whole run (its KV cache is
+    sequential state); every stage takes as many CPUs as the job's torch threads (at least one)."""
+    threads = int(spec.data["model"].get("threads") or 0)
+    resources: dict[str, float] = {"num_cpus": float(max(1, threads))}
+    if stage == "stream":
+        resources["num_gpus"] = 1.0
+    return resources
+
+
+def describe_resources(resources: dict[str, float]) -> str:
+    parts = []
+    for key, unit in (("num_gpus", "GPU"), ("num_cpus", "CPU")):
+        if resources.get(key):
+            value = resources[key]
+            parts.append(f"{value:g} {unit}")
+    return " and ".join(parts) or "nothing"
+
+
+def execute_stage(call: StageCall, ctx: StageContext) -> dict[str, Any]:
+    """Run one stage of a job in this process: the same function for every backend."""
+    from ghost_pipe.stages.decode import run_decode
+    from ghost_pipe.stages.evaluate_stage import run_evaluate
+    from ghost_pipe.stages.fuse import run_fuse
+    from ghost_pipe.stages.mesh import run_mesh
+    from ghost_pipe.stages.stream import run_stream
+    s, stage = call.spec, call.stage
+    if stage == "decode":
+        return run_decode(ctx, s.input_path, s.input_kind, s.params("decode"))
+    if stage == "stream":
+        meta = {"job": s.name, "checkpoint_sha256": call.checkpoint_sha256 or "none (fixed random weights)"}
+        return run_stream(ctx, s.params("model"), s.params("stream"), call.key, table_meta=meta)
+    if stage == "fuse":
+        return run_fuse(ctx, s.params("fuse"))
+    if stage == "mesh":
+        return run_mesh(ctx, s.params("mesh"))
+    if stage == "evaluate":
+        extra = {"weights": s.data["model"]["checkpoint"] or "fixed random weights (no checkpoint): "
+                 "the numbers only exercise the machinery", "model_preset": s.data["model"]["preset"],
+                 "policy": s.data["stream"]["policy"], "budget": s.data["stream"]["budget"]}
+        return run_evaluate(ctx, s.input_path, s.input_kind, s.params("decode"), s.params("evaluate"), extra)
+    raise ValueError(f"unknown stage {stage!r}")
+
+
+class Executor:
+    """Runs the stages of jobs. Subclasses override what differs; the defaults are the local behaviour."""
+
+    name = "local"
+
+    def check(self, spec: JobSpec) -> None:
+        """Raise BackendError when this backend cannot run `spec` (called before a job is queued or run)."""
+
+    def stream_device(self, spec: JobSpec) -> str:
+        """The device the stream stage will run on (part of its stage key): resolved where it runs."""
+        from ghost_pipe.stages.stream import resolve_device
+        return resolve_device(spec.data["model"]["device"])
+
+    def run_stage(self, call: StageCall, ctx: StageContext) -> dict[str, Any]:
+        """Run `call` to completion and return its summary; StageError, StopRequested, KeyboardInterrupt and
+        JobSpecError propagate as from a local call."""
+        raise NotImplementedError
+
+    def live_progress(self, run_dir: Path) -> dict[str, Any]:
+        """Live numbers of a stage running elsewhere, for the job's heartbeat ({} when the runner has them)."""
+        return {}
+
+    def default_parallel(self) -> int:
+        """How many jobs a worker runs at once by default."""
+        return 1
+
+    def interrupt(self) -> None:
+        """Ask running stages to stop as at Ctrl-C (their jobs end `interrupted`, resumable)."""
+
+    def close(self) -> None:
+        """Release what the executor holds (a Ray connection it made)."""
+
+    def __enter__(self) -> "Executor":
+        return self
+
+    def __exit__(self, *exc: object) -> None:
+        self.close()
+
+
+def make_executor(backend: str = "local", *, address: str | None = None, **options: Any) -> Executor:
+    """An executor by name. `address` (ray only): a cluster address, "auto", or None (RAY_ADDRESS, a running
+    local cluster, else a new local instance)."""
+    if backend == "local":
+        if address:
+            raise BackendError("--address is for --backend ray; the local backend runs in this process")
+        from ghost_pipe.jobs.backends.local import LocalExecutor
+        return LocalExecutor()
+    if backend == "ray":
+        from ghost_pipe.jobs.backends.ray_backend import RayExecutor
+        return RayExecutor(address=address, **options)
+    raise BackendError(f"unknown backend {backend!r}; known: {', '.join(BACKENDS)}")
+
+
+__all__ = ["BACKENDS", "BackendError", "Executor", "RAY_MISSING", "StageCall", "describe_resources",
+           "execute_stage", "make_executor", "stage_resources"]

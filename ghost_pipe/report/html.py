@@ -1,0 +1,169 @@
+"""index.html of a run report: one self-contained page (inline CSS, no scripts, no network) that references
+only the PNG files beside it, by relative name."""
+
+from __future__ import annotations
+
+import json
+import time
+from dataclasses import dataclass
+from html import escape
+from typing import Any
+
+from ghost_pipe.report.data import RunData
+
+CSS = """
+body { font: 14px/1.45 system-ui, -apple-system, "Segoe UI", sans-serif; margin: 0 auto; max-width: 1100px;
+       padding: 0 24px 48px; color: #222; }
+h1 { margin: 24px 0 4px; } h2 { margin-top: 36px; border-bottom: 1px solid #ddd; padding-bottom: 4px; }
+.sub { color: #666; margin: 0 0 16px; }
+.warn { background: #fff4e5; border-left: 4px solid #f0a020; padding: 8px 12px; margin: 12px 0; }
+.skip { background: #f4f4f4; border-left: 4px solid #aaa; padding: 8px 12px; color: #555; }
+.fail { background: #fdecea; border-left: 4px solid #d9534f; padding: 8px 12px; }
+figure { margin: 16px 0 28px; } figure img { max-width: 100%; border: 1px solid #eee; }
+figcaption { color: #444; font-size: 13px; margin-top: 4px; }
+table { border-collapse: collapse; margin: 8px 0 16px; font-size: 13px; }
+td, th { border: 1px solid #ddd; padding: 3px 8px; text-align: left; vertical-align: top; }
+th { background: #f6f6f6; } td.num { text-align: right; font-variant-numeric: tabular-nums; }
+code, pre { font: 12px ui-monospace, SFMono-Regular, Menlo, monospace; }
+pre { background: #f8f8f8; padding: 10px; overflow-x: auto; }
+nav a { margin-right: 14px; }
+"""
+
+
+@dataclass
+class FigureEntry:
+    """One figure of the report as the page shows it: a PNG file, or why there is none."""
+
+    name: str
+    section: str
+    title: str
+    file: str | None = None       # relative to the report folder
+    caption: str = ""
+    skipped: str | None = None    # no data for it in this run
+    failed: str | None = None     # drawing raised; the rest of the report is still written
+
+
+SECTIONS = (("memory", "Memory and time"), ("retention", "What the cache kept"),
+            ("importance", "Where the model looked"), ("geometry", "Camera and depth"))
+
+
+def _fmt(value: Any) -> str:
+    if isinstance(value, bool):
+        return str(value).lower()
+    if isinstance(value, float):
+        return f"{value:.6g}"
+    if isinstance(value, int):
+        return f"{value:,}"
+    if isinstance(value, (list, dict)):
+        text = json.dumps(value, separators=(", ", ": "), default=str)
+        return f"<code>{escape(text if len(text) < 300 else text[:300] + ' ...')}</code>"
+    return escape(str(value))
+
+
+def _table(rows: list[tuple[str, Any]], header: tuple[str, str] | None = None) -> str:
+    out = ["<table>"]
+    if header:
+        out.append(f"<tr><th>{escape(header[0])}</th><th>{escape(header[1])}</th></tr>")
+    for key, value in rows:
+        cls = ' class="num"' if isinstance(value, (int, float)) and not isinstance(value, bool) else ""
+        out.append(f"<tr><th>{escape(str(key))}</th><td{cls}>{_fmt(value)}</td></tr>")
+    out.append("</table>")
+    return "\n".join(out)
+
+
+def _summary(run: RunData) -> list[tuple[str, Any]]:
+    job, stream = run.job, run.stream
+    s = (run.manifests.get("stream") or {}).get("summary") or {}
+    model = job.get("model", {})
+    st = job.get("stream", {})
+    kv = stream["kv_bytes"]
+    rows: list[tuple[str, Any]] = [
+        ("frames streamed", run.num_frames),
+        ("resolution", f"{int(stream['width_px'][0])} x {int(stream['height_px'][0])}"),
+        ("model", f"{model.get('preset', '?')} " + (f"from {model['checkpoint']}" if model.get("checkpoint")
+                                                    else "with fixed random weights (untrained)")),
+        ("eviction policy", st.get("policy", run.stream_meta.get("policy", "?"))),
+        ("KV budget (positions, all layers)", int(st.get("budget", 0) or 0) or "none (full cache)"),
+        ("allocation", st.get("allocation") or "policy default"),
+        ("camera-head cache", f"anchor + newest {st['camera_frames']} frames" if st.get("camera_frames") else "full"),
+        ("device", run.stream_meta.get("device", "?")),
+        ("peak / final KV", f"{kv.max() / 2 ** 20:.2f} / {kv[-1] / 2 ** 20:.2f} MiB"),
+    ]
+    if s.get("model_fps"):
+        rows.append(("model frames/s (last session)", s["model_fps"]))
+    if run.state.get("state"):
+        rows.append(("job state", run.state["state"]))
+    return rows
+
+
+def _metrics(run: RunData) -> str:
+    m = run.metrics
+    if not m:
+        return '<p class="skip">Not evaluated: no metrics.json (the input has no ground truth, or the evaluate ' \
+               'stage has not run).</p>'
+    parts = []
+    if not run.trained:
+        parts.append('<p class="warn">Fixed random weights: these numbers exercise the machinery; they are not a '
+                     'reconstruction quality.</p>')
+    scalars = [(k, v) for k, v in m.items() if not isinstance(v, dict)]
+    for key in ("reconstruction", "depth"):
+        if isinstance(m.get(key), dict):
+            parts.append(f"<h3>{escape(key)}</h3>" + _table(list(m[key].items())))
+    for key, value in m.items():
+        if isinstance(value, dict) and key not in ("reconstruction", "depth"):
+            parts.append(f"<h3>{escape(key)}</h3>" + _table(list(value.items())))
+    if scalars:
+        parts.append("<h3>run</h3>" + _table(scalars))
+    return "\n".join(parts)
+
+
+def _parameters(run: RunData) -> str:
+    parts = []
+    for section, values in run.job.items():
+        if not isinstance(values, dict):
+            continue
+        flat: list[tuple[str, Any]] = []
+        for k, v in values.items():
+            if isinstance(v, dict):
+                flat += [(f"{k}.{kk}", vv) for kk, vv in v.items()] or [(k, "{}")]
+            else:
+                flat.append((k, v))
+        parts.append(f"<h3>[{escape(section)}]</h3>" + _table(flat))
+    timings = [(stage, f"{m.get('seconds', 0):.1f} s") for stage, m in run.manifests.items() if "seconds" in m]
+    if timings:
+        parts.append("<h3>stage wall times (last run of each)</h3>" + _table(timings))
+    if run.job_text:
+        parts.append(f"<details><summary>job.toml</summary><pre>{escape(run.job_text)}</pre></details>")
+    return "\n".join(parts)
+
+
+def _figure(entry: FigureEntry) -> str:
+    head = f"<h3>{escape(entry.title)}</h3>"
+    if entry.failed:
+        return head + f'<p class="fail">This figure could not be drawn: {escape(entry.failed)}</p>'
+    if entry.skipped:
+        return head + f'<p class="skip">Not shown: {escape(entry.skipped)}</p>'
+    return (head + f'<figure><img src="{escape(entry.file)}" alt="{escape(entry.title)}">'
+            f"<figcaption>{escape(entry.caption)}</figcaption></figure>")
+
+
+def render(run: RunData, entries: list[FigureEntry]) -> str:
+    name = run.job.get("job", {}).get("name") or run.run_dir.name
+    nav = " ".join(f'<a href="#{key}">{escape(title)}</a>' for key, title in SECTIONS)
+    nav += ' <a href="#metrics">Metrics</a> <a href="#parameters">Parameters</a>'
+    body = [f"<h1>Run report: {escape(name)}</h1>",
+            f'<p class="sub">{escape(str(run.run_dir))} &middot; generated '
+            f'{escape(time.strftime("%Y-%m-%d %H:%M:%S"))} by <code>ghost-pipe report</code></p>']
+    if not run.trained:
+        body.append('<p class="warn">This run used fixed random weights (no checkpoint): depth, poses and '
+                    'metrics mean nothing; memory, retention and timing are real.</p>')
+    body.append(f"<nav>{nav}</nav>")
+    body.append("<h2>Summary</h2>" + _table(_summary(run)))
+    for key, title in SECTIONS:
+        body.append(f'<h2 id="{key}">{escape(title)}</h2>')
+        body += [_figure(e) for e in entries if e.section == key]
+    body.append('<h2 id="metrics">Metrics</h2>' + _metrics(run))
+    body.append('<h2 id="parameters">Parameters</h2>' + _parameters(run))
+    return ("<!DOCTYPE html>\n<html lang=\"en\">\n<head>\n<meta charset=\"utf-8\">\n"
+            f"<title>ghost-pipe report: {escape(name)}</title>\n<style>{CSS}</style>\n</head>\n<body>\n"
+            + "\n".join(body) + "\n</body>\n</html>\n")
