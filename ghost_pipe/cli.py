@@ -177,7 +177,8 @@ class ConfigError(click.ClickException):
 
 def _root_option(func):
     return click.option("--root", type=click.Path(file_okay=False, path_type=str), default=None,
-                        help="Run root holding one folder per job [default: $GHOST_PIPE_ROOT or ./outputs].")(func)
+                        help="Run root holding one folder per job [default: a job file's [job] root, else "
+                             "$GHOST_PIPE_ROOT, else ./outputs].")(func)
 
 
 def _root(root: str | None, spec=None):

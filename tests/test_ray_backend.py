@@ -177,3 +177,38 @@ def test_device_auto_is_resolved_inside_the_gpu_task(ray_cluster, tmp_path):
     from ghost_pipe.jobs.backends.ray_backend import RayExecutor
     spec = load_job(write_job(tmp_path / "a.toml", job_dict("a", BUILDING, model={"device": "auto"})))
     assert RayExecutor().stream_device(spec) == "cpu"
+
+
+def test_a_running_ray_job_shows_in_status_and_cancels(ray_cluster, tmp_path):
+    """status while the stream task runs: running, backend ray, the node; `cancel` reaches the task through
+    the shared run folder and the job ends cancelled (resumable)."""
+    import shutil
+    import threading
+    import time
+
+    from ghost_pipe.jobs.backends.ray_backend import RayExecutor
+    from ghost_pipe.jobs.queue import cancel, job_status, run_worker
+    images = tmp_path / "long"
+    images.mkdir()
+    originals = sorted(BUILDING.glob("*.jpg"))
+    for i in range(40):                                      # long enough to be caught running
+        shutil.copy(originals[i % len(originals)], images / f"{i:03d}.jpg")
+    root = tmp_path / "shared"
+    job = write_job(tmp_path / "long.toml", job_dict("long", images))
+    assert cli("submit", str(job), "--backend", "ray", "--root", str(root)).exit_code == 0
+    executor, counts = RayExecutor(), {}
+    worker = threading.Thread(target=lambda: counts.update(run_worker(root, executor=executor, log=lambda m: None)))
+    worker.start()
+    run_dir = root / "long"
+    deadline = time.time() + 60
+    while not _events(run_dir, "snapshot") and time.time() < deadline:
+        time.sleep(0.05)
+    live = executor.live_progress(run_dir)
+    row = job_status(run_dir)
+    assert "cancel requested" in cancel(root, "long")
+    worker.join(60)
+    assert row["state"] == "running" and row["backend"] == "ray" and row["stage"] == "stream", row
+    assert live["stage"] == "stream" and live["node"] and live["attempt"] == 0
+    assert counts == {"done": 0, "failed": 0, "cancelled": 1}
+    assert job_status(run_dir)["state"] == "cancelled" and _events(run_dir, "job_cancelled")
+    assert len(_events(run_dir, "chunk_done")) < 20

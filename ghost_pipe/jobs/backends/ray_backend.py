@@ -85,9 +85,11 @@ def _one_line(exc: BaseException) -> str:
 class _ProgressFile:
     """`progress.json` of a stage running in a task: written every few seconds, removed at the end."""
 
-    def __init__(self, run_dir: Path, stage: str, attempt: int) -> None:
+    def __init__(self, run_dir: Path, stage: str, attempt: int, token: str) -> None:
         self.path = run_dir / PROGRESS_FILE
-        self.base = {"stage": stage, "attempt": attempt, "node": socket.gethostname(), "task_pid": os.getpid()}
+        self.token = token
+        self.base = {"stage": stage, "attempt": attempt, "node": socket.gethostname(), "task_pid": os.getpid(),
+                     "token": token}
         self._origin: tuple[float, int] | None = None
         self._last = 0.0
         self._write({})
@@ -112,7 +114,13 @@ class _ProgressFile:
                      "eta_s": round(eta, 1) if eta else None})
 
     def clear(self) -> None:
-        self.path.unlink(missing_ok=True)
+        """Remove the file if it is still this task's (a successor's is left alone)."""
+        import json
+        try:
+            if json.loads(self.path.read_text()).get("token") == self.token:
+                self.path.unlink(missing_ok=True)
+        except (OSError, ValueError):
+            pass
 
 
 class _Fence:
@@ -166,7 +174,7 @@ def run_stage_task(call: StageCall, attempt: int, fault: str, token: str = "") -
 
     events.emit("task_start", stage=call.stage, attempt=attempt, node=socket.gethostname(), pid=os.getpid(),
                 resources=stage_resources(call.spec, call.stage))
-    progress = _ProgressFile(run_dir, call.stage, attempt)
+    progress = _ProgressFile(run_dir, call.stage, attempt, token)
     fence = _Fence(run_dir, token)
     ctx = StageContext(run_dir, emit=emit, stop_requested=lambda: cancel_requested(run_dir) or fence.superseded(),
                        show_progress=False, on_progress=progress.update, warn=warn)
@@ -323,8 +331,9 @@ class RayExecutor(Executor):
             except retryable as exc:
                 reason = _one_line(exc)
                 if attempt >= self.max_retries:
-                    raise StageError(f"the {call.stage} task died {attempt + 1} times (max_retries "
-                                     f"{self.max_retries}); last: {reason}") from None
+                    times = f"{attempt + 1} time{'s' if attempt else ''}"
+                    raise StageError(f"the {call.stage} task died {times} (max_retries {self.max_retries}); "
+                                     f"last: {reason}") from None
                 attempt += 1
                 total = int(read_state(run_dir).get("retries") or 0) + 1
                 write_state(run_dir, retries=total, last_retry={"stage": call.stage, "reason": reason,
