@@ -43,13 +43,13 @@ import os
 import re
 import sys
 import time
-import tomllib
 from collections.abc import Callable
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
-from ghost_pipe.jobs.spec import JobSpec, JobSpecError, check_budget, known_policies, parse
+from ghost_pipe.jobs.spec import (JobSpec, JobSpecError, check_budget, known_policies, parse,
+                                 read_toml_with_includes)
 
 BENCH_KEYS = ("name", "description", "dataset", "root", "sequences", "budgets", "policies")
 METHOD_KEYS = ("policy", "label", "allocation", "budgets", "camera_frames", "params", "sweep")
@@ -109,31 +109,6 @@ class Matrix:
 
 # ---- reading ---------------------------------------------------------------------------------------------
 
-def _merge(base: dict, top: dict) -> dict:
-    out = dict(base)
-    for key, value in top.items():
-        out[key] = _merge(out[key], value) if isinstance(value, dict) and isinstance(out.get(key), dict) else value
-    return out
-
-
-def _read(path: Path, origin: str, seen: tuple[Path, ...] = ()) -> dict:
-    if path in seen:
-        raise MatrixError(f"{origin}: include cycle ({' -> '.join(str(p) for p in seen + (path,))})")
-    if not path.is_file():
-        raise MatrixError(f"{path}: matrix file not found" if not seen else f"{origin}: included file {path} not found")
-    try:
-        data = tomllib.loads(path.read_text(encoding="utf-8"))
-    except (tomllib.TOMLDecodeError, UnicodeDecodeError) as exc:
-        raise MatrixError(f"{path}: not valid TOML ({exc})") from None
-    includes = data.pop("include", [])
-    if isinstance(includes, str):
-        includes = [includes]
-    if not isinstance(includes, list) or not all(isinstance(i, str) for i in includes):
-        raise MatrixError(f"{path}: include must be a path or a list of paths")
-    merged: dict = {}
-    for inc in includes:
-        merged = _merge(merged, _read((path.parent / inc).resolve(), origin, seen + (path,)))
-    return _merge(merged, data)
 
 
 def _expand(value: Any, where: str, origin: str) -> Any:
@@ -315,7 +290,7 @@ def load_matrix(path: str | Path) -> Matrix:
 
     path = Path(path).resolve()
     origin = str(path)
-    data = _expand(_read(path, origin), "", origin)
+    data = _expand(read_toml_with_includes(path, MatrixError, "matrix file"), "", origin)
     for section in data:
         if section not in ("bench", "methods", *JOB_SECTIONS):
             hint = " (set per cell from [bench] and [methods])" if section in ("job", "input") else ""

@@ -57,34 +57,39 @@ def known_policies() -> tuple[str, ...]:
     return KNOWN_POLICIES
 
 
-def _merge(base: dict, top: dict) -> dict:
+def merge_tables(base: dict, top: dict) -> dict:
+    """`top` over `base`, tables merged key by key (how `include` files combine)."""
     out = dict(base)
     for key, value in top.items():
         if isinstance(value, dict) and isinstance(out.get(key), dict):
-            out[key] = _merge(out[key], value)
+            out[key] = merge_tables(out[key], value)
         else:
             out[key] = value
     return out
 
 
-def _read(path: Path, seen: tuple[Path, ...] = ()) -> dict:
+def read_toml_with_includes(path: Path, error: type[ValueError] = JobSpecError, what: str = "job file",
+                            seen: tuple[Path, ...] = ()) -> dict:
+    """A TOML file with its `include = [...]` files merged first, in order (paths relative to the file).
+    Job files and bench matrix files share this; `error` is the caller's one-line error class."""
     if path in seen:
-        raise JobSpecError(f"{path}: include cycle ({' -> '.join(str(p) for p in seen + (path,))})")
+        raise error(f"{seen[0]}: include cycle ({' -> '.join(str(p) for p in seen + (path,))})")
     if not path.is_file():
-        raise JobSpecError(f"{path}: job file not found" if not seen else f"{path}: included file not found")
+        raise error(f"{path}: {what} not found" if not seen else f"{seen[0]}: included file {path} not found")
     try:
         data = tomllib.loads(path.read_text(encoding="utf-8"))
     except (tomllib.TOMLDecodeError, UnicodeDecodeError) as exc:
-        raise JobSpecError(f"{path}: not valid TOML ({exc})") from None
+        raise error(f"{path}: not valid TOML ({exc})") from None
     includes = data.pop("include", [])
     if isinstance(includes, str):
         includes = [includes]
     if not isinstance(includes, list) or not all(isinstance(i, str) for i in includes):
-        raise JobSpecError(f"{path}: include must be a path or a list of paths")
+        raise error(f"{path}: include must be a path or a list of paths")
     merged: dict = {}
     for inc in includes:
-        merged = _merge(merged, _read((path.parent / inc).resolve(), seen + (path,)))
-    return _merge(merged, data)
+        merged = merge_tables(merged, read_toml_with_includes((path.parent / inc).resolve(), error, what,
+                                                              seen + (path,)))
+    return merge_tables(merged, data)
 
 
 def _check_types(data: dict, origin: str) -> dict:
@@ -115,7 +120,7 @@ def _check_types(data: dict, origin: str) -> dict:
             elif isinstance(want, str) and not isinstance(value, str):
                 raise JobSpecError(f"{origin}: [{section}] {key} must be a string, got {value!r}")
             out.setdefault(section, {})[key] = value
-    return _merge(base, out)
+    return merge_tables(base, out)
 
 
 @dataclass
@@ -200,7 +205,7 @@ def parse(data: dict, origin: str, base_dir: Path, default_name: str = "") -> Jo
 def load_job(path: str | Path) -> JobSpec:
     """Read, merge includes, validate and resolve a job file."""
     path = Path(path).resolve()
-    return parse(_read(path), str(path), path.parent, default_name=path.stem)
+    return parse(read_toml_with_includes(path), str(path), path.parent, default_name=path.stem)
 
 
 def check_budget(spec: JobSpec, height: int, width: int) -> None:
