@@ -66,13 +66,7 @@ class SevenScenesSequence(IndexedFrameSource):
         path = self.seq_dir / "intrinsics.txt"
         if not path.exists():
             return SEVEN_SCENES_INTRINSIC.copy()
-        try:
-            matrix = np.loadtxt(path, dtype=np.float64)
-        except ValueError as error:
-            raise DatasetError(path, f"cannot parse intrinsics ({error})") from None
-        if matrix.shape != (3, 3):
-            raise DatasetError(path, f"expected a 3 x 3 intrinsic matrix, got shape {matrix.shape}")
-        return matrix
+        return read_text_matrix(path, (3, 3), "intrinsics", "intrinsic matrix")
 
     def _load(self, index: int, source_index: int) -> Frame:
         stem = self.seq_dir / f"frame-{source_index:06d}"
@@ -96,16 +90,22 @@ class SevenScenesSequence(IndexedFrameSource):
         return read_ply(path)["points"] if path.exists() else None
 
 
+def read_text_matrix(path: Path, shape: tuple[int, int], what: str, noun: str) -> np.ndarray:
+    """A whitespace-separated matrix text file of exactly `shape`, as float64; DatasetError otherwise."""
+    try:
+        matrix = np.loadtxt(path, dtype=np.float64)
+    except ValueError as error:
+        raise DatasetError(path, f"cannot parse {what} ({error})") from None
+    if matrix.shape != shape:
+        raise DatasetError(path, f"expected a {shape[0]} x {shape[1]} {noun}, got shape {matrix.shape}")
+    return matrix
+
+
 def read_pose_matrix(path: Path) -> np.ndarray:
     """A 4 x 4 pose text file (whitespace-separated) as float64."""
     if not path.is_file():
         raise DatasetError(path, "pose file is missing")
-    try:
-        pose = np.loadtxt(path, dtype=np.float64)
-    except ValueError as error:
-        raise DatasetError(path, f"cannot parse pose ({error})") from None
-    if pose.shape != (4, 4):
-        raise DatasetError(path, f"expected a 4 x 4 pose, got shape {pose.shape}")
+    pose = read_text_matrix(path, (4, 4), "pose", "pose")
     if not np.isfinite(pose).all():
         raise DatasetError(path, "pose contains non-finite values")
     return pose
