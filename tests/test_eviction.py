@@ -38,6 +38,8 @@ def test_invariants_under_eviction_every_frame(tiny_model, frames, policy):
         for layer in state.cache.layers:
             fi, ti = layer.frame_index, layer.token_index
             assert layer.length <= layer.budget, f"{policy} layer {layer.layer} holds {layer.length} > {layer.budget}"
+            if policy != "keysim":   # fixed budgets: buffers are allocated at the budget, never doubled past it
+                assert layer.capacity == layer.budget
             rows = fi if fi.ndim == 2 else fi[None]
             trows = ti if ti.ndim == 2 else ti[None]
             for fr, tr in zip(rows, trows):

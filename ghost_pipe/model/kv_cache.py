@@ -134,8 +134,13 @@ class LayerKVCache:
     def _reserve(self, needed: int, like: torch.Tensor) -> None:
         if self._k is not None and needed <= self.capacity:
             return
-        # Geometric growth: amortised O(1) per appended position, never a per-step copy of the whole cache.
-        new_cap = max(needed, self.initial_capacity, 2 * self.capacity)
+        if self.budget is not None:
+            # Bounded: allocate the budget itself (the store never holds more after an append), not a
+            # doubling that could reserve up to twice the memory the budget promises.
+            new_cap = max(needed, self.budget, self.initial_capacity)
+        else:
+            # Geometric growth: amortised O(1) per appended position, never a per-step copy of the whole cache.
+            new_cap = max(needed, self.initial_capacity, 2 * self.capacity)
         shape = (1, self.num_heads, new_cap, self.head_dim)
         idx_shape = (self.num_heads, new_cap) if self.per_head else (new_cap,)
         k = torch.empty(shape, dtype=like.dtype, device=like.device)
