@@ -405,7 +405,7 @@ def export_cmd(job: str, fmt: str, out_dir: str | None, root: str | None) -> Non
 @main.command("train-demo-model")
 @click.option("--out", "out_dir", required=True, type=click.Path(file_okay=False),
               help="Output folder: model.safetensors, model_card.{md,json}, checkpoints/, events.jsonl.")
-@click.option("--preset", default="small", show_default=True, help="Model size to train (small: the demo model).")
+@click.option("--preset", default="demo", show_default=True, help="Model size to train (demo: the built-in model).")
 @click.option("--steps", type=click.IntRange(min=1), default=None,
               help="Schedule length in optimizer steps (default: fitted to --minutes from a measured step time).")
 @click.option("--minutes", type=click.FloatRange(min=0, min_open=True), default=None,
@@ -417,6 +417,16 @@ def export_cmd(job: str, fmt: str, out_dir: str | None, root: str | None) -> Non
 @click.option("--lr", type=click.FloatRange(min=0, min_open=True), default=3e-4, show_default=True,
               help="Peak learning rate (AdamW, warmup then cosine).")
 @click.option("--seed", type=int, default=0, show_default=True, help="Fixes the initialisation and the training clips.")
+@click.option("--pool-size", type=click.IntRange(min=0), default=0, show_default=True,
+              help="Clips rendered once into a pool and drawn from (0: a fresh clip every step).")
+@click.option("--pool-dir", type=click.Path(file_okay=False), default=None,
+              help="Where the clip pool is kept [OUT/pool]; runs with the same seed and size can share one.")
+@click.option("--layer-scale", type=click.FloatRange(min=0, min_open=True), default=0.01, show_default=True,
+              help="LayerScale initial value (1.0 learns faster on the shallow demo stacks).")
+@click.option("--ramp-steps", type=click.IntRange(min=0), default=0, show_default=True,
+              help="Steps over which the camera and point losses ramp in (depth first); 0: all from the start.")
+@click.option("--eval-every", type=click.IntRange(min=0), default=0, show_default=True,
+              help="Held-out metrics every N steps into events.jsonl (the learning curve); 0: only at the end.")
 @click.option("--resume", is_flag=True, help="Continue the run in --out from its latest valid checkpoint, with its recipe.")
 @click.option("--checkpoint-minutes", type=click.FloatRange(min=0), default=5.0, show_default=True,
               help="Minutes between checkpoints (0: after every step); one is always written at the end.")
@@ -425,7 +435,8 @@ def export_cmd(job: str, fmt: str, out_dir: str | None, root: str | None) -> Non
 @click.option("--device", default=None, help="cuda or cpu (default: cuda when available).")
 @click.pass_context
 def train_demo_model_cmd(ctx: click.Context, out_dir: str, preset: str, steps: int | None, minutes: float | None,
-                         frames: int, height: int, width: int, batch: int, lr: float, seed: int, resume: bool,
+                         frames: int, height: int, width: int, batch: int, lr: float, seed: int, pool_size: int,
+                         pool_dir: str | None, layer_scale: float, ramp_steps: int, eval_every: int, resume: bool,
                          checkpoint_minutes: float, eval_clips: int, device: str | None) -> None:
     """Train the small demo model from scratch on synthetic clips made on the fly; write its weights and a
     model card with held-out metrics against the trivial baselines."""
@@ -434,13 +445,14 @@ def train_demo_model_cmd(ctx: click.Context, out_dir: str, preset: str, steps: i
     from ghost_pipe.training import TrainConfig, TrainConfigError, TrainingError, train
 
     recipe = {"preset": preset, "steps": steps, "frames": frames, "height": height, "width": width, "batch": batch,
-              "lr": lr, "seed": seed}
+              "lr": lr, "seed": seed, "pool_size": pool_size, "layer_scale": layer_scale, "ramp_steps": ramp_steps}
     explicit = {k: v for k, v in recipe.items() if ctx.get_parameter_source(k) is not ParameterSource.DEFAULT}
     if not resume and steps is None and minutes is None:
         raise click.UsageError("give --steps N, --minutes M, or both")
     try:
         result = train(out_dir, None if resume else TrainConfig(**recipe), resume=resume, explicit=explicit,
-                       minutes=minutes, checkpoint_minutes=checkpoint_minutes, device=device, eval_clips=eval_clips)
+                       minutes=minutes, checkpoint_minutes=checkpoint_minutes, device=device, eval_clips=eval_clips,
+                       pool_dir=pool_dir, eval_every=eval_every)
     except TrainConfigError as exc:
         raise click.UsageError(str(exc)) from exc
     except TrainingError as exc:

@@ -59,10 +59,10 @@ def pooled_confidence(conf: torch.Tensor, grid_h: int, grid_w: int) -> torch.Ten
     return F.adaptive_avg_pool2d(c01[None, None], (grid_h, grid_w)).reshape(-1)
 
 
-def compute_frame_signals(out, prev_pose_enc: torch.Tensor | None, patch_size: int = 14) -> FrameSignals:
-    """All five signals of one frame from its StepOutput."""
+def compute_frame_signals(out, prev_pose_enc: torch.Tensor | None) -> FrameSignals:
+    """All five signals of one frame from its StepOutput (token grid from its patch size)."""
     H, W = out.depth.shape
-    gh, gw = H // patch_size, W // patch_size
+    gh, gw = H // out.patch_size, W // out.patch_size
     return FrameSignals(
         s_cam=pose_change(out.pose_enc, prev_pose_enc),
         s_geo=depth_gradient_variance(out.depth),

@@ -1,7 +1,7 @@
 """`ghost-pipe demo`: the whole product on a fresh machine in minutes, on a CPU, with nothing to download.
 
-A synthetic room with exact ground truth (and its MP4) -> the pipeline with the built-in small model and
-GHOST at a budget that evicts for most of the video -> metrics against the ground truth -> the run report
+A synthetic room with exact ground truth (and its MP4) -> the pipeline with the built-in `demo` model (weights
+trained on synthetic rooms, shipped in ghost_pipe/weights/) and GHOST at a budget that evicts for most of the video -> metrics against the ground truth -> the run report
 (`report/index.html`) -> a short summary.
 With `checkpoint` and `video`, the same path runs the official model on a real video (no ground truth).
 """
@@ -20,7 +20,7 @@ from ghost_pipe.jobs.spec import load_job
 
 DEMO_FRAMES = 240
 SCENE_SIZE = (336, 252)         # rendered frames (4:3); decode brings them to the model width below
-CPU_WIDTH = 252                 # 252 x 196: 18 x 14 patches, 257 tokens per frame
+CPU_WIDTH = 126                 # 126 x 98, the demo model's training size: 18 x 14 patches of 7 px, 257 tokens
 BUDGET_FRAMES_PER_LAYER = 12    # GHOST keeps ~12 frames' tokens per layer: eviction from frame 12 on
 
 
@@ -36,7 +36,10 @@ def demo_job(out: Path, frames: int, checkpoint: Path | None, video: Path | None
     """The job spec (as a TOML-ready dict) the demo runs."""
     from ghost_pipe.model import get_config
 
-    preset = "vggt-1b" if checkpoint else "small"
+    from ghost_pipe.model.builtin import builtin_weights
+
+    preset = "vggt-1b" if checkpoint else "demo"
+    trained = bool(checkpoint) or builtin_weights(preset) is not None
     width = width or (518 if checkpoint else CPU_WIDTH)
     cfg = get_config(preset)
     height = round(width * 3 / 4 / 14) * 14          # 4:3 input, as the synthetic scene and most videos
@@ -51,7 +54,7 @@ def demo_job(out: Path, frames: int, checkpoint: Path | None, video: Path | None
         # Coarser voxels than the default keep the demo's cloud (and its evaluation) quick on a CPU.
         "fuse": {"voxel_fraction": 1 / 96},
         # Random weights give inconsistent depth that TSDF fusion cannot surface; Poisson meshes any cloud.
-        "mesh": {"method": "tsdf" if checkpoint else "poisson", "poisson_depth": 8},
+        "mesh": {"method": "tsdf" if trained else "poisson", "poisson_depth": 8},
         "evaluate": {"max_frames": 4},   # 4 frames spread over the video keep ICP and the metrics quick
     }
     return spec
@@ -99,6 +102,15 @@ def _scene_frames(scene_dir: Path) -> int:
         return 0
 
 
+def sum_params(cfg) -> int:
+    """Parameters of the preset's model (built on the meta device: no memory, no init)."""
+    import torch
+
+    from ghost_pipe.model import StreamVGGT
+    with torch.device("meta"):
+        return sum(p.numel() for p in StreamVGGT(cfg).parameters())
+
+
 def full_cache_bytes(kv_bytes_per_token_layer: int, tokens_per_frame: int, layers: int, frames: int) -> int:
     """KV bytes a full (StreamVGGT) cache would hold after `frames` frames, global layers only."""
     return kv_bytes_per_token_layer * tokens_per_frame * layers * frames
@@ -126,10 +138,18 @@ def summarise(run_dir: Path, summaries: dict, wall: float, checkpoint: Path | No
     if (run_dir / "metrics.json").is_file():
         metrics = json.loads((run_dir / "metrics.json").read_text())
     step_s = sum(table.column("step_ms").to_pylist()) / 1000.0
+    from ghost_pipe.model.builtin import builtin_weights
+    builtin = None if checkpoint else builtin_weights(preset)
+    if checkpoint:
+        model = f"{preset} from {checkpoint}"
+    elif builtin is not None:
+        model = (f"{preset}: the built-in {sum_params(cfg) / 1e6:.1f} M-parameter StreamVGGT trained on synthetic "
+                 f"rooms (model card: {builtin.parent / 'MODEL_CARD.md'}); for demos and tests, not real video")
+    else:
+        model = f"{preset} preset with FIXED RANDOM weights (untrained)"
     return {
-        "model": (f"{preset} from {checkpoint}" if checkpoint else
-                  f"{preset} preset with FIXED RANDOM weights (untrained)"),
-        "trained": bool(checkpoint),
+        "model": model,
+        "trained": bool(checkpoint) or builtin is not None,
         "frames": frames, "resolution": f"{width}x{height}", "wall_s": wall,
         "model_fps": frames / step_s if step_s else None, "pipeline_fps": frames / wall if wall else None,
         "kv_bytes_peak": max(kv), "kv_bytes_final": kv[-1], "kv_bytes_full_cache": full,

@@ -6,6 +6,7 @@ import torch
 from torch import nn
 
 from ghost_pipe.model.config import ModelConfig
+from ghost_pipe.model.conv_encoder import ConvEncoder
 from ghost_pipe.model.dinov2 import DinoV2
 from ghost_pipe.model.kv_cache import LayerKVCache
 from ghost_pipe.model.layers.block import Block
@@ -23,8 +24,9 @@ class Aggregator(nn.Module):
         # Slot 0 is for the first frame only, slot 1 for every later frame.
         self.camera_token = nn.Parameter(torch.zeros(1, 2, 1, d))
         self.register_token = nn.Parameter(torch.zeros(1, 2, cfg.num_registers, d))
-        self.patch_embed = DinoV2(d, cfg.dino_depth, cfg.dino_heads, cfg.patch_size, cfg.img_size,
-                                  cfg.mlp_ratio, num_registers=4)
+        self.patch_embed: nn.Module = (
+            ConvEncoder(d, cfg.patch_size) if cfg.encoder == "conv" else
+            DinoV2(d, cfg.dino_depth, cfg.dino_heads, cfg.patch_size, cfg.img_size, cfg.mlp_ratio, num_registers=4))
         self.frame_blocks = nn.ModuleList(
             Block(d, cfg.num_heads, cfg.mlp_ratio, qk_norm=True, init_values=0.01) for _ in range(cfg.depth))
         self.global_blocks = nn.ModuleList(
@@ -47,7 +49,7 @@ class Aggregator(nn.Module):
         first_frame: bool,
         keep_layers: set[int] | None = None,
     ) -> tuple[dict[int, torch.Tensor], torch.Tensor]:
-        """image [1, 3, H, W] in [0, 1] -> ({layer: tokens [1, P, 2*dim]}, dino patch tokens [1, N, dim]).
+        """image [1, 3, H, W] in [0, 1] -> ({layer: tokens [1, P, 2*dim]}, encoder patch tokens [1, N, dim]).
 
         `keep_layers` limits which layers' outputs are returned (the heads need four); None keeps all.
         """

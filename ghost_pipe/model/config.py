@@ -25,6 +25,9 @@ class ModelConfig:
     dpt_features: int = 256
     dpt_out_channels: tuple[int, int, int, int] = (256, 512, 1024, 1024)
     head_layers: tuple[int, int, int, int] = (4, 11, 17, 23)   # aggregator outputs fed to the DPT heads
+    # Patch encoder: "dinov2" (the official ViT) or "conv" (conv_encoder.py, for presets trained from scratch
+    # on a CPU); either gives the aggregator one layer-normed token per patch.
+    encoder: str = "dinov2"
 
     @property
     def head_dim(self) -> int:
@@ -43,6 +46,8 @@ class ModelConfig:
     def __post_init__(self) -> None:
         if self.embed_dim % self.num_heads or self.head_dim % 4:
             raise ValueError(f"embed_dim {self.embed_dim} / num_heads {self.num_heads} must give a head_dim divisible by 4 (2D RoPE)")
+        if self.encoder not in ("dinov2", "conv"):
+            raise ValueError(f"encoder {self.encoder!r} is not 'dinov2' or 'conv'")
         if max(self.head_layers) >= self.depth:
             raise ValueError(f"head_layers {self.head_layers} must be < depth {self.depth}")
 
@@ -54,6 +59,13 @@ PRESETS: dict[str, ModelConfig] = {
         embed_dim=192, depth=8, num_heads=4, dino_depth=4, dino_heads=4,
         camera_trunk_depth=2, camera_heads=4, dpt_features=64, dpt_out_channels=(48, 96, 192, 192),
         head_layers=(1, 3, 5, 7),
+    ),
+    # The built-in trained model (weights shipped in ghost_pipe/weights/): a narrower, shallower aggregator with
+    # 7-pixel patches (18 x 14 tokens at 126 x 98) behind a convolutional patch encoder (issue 12).
+    "demo": ModelConfig(
+        embed_dim=128, depth=6, num_heads=4, dino_depth=0, dino_heads=4, patch_size=7, encoder="conv",
+        camera_trunk_depth=1, camera_heads=4, dpt_features=48, dpt_out_channels=(32, 64, 128, 128),
+        head_layers=(1, 2, 4, 5),
     ),
     # For tests: seconds per hundred small frames on a CPU.
     "tiny": ModelConfig(

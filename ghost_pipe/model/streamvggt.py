@@ -28,8 +28,9 @@ class StepOutput:
     pose_enc: torch.Tensor       # [9] absT_quaR_FoV of the last camera iteration
     extrinsic: torch.Tensor      # [3, 4] camera-from-world
     intrinsic: torch.Tensor      # [3, 3] pixels
-    patch_tokens: torch.Tensor   # [N, dim] DINOv2 patch tokens (eviction signals use them; N = (H/14)(W/14))
+    patch_tokens: torch.Tensor   # [N, dim] patch-encoder tokens (eviction signals use them; N = (H/p)(W/p))
     frame_index: int
+    patch_size: int = 14         # p: the model's patch size (14 for vggt-1b; the token grid is (H/p, W/p))
 
 
 class StreamVGGT(nn.Module):
@@ -127,7 +128,7 @@ class StreamVGGT(nn.Module):
         out = StepOutput(
             depth=depth[0, ..., 0], depth_conf=depth_conf[0], points=points[0], points_conf=points_conf[0],
             pose_enc=pose_enc, extrinsic=extrinsic, intrinsic=intrinsic, patch_tokens=patch_tokens[0],
-            frame_index=t,
+            frame_index=t, patch_size=cfg.patch_size,
         )
         if policy is not None:
             policy.end_frame(state, out)

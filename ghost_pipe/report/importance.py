@@ -109,7 +109,7 @@ def token_importance(run: RunData) -> Plot:
     for i, u in enumerate(shown):
         rgb = load_rgb(run.image_path(u))
         h, w_px = rgb.shape[:2]
-        extent = (0, gw * 14, gh * 14, 0)
+        extent = (0, w_px, h, 0)             # the patch grid spans the model-resolution frame
         row = signals.patches[signals.row(u)]
         axes[i, 0].imshow(rgb)
         axes[i, 0].set_ylabel(f"frame {u}\nF/max F {f_norm[signals.row(u)]:.2f}")

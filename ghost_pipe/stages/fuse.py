@@ -26,6 +26,9 @@ _OFFSET = 1 << (_BITS - 1)
 
 @dataclass(frozen=True)
 class FuseParams:
+    # points: the point head's world points (as StreamVGGT's demo); depth: the depth head's map unprojected
+    # with the predicted camera (VGGT sec. 4.3 finds depth + camera more accurate than the point map).
+    source: str = "points"
     conf_filter: str = "percentile"   # percentile: drop each frame's lowest conf_percentile %; absolute: conf >= conf_threshold
     conf_percentile: float = 20.0     # VGGT maintainers' advice: drop the lowest ~20 % (vggt #74)
     conf_threshold: float = 1.5       # for "absolute" (confidences are 1 + exp(x) >= 1)
@@ -34,6 +37,8 @@ class FuseParams:
     merge_points: int = 4_000_000     # points gathered before a merge (bounds the working memory)
 
     def validate(self) -> None:
+        if self.source not in ("points", "depth"):
+            raise ValueError(f"[fuse] source must be 'points' or 'depth', got {self.source!r}")
         if self.conf_filter not in ("percentile", "absolute"):
             raise ValueError(f"[fuse] conf_filter must be 'percentile' or 'absolute', got {self.conf_filter!r}")
         if not 0 <= self.conf_percentile < 100:
@@ -97,6 +102,22 @@ def scene_scale(table) -> float:
     return float(np.median(table.column("depth_median").to_numpy()))
 
 
+def unproject_depth(depth: np.ndarray, cam_from_world: np.ndarray, intrinsic: np.ndarray) -> np.ndarray:
+    """World points [H*W, 3] of a z-depth map: X_cam = d K^-1 [u, v, 1] with integer pixel coordinates u, v
+    (VGGT's unprojection, and the synthetic renderer's rays, with the principal point at W/2, H/2), then
+    X = R^T (X_cam - t) for the camera-from-world [R | t]."""
+    depth = np.asarray(depth, dtype=np.float64)
+    h, w = depth.shape
+    k = np.asarray(intrinsic, dtype=np.float64)
+    u, v = np.meshgrid(np.arange(w, dtype=np.float64), np.arange(h, dtype=np.float64))
+    x = (u - k[0, 2]) / k[0, 0] * depth
+    y = (v - k[1, 2]) / k[1, 1] * depth
+    cam = np.stack([x, y, depth], axis=-1).reshape(-1, 3)
+    pose = np.asarray(cam_from_world, dtype=np.float64)
+    rotation, translation = pose[:3, :3], pose[:3, 3]
+    return (cam - translation) @ rotation
+
+
 def image_paths(run_dir) -> dict[int, str]:
     """frame_index -> decoded PNG (relative to the run folder)."""
     rows = pq.read_table(Path(run_dir) / FRAMES_TABLE, columns=["frame_index", "image_path"]).to_pylist()
@@ -140,8 +161,12 @@ def run_fuse(ctx: StageContext, p: FuseParams) -> dict:
             for r in chunk_rows:
                 ctx.check_stop()
                 i = r["row_in_chunk"]
-                points = np.asarray(arrays["points"][i], dtype=np.float64).reshape(-1, 3)
-                conf = np.asarray(arrays["points_conf"][i], dtype=np.float64).reshape(-1)
+                if p.source == "depth":
+                    points = unproject_depth(arrays["depth"][i], arrays["cam_from_world"][i], arrays["intrinsic"][i])
+                    conf = np.asarray(arrays["depth_conf"][i], dtype=np.float64).reshape(-1)
+                else:
+                    points = np.asarray(arrays["points"][i], dtype=np.float64).reshape(-1, 3)
+                    conf = np.asarray(arrays["points_conf"][i], dtype=np.float64).reshape(-1)
                 rgb = load_rgb(ctx.path(images[r["frame_index"]])).reshape(-1, 3).astype(np.float64)
                 mask, threshold = frame_mask(conf, p)
                 mask &= np.all(np.isfinite(points), axis=1)

@@ -55,7 +55,8 @@ KNOWN_POLICIES = ("full", "ghost", "keysim", "recent", "ghost-reference")
 @dataclass(frozen=True)
 class ModelParams:
     preset: str = "vggt-1b"
-    checkpoint: str = ""          # official checkpoints.pth / model.pt / .safetensors; "" = fixed random weights
+    checkpoint: str = ""          # official checkpoints.pth / model.pt / .safetensors; "" = the preset's shipped
+                                  # weights (demo) or, for a preset without any, fixed random weights
     device: str = "auto"          # auto = cuda, then mps, then cpu
     seed: int = 0                 # random-weight seed (only without a checkpoint)
     threads: int = 0              # CPU threads for torch; 0 = torch's default. Not part of the stage key:
@@ -96,8 +97,10 @@ def resolve_device(device: str) -> str:
 def load_model(m: ModelParams):
     """The model of a job; CheckpointError (wrong keys, unreadable file) becomes a one-line StageError."""
     from ghost_pipe.model import CheckpointError, load_streamvggt
+    from ghost_pipe.model.builtin import builtin_weights
     try:
-        return load_streamvggt(m.checkpoint or None, preset=m.preset, device=resolve_device(m.device), seed=m.seed)
+        path = m.checkpoint or builtin_weights(m.preset)
+        return load_streamvggt(path, preset=m.preset, device=resolve_device(m.device), seed=m.seed)
     except CheckpointError as exc:
         raise StageError(str(exc)) from None
 
@@ -170,8 +173,8 @@ def _frame_signals(state, out, prev_pose_enc: torch.Tensor | None) -> dict:
     else:
         sig = compute_frame_signals(out, prev_pose_enc)
     H, W = out.depth.shape
-    return {"frame_index": out.frame_index, "s_cam": sig.s_cam, "s_geo": sig.s_geo, "grid_h": H // 14,
-            "grid_w": W // 14, "s_sal": sig.s_sal.float().cpu().tolist(),
+    return {"frame_index": out.frame_index, "s_cam": sig.s_cam, "s_geo": sig.s_geo, "grid_h": H // out.patch_size,
+            "grid_w": W // out.patch_size, "s_sal": sig.s_sal.float().cpu().tolist(),
             "conf_depth": sig.conf_depth.float().cpu().tolist(), "conf_points": sig.conf_points.float().cpu().tolist()}
 
 

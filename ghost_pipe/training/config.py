@@ -42,6 +42,11 @@ class TrainConfig:
     depth_weight: float = 1.0
     points_weight: float = 1.0
     gradient_weight: float = 1.0        # the confidence-weighted image-gradient term of VGGT's depth/point loss
+    # Steps over which the camera and point terms ramp in linearly from 0 (depth first: issue 12's probes saw
+    # the full loss stall while depth alone moved); 0 = all terms from the start.
+    ramp_steps: int = 0
+    layer_scale: float = 0.01           # LayerScale start (init.py); 1.0 learns faster on shallow stacks
+    pool_size: int = 0                  # clips pre-rendered once (pool.py) and drawn from; 0: a fresh clip a step
 
     def __post_init__(self) -> None:
         try:
@@ -63,6 +68,9 @@ class TrainConfig:
              f"fov_range_deg {self.fov_range_deg} is not within (0, 180) degrees"),
             (self.alpha > 0, f"alpha {self.alpha} must be positive"),
             (self.grad_clip > 0, f"grad_clip {self.grad_clip} must be positive"),
+            (self.ramp_steps >= 0, f"ramp_steps {self.ramp_steps} < 0"),
+            (self.layer_scale > 0, f"layer_scale {self.layer_scale} must be positive"),
+            (self.pool_size >= 0, f"pool_size {self.pool_size} < 0"),
         ]
         for ok, message in checks:
             if not ok:

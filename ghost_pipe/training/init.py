@@ -11,6 +11,7 @@ import torch
 from torch import nn
 
 from ghost_pipe.model import StreamVGGT
+from ghost_pipe.model.dinov2 import DinoV2
 from ghost_pipe.model.layers.mlp import LayerScale
 
 LINEAR_STD = 0.02
@@ -22,8 +23,9 @@ TOKEN_STD = 1e-6        # VGGT's camera and register tokens
 POSE_PRIOR = (0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 1.0, 1.0, 1.0)
 
 
-def init_for_training(model: StreamVGGT, seed: int) -> None:
-    """Fill every parameter of `model` deterministically from `seed` (in module order)."""
+def init_for_training(model: StreamVGGT, seed: int, layer_scale: float = LAYER_SCALE) -> None:
+    """Fill every parameter of `model` deterministically from `seed` (in module order). `layer_scale`: the
+    LayerScale start (0.01 as VGGT; 1.0 learns about 3x faster per step on the shallow demo stacks)."""
     generator = torch.Generator().manual_seed(seed)
     with torch.no_grad():
         for module in model.modules():
@@ -36,16 +38,19 @@ def init_for_training(model: StreamVGGT, seed: int) -> None:
                 with torch.random.fork_rng(devices=[]):
                     torch.manual_seed(int(torch.randint(0, 2**62, (1,), generator=generator)))
                     module.reset_parameters()
-            elif isinstance(module, nn.LayerNorm) and module.elementwise_affine:
+            elif isinstance(module, (nn.LayerNorm, nn.GroupNorm)) and module.weight is not None:
                 module.weight.fill_(1.0)
                 module.bias.zero_()
             elif isinstance(module, LayerScale):
-                module.gamma.fill_(LAYER_SCALE)
+                module.gamma.fill_(layer_scale)
         agg = model.aggregator
-        for token in (agg.camera_token, agg.register_token, agg.patch_embed.cls_token, agg.patch_embed.register_tokens):
+        dino = agg.patch_embed if isinstance(agg.patch_embed, DinoV2) else None
+        tokens = [agg.camera_token, agg.register_token] + ([dino.cls_token, dino.register_tokens] if dino else [])
+        for token in tokens:
             token.copy_(TOKEN_STD * torch.randn(token.shape, generator=generator))
-        _trunc_normal(agg.patch_embed.pos_embed, LINEAR_STD, generator)
-        agg.patch_embed.mask_token.zero_()
+        if dino is not None:
+            _trunc_normal(dino.pos_embed, LINEAR_STD, generator)
+            dino.mask_token.zero_()
         head = model.camera_head
         head.empty_pose_tokens.zero_()
         prior = torch.tensor(POSE_PRIOR) / head.iterations

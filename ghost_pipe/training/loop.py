@@ -51,6 +51,7 @@ from ghost_pipe.training.evaluation import evaluate_held_out, mean_depth_map
 from ghost_pipe.training.init import init_for_training
 from ghost_pipe.training.losses import FOV_WEIGHT, LossWeights, clip_loss
 from ghost_pipe.training.model_card import held_out_summary, write_model_card
+from ghost_pipe.training.pool import ClipPool, build_pool
 from ghost_pipe.training.schedule import make_scheduler
 
 WEIGHTS_FILE = "model.safetensors"
@@ -80,13 +81,54 @@ class TrainResult:
 def build_training_model(cfg: TrainConfig) -> StreamVGGT:
     """The preset's architecture with the training initialisation (made on the CPU, so it is device-independent)."""
     model = build_model(cfg.preset, device="cpu")
-    init_for_training(model, cfg.seed)
+    init_for_training(model, cfg.seed, cfg.layer_scale)
     return model
 
 
-def loss_weights(cfg: TrainConfig) -> LossWeights:
-    return LossWeights(alpha=cfg.alpha, camera=cfg.camera_weight, depth=cfg.depth_weight, points=cfg.points_weight,
-                       gradient=cfg.gradient_weight)
+def loss_weights(cfg: TrainConfig, step: int | None = None) -> LossWeights:
+    """The loss weights at optimizer step `step` (None: after the ramp): camera and point terms ramp in
+    linearly over `cfg.ramp_steps`, so depth leads (issue 12)."""
+    ramp = 1.0 if not cfg.ramp_steps or step is None else min(1.0, step / cfg.ramp_steps)
+    return LossWeights(alpha=cfg.alpha, camera=cfg.camera_weight * ramp, depth=cfg.depth_weight,
+                       points=cfg.points_weight * ramp, gradient=cfg.gradient_weight)
+
+
+class ClipSource:
+    """Where a run's training clips come from: the pre-rendered pool (cfg.pool_size > 0) or the renderer."""
+
+    def __init__(self, cfg: TrainConfig, pool_dir: Path, device: torch.device, progress: bool = True) -> None:
+        self.cfg, self.device, self.pool = cfg, device, None
+        if cfg.pool_size:
+            bar = tqdm(total=cfg.pool_size, desc="clip pool", unit="clip", disable=None if progress else True)
+            try:
+                build_pool(pool_dir, cfg, cfg.pool_size, progress=bar.update)
+            finally:
+                bar.close()
+            self.pool = ClipPool(pool_dir, cfg, cfg.pool_size)
+
+    def train(self, step: int, item: int) -> TrainingClip:
+        if self.pool is not None:
+            return self.pool.draw(step, item, self.device)
+        return render_training_clip(train_clip_spec(self.cfg, step, item), self.cfg, self.device)
+
+    def calibration(self, index: int) -> TrainingClip:
+        if self.pool is not None:
+            return self.pool.clip(index % len(self.pool), self.device)
+        return render_training_clip(calibration_clip_spec(self.cfg, index), self.cfg, self.device)
+
+    def mean_depth(self, baseline_clips: int) -> tuple[torch.Tensor, int]:
+        """The training data's mean depth map and the number of clips it averages (the whole pool if any)."""
+        if self.pool is None:
+            n = max(1, baseline_clips)
+            return mean_depth_map(self.cfg, n, self.device), n
+        total = torch.zeros(self.cfg.height, self.cfg.width, dtype=torch.float64)
+        count = torch.zeros_like(total)
+        for clip in self.pool.clips:
+            depth = clip["depth"].double()
+            valid = torch.isfinite(depth) & (depth > 0)
+            total += torch.where(valid, depth, 0.0).sum(0)
+            count += valid.sum(0)
+        return (total / count.clamp(min=1)).float().to(self.device), len(self.pool)
 
 
 def make_optimizer(model: StreamVGGT, cfg: TrainConfig) -> torch.optim.AdamW:
@@ -120,7 +162,8 @@ def train_step(model: StreamVGGT, optimizer: torch.optim.Optimizer, clips: list[
     return {**total, "grad_norm": float(grad_norm)}
 
 
-def measure_step_seconds(model: StreamVGGT, cfg: TrainConfig, device: torch.device) -> float:
+def measure_step_seconds(model: StreamVGGT, cfg: TrainConfig, device: torch.device,
+                         source: ClipSource | None = None) -> float:
     """Seconds per optimizer step (clip rendering included), timed on a throw-away copy of the model so the run
     itself starts untouched; the RNG state is restored afterwards."""
     probe = copy.deepcopy(model)
@@ -130,7 +173,8 @@ def measure_step_seconds(model: StreamVGGT, cfg: TrainConfig, device: torch.devi
     with torch.random.fork_rng(devices=[device] if device.type == "cuda" else []):
         for k in range(CALIBRATION_STEPS):
             start = time.perf_counter()
-            clips = [render_training_clip(calibration_clip_spec(cfg, k * cfg.batch + i), cfg, device)
+            clips = [source.calibration(k * cfg.batch + i) if source is not None else
+                     render_training_clip(calibration_clip_spec(cfg, k * cfg.batch + i), cfg, device)
                      for i in range(cfg.batch)]
             train_step(probe, optimizer, clips, weights, cfg.grad_clip, device)
             if device.type == "cuda":
@@ -152,6 +196,8 @@ def train(
     baseline_clips: int = 8,
     max_session_steps: int | None = None,
     progress: bool = True,
+    pool_dir: str | Path | None = None,
+    eval_every: int = 0,
 ) -> TrainResult:
     """Train (or, with `resume`, continue training) a demo model into `out_dir`.
 
@@ -159,7 +205,9 @@ def train(
     names options the user gave again, checked against it). minutes: this session's time budget; it stops
     training (after a checkpoint) when spent, and with `config.steps` None the schedule is fitted to it.
     checkpoint_minutes: checkpoint interval (0: after every step; None: only at the end). max_session_steps:
-    stop this session after that many steps (an interruption at a known point, for tests).
+    stop this session after that many steps (an interruption at a known point, for tests). pool_dir: where
+    the clip pool lives (default OUT/pool; shared between runs of one seed and size). eval_every: held-out
+    metrics every that many steps into events.jsonl ("held_out" events: the learning curve); 0: only at the end.
     """
     session_start = time.perf_counter()
     out_dir = Path(out_dir)
@@ -189,10 +237,12 @@ def train(
 
     torch.manual_seed(cfg.seed)
     model = build_training_model(cfg).to(dev).train()
+    source = ClipSource(cfg, Path(pool_dir) if pool_dir is not None else out_dir / "pool", dev, progress)
+    mean_depth: torch.Tensor | None = None
     if cfg.steps is None:
         if minutes is None:
             raise TrainConfigError("give --steps, or --minutes to fit the schedule to a time budget")
-        step_s = measure_step_seconds(model, cfg, dev)
+        step_s = measure_step_seconds(model, cfg, dev, source)
         remaining = minutes * 60.0 - (time.perf_counter() - session_start)
         cfg = cfg.resolved(max(1, int(BUDGET_FILL * remaining / step_s)))
         events.emit("calibrated", step_seconds=step_s, steps=cfg.steps)
@@ -205,12 +255,13 @@ def train(
         state = None     # the checkpoint's tensors are no longer needed
     losses: list[float] = list(run.get("losses", []))
     lrs: list[float] = list(run.get("lrs", []))
+    curve: list[dict[str, Any]] = list(run.get("curve", []))        # held-out metrics every eval_every steps
     prior_wall_s = float(run.get("wall_time_s", 0.0))
     sessions = int(run.get("sessions", 0)) + 1
-    weights = loss_weights(cfg)
 
     def record() -> dict[str, Any]:
-        return {"config": cfg.to_dict(), "losses": losses, "lrs": lrs, "sessions": sessions, "device": str(dev),
+        return {"config": cfg.to_dict(), "losses": losses, "lrs": lrs, "curve": curve, "sessions": sessions,
+                "device": str(dev),
                 "wall_time_s": prior_wall_s + time.perf_counter() - session_start}
 
     def checkpoint() -> None:
@@ -231,9 +282,9 @@ def train(
             if minutes is not None and time.perf_counter() - session_start >= minutes * 60.0:
                 stop_reason = f"time budget of {minutes:g} min spent"
                 break
-            clips = [render_training_clip(train_clip_spec(cfg, step, item), cfg, dev) for item in range(cfg.batch)]
+            clips = [source.train(step, item) for item in range(cfg.batch)]
             lr = scheduler.get_last_lr()[0]
-            parts = train_step(model, optimizer, clips, weights, cfg.grad_clip, dev)
+            parts = train_step(model, optimizer, clips, loss_weights(cfg, step), cfg.grad_clip, dev)
             if not math.isfinite(parts["loss"]):
                 raise TrainingError(f"loss is {parts['loss']} at step {step + 1}: training diverged "
                                     f"(try a lower --lr than {cfg.lr:g})")
@@ -245,6 +296,12 @@ def train(
             events.emit("step", step=step, lr=lr, **parts)
             bar.update()
             bar.set_postfix(loss=f"{parts['loss']:.4f}", lr=f"{lr:.2e}")
+            if eval_every and step % eval_every == 0:
+                if mean_depth is None:
+                    mean_depth, _ = source.mean_depth(baseline_clips)
+                point = evaluate_held_out(model, cfg, eval_clips, mean_depth, dev)
+                curve.append({"step": step, "clips": eval_clips, "model": point["model"]})
+                events.emit("held_out", step=step, clips=eval_clips, model=point["model"], baseline=point["baseline"])
             if checkpoint_minutes is not None and time.perf_counter() - last_checkpoint >= checkpoint_minutes * 60.0:
                 checkpoint()
                 saved_step, last_checkpoint = step, time.perf_counter()
@@ -256,7 +313,7 @@ def train(
 
     if eval_clips > 0:
         events.emit("evaluate", clips=eval_clips, baseline_clips=baseline_clips)
-        mean_depth = mean_depth_map(cfg, max(1, baseline_clips), dev)
+        mean_depth, baseline_clips = source.mean_depth(baseline_clips)
         held_out = held_out_summary(evaluate_held_out(model, cfg, eval_clips, mean_depth, dev))
     else:
         held_out = held_out_summary({"clips": 0})
@@ -264,6 +321,7 @@ def train(
     save_weights(model, weights_path, cfg.preset)
     card = model_card(cfg, model, weights_path, dev, step, stop_reason, wall_time_s, sessions, losses,
                       held_out, baseline_clips)
+    card["curve"] = curve
     card_md, card_json = write_model_card(out_dir, card)
     events.emit("done", step=step, complete=step >= cfg.steps, weights=str(weights_path),
                 held_out={k: held_out[k] for k in ("model", "baseline")})

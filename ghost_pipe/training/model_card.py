@@ -103,6 +103,13 @@ def render_markdown(card: dict[str, Any]) -> str:
                   f"{_bar(bars['rotation_all_pairs_at_most_half_baseline'])}."]
     else:
         lines.append("Not evaluated (no held-out clips requested).")
+    if card.get("curve"):
+        lines += ["", "### Learning curve (held-out, every few hundred steps)", "",
+                  "| step | depth AbsRel | rotation error, all pairs (deg) |", "|---|---|---|"]
+        lines += [f"| {p['step']} | {_fmt(p['model'].get('abs_rel'))} | "
+                  f"{_fmt(p['model'].get('rotation_deg_all_pairs'))} |" for p in card["curve"]]
+    for section in card.get("sections", []):       # added after training (demo run, policy bench): title + lines
+        lines += ["", f"## {section['title']}", "", *section["lines"]]
     lines += ["", f"Full record: `{CARD_JSON}`.", ""]
     return "\n".join(lines)
 
