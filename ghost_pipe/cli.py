@@ -478,7 +478,7 @@ def train_demo_model_cmd(ctx: click.Context, out_dir: str, preset: str, steps: i
               help="The official checkpoints.pth: runs the full-size model (use with --video).")
 @click.option("--video", type=click.Path(exists=True, dir_okay=False, path_type=str), default=None,
               help="A real video instead of the synthetic room (no ground truth, so no metrics).")
-@click.option("--width", type=int, default=None, help="Model input width (multiple of 14) [252 on the built-in model, 518 with --checkpoint].")
+@click.option("--width", type=int, default=None, help="Model input width (multiple of 14) [126 on the built-in demo model, 518 with --checkpoint].")
 @click.option("--progress/--no-progress", default=None, help="tqdm bars [default: only on a terminal].")
 @_job_errors
 def demo_cmd(out_dir: str, frames: int, checkpoint: str | None, video: str | None, width: int | None,

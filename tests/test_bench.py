@@ -125,7 +125,7 @@ def test_shipped_matrices_expand(tmp_path, monkeypatch):
                 "7scenes-ablation-no-boost": (2, 6), "7scenes-ablation-weights": (17, 51),
                 "7scenes-ablation-tau": (6, 18), "7scenes-ablation-budget": (2, 18), "long3d-main": (3, 6)}
     files = {p.stem: p for p in (REPO / "configs" / "bench").glob("*.toml")}
-    assert set(expected) | {"7scenes-protocol", "synthetic-tiny"} == set(files)
+    assert set(expected) | {"7scenes-protocol", "synthetic-tiny", "synthetic-demo"} == set(files)
     for stem, (methods, cells) in expected.items():
         m = load_matrix(files[stem])
         assert (len(m.methods), len(m.cells)) == (methods, cells), stem
@@ -150,6 +150,13 @@ def test_shipped_matrices_expand(tmp_path, monkeypatch):
     assert len(tiny.cells) == 7 and tiny.cells[0].spec.data["model"]["preset"] == "tiny"
     text = files["synthetic-tiny"].read_text()
     assert "ghost-pipe make-scene" in text and "ghost-pipe bench configs/bench/synthetic-tiny.toml" in text
+    # The demo model's comparison: four policies at one budget, 12 frames per layer of the demo preset.
+    shutil.copy(files["synthetic-demo"], tmp_path / "repo" / "configs" / "bench")
+    (tmp_path / "repo" / "outputs" / "scenes" / "room-long" / "seq-01").mkdir(parents=True)
+    demo = load_matrix(tmp_path / "repo" / "configs" / "bench" / "synthetic-demo.toml")
+    assert [c.method.policy for c in demo.cells] == ["full", "ghost", "keysim", "recent"]
+    assert {c.budget for c in demo.cells if c.method.policy != "full"} == {12 * (5 + 18 * 14) * 6}
+    assert all(c.spec.data["model"]["preset"] == "demo" for c in demo.cells)
 
 
 # ---- errors ------------------------------------------------------------------------------------------------
@@ -218,6 +225,7 @@ def test_results_equal_the_cells_own_files(bench, scenes):
         for k, v in want.items():
             assert row[k] == pytest.approx(v, rel=1e-12), (cell, k)
         assert row["abs_rel"] == metrics["depth"]["abs_rel"]
+        assert row["rre_deg"] == metrics["pose"]["rre_deg"] and metrics["pose"]["frames"] >= 2
     means = {r["method"]: r for r in table if r["scope"] == "mean"}
     assert set(means) == {"ghost", "recent"}
     for method, row in means.items():
@@ -230,13 +238,18 @@ def test_results_equal_the_cells_own_files(bench, scenes):
     assert md.index("## Mean over 2 sequences") < md.index("## roomA/seq-01") < md.index("## roomB/seq-01")
     assert "Acc mean ↓" in md and "NC med ↑" in md and "KV GiB" in md and "frames/s" in md
     mean_section = md.split("## Mean over 2 sequences")[1].split("## ")[0]
+    header = next(l for l in mean_section.splitlines() if l.startswith("| Method |"))
+    names = [c.strip() for c in header.strip("|").split("|")]
+    assert names[8:] == ["AbsRel ↓", "δ<1.25 ↑", "RRE° ↓", "KV GiB", "frames/s"]
     for method, row in means.items():
         line = next(l for l in mean_section.splitlines() if l.startswith(f"| {method} |"))
         cols = [c.strip() for c in line.strip("|").split("|")]
         assert cols[1] == f"{BUDGET:,}"
         assert [float(c) for c in cols[2:8]] == pytest.approx([row[k] for k in keys], abs=5e-4)
-        assert float(cols[8]) == pytest.approx(row["kv_gib"], rel=5e-3)
-        assert float(cols[9]) == pytest.approx(row["fps"], abs=5e-3)
+        assert float(cols[8]) == pytest.approx(row["abs_rel"], rel=5e-3)
+        assert float(cols[10]) == pytest.approx(row["rre_deg"], abs=5e-3)
+        assert float(cols[11]) == pytest.approx(row["kv_gib"], rel=5e-3)
+        assert float(cols[12]) == pytest.approx(row["fps"], abs=5e-3)
     # The cells are ordinary run folders: `status --root <bench folder>` lists them.
     status = cli("status", "--root", str(out), "--json")
     assert sorted(r["job"] for r in json.loads(status.output) if r["state"] == "done") == cells

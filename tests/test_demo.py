@@ -1,9 +1,10 @@
 """`ghost-pipe demo` end to end with a small frame count: every output is there and readable, and the summary
-names the model and says plainly that it is untrained."""
+names the model: the built-in demo model trained on synthetic rooms, for demos and tests."""
 
 from __future__ import annotations
 
 import json
+import tomllib
 
 import numpy as np
 import open3d as o3d
@@ -11,6 +12,7 @@ import pyarrow.dataset as ds
 from click.testing import CliRunner
 
 from ghost_pipe.cli import main
+from ghost_pipe.model import get_config
 
 
 def test_demo_end_to_end(tmp_path):
@@ -19,8 +21,8 @@ def test_demo_end_to_end(tmp_path):
                                        "--no-progress"])
     assert result.exit_code == 0, result.output
     text = result.output
-    assert "small preset with FIXED RANDOM weights (untrained)" in text
-    assert "its geometry means nothing" in text and "not a reconstruction" in text
+    assert "demo: the built-in" in text and "trained on synthetic rooms" in text and "MODEL_CARD.md" in text
+    assert "FIXED RANDOM" not in text and "its geometry means nothing" not in text
     run = out / "demo"
     for name in ("job.toml", "fused.ply", "mesh.ply", "metrics.json", "events.jsonl", "frames/frames.parquet"):
         assert (run / name).is_file(), name
@@ -33,8 +35,10 @@ def test_demo_end_to_end(tmp_path):
     assert table.num_rows == 16
     tokens = np.array(table.column("kv_tokens").to_pylist())
     # GHOST at 12 frames per layer: the global cache stops growing at frame 12 although 16 frames were streamed.
-    per_frame = 5 + 9 * 7                      # 126 x 98 input: 9 x 7 patches
-    assert tokens[-1] == tokens[12] == 12 * per_frame * 8 and tokens[5] == 6 * per_frame * 8
+    per_frame = 5 + 18 * 14                    # 126 x 98 input: 18 x 14 patches of 7 pixels
+    layers = get_config("demo").depth
+    assert tokens[-1] == tokens[12] == 12 * per_frame * layers and tokens[5] == 6 * per_frame * layers
+    assert tomllib.loads((run / "job.toml").read_text())["mesh"]["method"] == "tsdf"     # a trained model: TSDF
     metrics = json.loads((run / "metrics.json").read_text())
     assert {"acc", "comp", "nc"} <= set(metrics["reconstruction"])
     assert f"Acc {metrics['reconstruction']['acc']:.4f}" in text

@@ -64,6 +64,7 @@ GIB = 2 ** 30
 
 RECON_KEYS = ("acc", "acc_med", "comp", "comp_med", "nc", "nc_med")
 DEPTH_KEYS = ("abs_rel", "delta_1_25")
+POSE_KEYS = ("rre_deg",)           # relative rotation error over frame pairs (metrics.json "pose")
 
 
 class MatrixError(JobSpecError):
@@ -521,6 +522,8 @@ def cell_numbers(run_dir: Path) -> dict[str, Any]:
     for k in DEPTH_KEYS:
         out[k] = depth.get(k)
     out["valid_pixels"] = depth.get("valid_pixels")
+    for k in POSE_KEYS:
+        out[k] = (metrics.get("pose") or {}).get(k)
     table = read_stream_table(run_dir).select(["kv_bytes", "step_ms"])
     kv = table.column("kv_bytes").to_pylist()
     step_ms = table.column("step_ms").to_pylist()
@@ -569,7 +572,7 @@ def collect_results(matrix: Matrix, out: Path, status: dict[str, str]) -> list[d
         mean = {k: first[k] for k in ("row", "method", "policy", "allocation", "params", "budget")}
         mean.update(scope="mean", sequence=None, cell=None, n_sequences=len(done),
                     status="done" if len(done) == len(members) else f"{len(done)}/{len(members)} sequences")
-        for k in (*RECON_KEYS, "chamfer", "kv_gib", "fps"):
+        for k in (*RECON_KEYS, "chamfer", *POSE_KEYS, "kv_gib", "fps"):
             mean[k] = _mean([r.get(k) for r in done])
         for k in DEPTH_KEYS:
             mean[k] = _mean([r.get(k) for r in done], [r.get("valid_pixels") for r in done])
@@ -589,6 +592,7 @@ def _schema():
         ("scope", s), ("row", s), ("method", s), ("policy", s), ("allocation", s), ("params", s), ("budget", i),
         ("sequence", s), ("cell", s), ("status", s), ("n_sequences", pa.int32()), ("frames", i),
         *[(k, f) for k in RECON_KEYS], ("chamfer", f), *[(k, f) for k in DEPTH_KEYS], ("valid_pixels", i),
+        *[(k, f) for k in POSE_KEYS],
         ("kv_bytes_peak", i), ("kv_gib", f), ("fps", f),
     ])
 
@@ -609,8 +613,10 @@ def _columns(rows: list[dict[str, Any]]) -> list[tuple[str, str, int]]:
                  ("Comp med ↓", "comp_med", 3), ("NC mean ↑", "nc", 3), ("NC med ↑", "nc_med", 3)]
         if any(r.get("chamfer") is not None for r in rows):
             cols.append(("CD ↓", "chamfer", 3))
-    elif any(r.get("abs_rel") is not None for r in rows):
+    if any(r.get("abs_rel") is not None for r in rows):
         cols += [("AbsRel ↓", "abs_rel", 3), ("δ<1.25 ↑", "delta_1_25", 3)]
+    if any(r.get("rre_deg") is not None for r in rows):
+        cols.append(("RRE° ↓", "rre_deg", 2))
     cols += [("KV GiB", "kv_gib", 3), ("frames/s", "fps", 2)]
     return cols
 

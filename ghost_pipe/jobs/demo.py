@@ -14,13 +14,15 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Any, Callable
 
+from ghost_pipe.io.atomic import write_json_atomic
 from ghost_pipe.io.toml_writer import dumps
 from ghost_pipe.jobs.queue import run_job
 from ghost_pipe.jobs.spec import load_job
 
 DEMO_FRAMES = 240
-SCENE_SIZE = (336, 252)         # rendered frames (4:3); decode brings them to the model width below
+SCENE_SIZE = (378, 294)         # rendered frames: 3x the 126 x 98 model input, so decode only scales
 CPU_WIDTH = 126                 # 126 x 98, the demo model's training size: 18 x 14 patches of 7 px, 257 tokens
+DEMO_SUMMARY = "demo_summary.json"   # the summary's numbers, in the run folder
 BUDGET_FRAMES_PER_LAYER = 12    # GHOST keeps ~12 frames' tokens per layer: eviction from frame 12 on
 
 
@@ -92,6 +94,7 @@ def run_demo(out: str | Path, frames: int = DEMO_FRAMES, checkpoint: str | Path 
         say(f"warning: report figure {problem}")
     summary = summarise(run_dir, summaries, wall, checkpoint, scene_dir)
     summary["report"] = str(report.index)
+    write_json_atomic(run_dir / DEMO_SUMMARY, summary)
     return DemoResult(run_dir, summary_lines(summary), summary)
 
 
@@ -173,7 +176,13 @@ def summary_lines(s: dict) -> list[str]:
     rec = (s["metrics"] or {}).get("reconstruction")
     if rec:
         tag = "" if s["trained"] else "  (untrained model: not a reconstruction quality)"
-        lines.append(f"metrics   Acc {rec['acc']:.4f}  Comp {rec['comp']:.4f}  NC {rec['nc']:.3f}{tag}")
+        extra = ""
+        depth, pose = (s["metrics"] or {}).get("depth") or {}, (s["metrics"] or {}).get("pose") or {}
+        if depth.get("abs_rel") is not None:
+            extra += f"  depth AbsRel {depth['abs_rel']:.3f}"
+        if pose.get("rre_deg") is not None:
+            extra += f"  rotation error {pose['rre_deg']:.2f} deg"
+        lines.append(f"metrics   Acc {rec['acc']:.4f}  Comp {rec['comp']:.4f}  NC {rec['nc']:.3f}{extra}{tag}")
     run = Path(s["run_dir"])
     lines.append(f"outputs   {run}: fused.ply, mesh.ply, metrics.json, stream/parts/*.parquet, events.jsonl"
                  + (f"; scene and its video.mp4 in {s['scene_dir']}" if s["scene_dir"] else ""))

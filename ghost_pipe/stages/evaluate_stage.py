@@ -21,6 +21,7 @@ from pathlib import Path
 import cv2
 import numpy as np
 import pyarrow.parquet as pq
+import torch
 
 from ghost_pipe.datasets.frame import DatasetError, Frame, IndexedFrameSource
 from ghost_pipe.io.atomic import write_json_atomic
@@ -38,12 +39,13 @@ class EvaluateParams:
     run: str = "auto"                  # auto: when the input has ground truth; on: required; off: never
     max_frames: int = 0                # evaluate at most this many frames, spread evenly; 0 = all
     long3d_max_points: int = 1_200_000
+    pose_max_frames: int = 64          # frames (spread evenly) whose relative rotations are scored; 0 = none
 
     def validate(self) -> None:
         if self.run not in ("auto", "on", "off"):
             raise ValueError(f"[evaluate] run must be auto, on or off, got {self.run!r}")
-        if self.max_frames < 0 or self.long3d_max_points < 1:
-            raise ValueError("[evaluate] max_frames must be >= 0 and long3d_max_points >= 1")
+        if self.max_frames < 0 or self.long3d_max_points < 1 or self.pose_max_frames < 0:
+            raise ValueError("[evaluate] max_frames and pose_max_frames must be >= 0, long3d_max_points >= 1")
 
 
 def wants_evaluation(p: EvaluateParams, kind: str) -> bool:
@@ -94,6 +96,26 @@ def _evaluated_rows(run_dir: Path, p: EvaluateParams) -> list[dict]:
     if p.max_frames and len(rows) > p.max_frames:
         rows = [rows[i] for i in np.linspace(0, len(rows) - 1, p.max_frames, dtype=int)]
     return rows
+
+
+def _pose_metrics(run_dir: Path, source, max_frames: int) -> dict | None:
+    """Relative rotation error of the predicted cameras against the GT poses, over up to `max_frames` frames
+    spread evenly over the run (those with a GT pose); None when fewer than two have one."""
+    from ghost_pipe.stages.metrics.pose import relative_rotation_errors
+    rows = read_stream_table(run_dir).select(["source_frame_index", "chunk_index", "row_in_chunk"]).to_pylist()
+    if len(rows) > max_frames:
+        rows = [rows[i] for i in np.linspace(0, len(rows) - 1, max_frames, dtype=int)]
+    gt, kept = [], []
+    for r in rows:
+        pose = source[r["source_frame_index"]].cam_from_world
+        if pose is not None and np.all(np.isfinite(pose)):
+            gt.append(np.asarray(pose, dtype=np.float64)[:3, :3])
+            kept.append(r)
+    if len(kept) < 2:
+        return None
+    pred = _pred(run_dir, kept, "cam_from_world")[:, :3, :3].astype(np.float64)
+    errors = relative_rotation_errors(torch.from_numpy(pred), torch.from_numpy(np.stack(gt)))
+    return {"rre_deg": errors["all_pairs"], "rre_consecutive_deg": errors["consecutive"], "frames": len(kept)}
 
 
 def _pred(run_dir: Path, rows: list[dict], name: str) -> np.ndarray:
@@ -165,6 +187,10 @@ def run_evaluate(ctx: StageContext, input_path: str | Path, kind: str, decode: D
                 aligned = align_reconstruction(pred_points, gt_points, valid)
                 metrics["reconstruction"] = reconstruction_metrics(aligned.pred, aligned.gt)
                 metrics["alignment"] = aligned.parameters()
+            if p.pose_max_frames:
+                pose = _pose_metrics(ctx.run_dir, source, p.pose_max_frames)
+                if pose:
+                    metrics["pose"] = pose
     except ValueError as exc:
         raise StageError(f"evaluation failed: {exc}") from None
     write_json_atomic(ctx.path(METRICS_JSON), metrics)

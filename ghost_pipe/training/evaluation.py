@@ -1,4 +1,5 @@
-"""Held-out evaluation against the trivial baselines (issue 7's bars are stated against these).
+"""Held-out evaluation against the trivial baselines (issue 12's bars are stated against these): the mean depth
+map of the training data, a constant depth, the identity rotation.
 
     depth     AbsRel after one median scale per clip (the model's unit is arbitrary), and delta < 1.25;
               baseline: the mean GT depth map of a few training clips, median-scaled the same way
@@ -12,6 +13,7 @@ import torch
 
 from ghost_pipe.model import StreamVGGT
 from ghost_pipe.model.pose_encoding import pose_encoding_to_extri_intri
+from ghost_pipe.stages.metrics.pose import relative_rotation_errors
 from ghost_pipe.training.config import TrainConfig
 from ghost_pipe.training.data import held_out_clip_spec, render_training_clip, train_clip_spec
 from ghost_pipe.training.device import autocast
@@ -23,30 +25,6 @@ def median_scaled_depth_errors(pred: torch.Tensor, gt: torch.Tensor, valid: torc
     p = p * (g.median() / p.median())
     ratio = torch.maximum(p / g, g / p)
     return {"abs_rel": float(((p - g).abs() / g).mean()), "delta1": float((ratio < 1.25).double().mean())}
-
-
-def rotation_angle_deg(rotation: torch.Tensor) -> torch.Tensor:
-    """Angle of rotation matrices [..., 3, 3] in degrees, as atan2(sin, cos): acos((trace - 1) / 2) alone loses
-    about 0.03 deg to float32 rounding near zero, where a good model's errors are."""
-    cos = (rotation.diagonal(dim1=-2, dim2=-1).sum(-1) - 1.0) / 2.0
-    skew = rotation - rotation.transpose(-1, -2)                  # 2 sin(angle) [axis]_x
-    sin = torch.stack([skew[..., 2, 1], skew[..., 0, 2], skew[..., 1, 0]], -1).norm(dim=-1) / 2.0
-    return torch.rad2deg(torch.atan2(sin, cos))
-
-
-def relative_rotation_errors(pred: torch.Tensor, gt: torch.Tensor) -> dict[str, float]:
-    """Mean error (degrees) of the relative rotations R_j R_i^T, over all pairs i < j and consecutive pairs.
-
-    pred, gt [S, 3, 3] camera-from-first rotations. Relative rotations do not depend on the world frame, so a
-    prediction with a wrong first frame is not penalised on every pair.
-    """
-    pred, gt = pred.double(), gt.double()
-    rel_pred = pred[None] @ pred[:, None].transpose(-1, -2)      # [i, j] = R_j R_i^T
-    rel_gt = gt[None] @ gt[:, None].transpose(-1, -2)
-    error = rotation_angle_deg(rel_pred.transpose(-1, -2) @ rel_gt)
-    S = pred.shape[0]
-    i, j = torch.triu_indices(S, S, offset=1)
-    return {"all_pairs": float(error[i, j].mean()), "consecutive": float(error.diagonal(offset=1).mean())}
 
 
 def mean_depth_map(cfg: TrainConfig, num_clips: int, device: torch.device) -> torch.Tensor:
@@ -83,10 +61,12 @@ def evaluate_held_out(model: StreamVGGT, cfg: TrainConfig, num_clips: int, mean_
                       **_rotation_keys(relative_rotation_errors(extrinsic[:, :3, :3], gt_rotation))},
             "baseline": {**median_scaled_depth_errors(baseline_depth, clip.depth, clip.valid),
                          **_rotation_keys(relative_rotation_errors(identity, gt_rotation))},
+            # A constant depth (any constant: the median scaling makes them equal), the weakest baseline.
+            "constant": median_scaled_depth_errors(torch.ones_like(clip.depth), clip.depth, clip.valid),
         })
     model.train(was_training)
     summary = {name: {key: _mean([r[name][key] for r in rows]) for key in rows[0][name]}
-               for name in ("model", "baseline")} if rows else {"model": {}, "baseline": {}}
+               for name in ("model", "baseline", "constant")} if rows else {"model": {}, "baseline": {}, "constant": {}}
     return {"clips": num_clips, **summary, "per_clip": rows}
 
 

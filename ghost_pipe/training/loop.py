@@ -237,7 +237,8 @@ def train(
 
     torch.manual_seed(cfg.seed)
     model = build_training_model(cfg).to(dev).train()
-    source = ClipSource(cfg, Path(pool_dir) if pool_dir is not None else out_dir / "pool", dev, progress)
+    pool_path = Path(pool_dir) if pool_dir is not None else out_dir / "pool"
+    source = ClipSource(cfg, pool_path, dev, progress)
     mean_depth: torch.Tensor | None = None
     if cfg.steps is None:
         if minutes is None:
@@ -322,6 +323,12 @@ def train(
     card = model_card(cfg, model, weights_path, dev, step, stop_reason, wall_time_s, sessions, losses,
                       held_out, baseline_clips)
     card["curve"] = curve
+    if cfg.pool_size:
+        card["training_data"]["pool_dir"] = str(pool_path.resolve())
+        card["training_data"]["description"] = (
+            f"synthetic indoor rooms from ghost_pipe.datasets.synthetic (analytic ray casting): a pool of "
+            f"{cfg.pool_size} clips, each from its own scene, rendered once (training/pool.py) and drawn from "
+            f"by (seed, step, item); ground truth in the first frame's camera")
     card_md, card_json = write_model_card(out_dir, card)
     events.emit("done", step=step, complete=step >= cfg.steps, weights=str(weights_path),
                 held_out={k: held_out[k] for k in ("model", "baseline")})

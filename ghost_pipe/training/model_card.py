@@ -17,19 +17,20 @@ INTENDED_USE = ("Demos and tests of the ghost-pipe pipeline on synthetic indoor 
                 "the pipeline and GHOST's signals can use.")
 NOT_FOR = ("Not a substitute for the official StreamVGGT checkpoint on real video: it has seen only synthetic "
            "rooms of boxes, spheres and cylinders at low resolution.")
-# Issue 7's bars: the model must at least halve each trivial baseline's error.
+# Issue 12's bars: the model must at least halve each trivial baseline's error.
 BAR_RATIO = 0.5
 
 
 def held_out_summary(metrics: dict) -> dict:
-    """Model and baseline figures, their ratios, and whether issue 7's bars are met."""
+    """Model and baseline figures, their ratios, and whether issue 12's bars are met."""
     model, baseline = metrics.get("model", {}), metrics.get("baseline", {})
     ratio = {k: model[k] / baseline[k] for k in model if k in baseline and k != "delta1" and baseline[k]}
     bars = {
         "depth_abs_rel_at_most_half_baseline": _at_most(ratio.get("abs_rel"), BAR_RATIO),
         "rotation_all_pairs_at_most_half_baseline": _at_most(ratio.get("rotation_deg_all_pairs"), BAR_RATIO),
     }
-    return {"clips": metrics.get("clips", 0), "model": model, "baseline": baseline, "model_over_baseline": ratio,
+    return {"clips": metrics.get("clips", 0), "model": model, "baseline": baseline,
+            "constant_depth": metrics.get("constant", {}), "model_over_baseline": ratio,
             "bars": bars, "per_clip": metrics.get("per_clip", [])}
 
 
@@ -97,8 +98,12 @@ def render_markdown(card: dict[str, Any]) -> str:
         for label, key, what in rows:
             lines.append(f"| {label} | {_fmt(model.get(key))} | {_fmt(baseline.get(key))} | "
                          f"{_fmt(ratio.get(key), 3) if key in ratio else '-'} | {what} |")
+        constant = held.get("constant_depth") or {}
+        if constant:
+            lines += ["", f"A constant depth map (median-scaled) scores AbsRel {_fmt(constant.get('abs_rel'))}, "
+                      f"delta < 1.25 {_fmt(constant.get('delta1'))}."]
         bars = held["bars"]
-        lines += ["", "Issue 7's bars (at most half the baseline's error): depth "
+        lines += ["", "Issue 12's bars (at most half the baseline's error): depth "
                   f"{_bar(bars['depth_abs_rel_at_most_half_baseline'])}, rotation "
                   f"{_bar(bars['rotation_all_pairs_at_most_half_baseline'])}."]
     else:

@@ -1,0 +1,149 @@
+"""Ship a trained demo model into the package and measure it where users meet it: the demo and the bench.
+
+    .venv/bin/python tests/benchmarks/ship_demo_model.py TRAIN_OUT [--skip-bench]
+
+1. copies TRAIN_OUT/model.safetensors to ghost_pipe/weights/demo.safetensors, stored as float16 (half the
+   bytes: the package keeps it under 20 MB; the model computes in float32, loading casts), and the card to
+   model_card.json with its weight record rewritten for that file and its held-out figures re-measured on
+   the float16 weights;
+2. runs `ghost-pipe demo` (built-in weights, the default 240 frames) into outputs/ship/demo and records its
+   summary (Acc / Comp / NC against the scene diagonal, depth AbsRel, rotation error, KV memory);
+3. renders a 320-frame room and runs configs/bench/synthetic-demo.toml (full, ghost, keysim, recent at one
+   budget) and records its table;
+4. writes both as sections of the card (model_card.json and MODEL_CARD.md). tests/test_demo_model.py and
+   tests/test_demo.py pin the demo's figures to the card.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import subprocess
+import sys
+from pathlib import Path
+
+import numpy as np
+import torch
+from safetensors.torch import load_file, save_file
+
+REPO = Path(__file__).resolve().parents[2]
+sys.path.insert(0, str(REPO))
+
+from ghost_pipe.io.atomic import sha256_file, write_json_atomic, write_text_atomic  # noqa: E402
+from ghost_pipe.model.builtin import WEIGHTS_DIR  # noqa: E402
+from ghost_pipe.training.model_card import render_markdown  # noqa: E402
+
+BENCH_SCENE = REPO / "outputs" / "scenes" / "room-long"
+
+
+def remeasure(weights: Path, card: dict) -> dict:
+    """The card's held-out evaluation again, on the shipped float16 weights (same clips, same baseline map)."""
+    from ghost_pipe.model import load_streamvggt
+    from ghost_pipe.training import TrainConfig
+    from ghost_pipe.training.evaluation import evaluate_held_out
+    from ghost_pipe.training.loop import ClipSource
+    from ghost_pipe.training.model_card import held_out_summary
+    cfg = TrainConfig.from_dict(card["recipe"])
+    pool = Path(card["training_data"].get("pool_dir") or "")
+    source = ClipSource(cfg, pool, torch.device("cpu"), progress=False)
+    mean_depth, _ = source.mean_depth(card["training_data"]["mean_depth_baseline_clips"])
+    model = load_streamvggt(weights, preset="demo")
+    return held_out_summary(evaluate_held_out(model, cfg, card["held_out"]["clips"], mean_depth, torch.device("cpu")))
+
+
+def scene_diagonal(scene_dir: Path) -> float:
+    """Diagonal of the GT cloud's bounding box (the scale the bars are stated in)."""
+    import open3d as o3d
+    cloud = o3d.io.read_point_cloud(str(next(scene_dir.glob("*.ply"))))
+    pts = np.asarray(cloud.points)
+    return float(np.linalg.norm(pts.max(0) - pts.min(0)))
+
+
+def ghost_pipe(*args: str) -> None:
+    subprocess.run([str(REPO / ".venv" / "bin" / "ghost-pipe"), *args], check=True, cwd=REPO)
+
+
+def demo_section(out: Path) -> dict:
+    ghost_pipe("demo", "--out", str(out), "--no-progress")
+    run = out / "demo"
+    metrics = json.loads((run / "metrics.json").read_text())
+    summary = json.loads((run / "demo_summary.json").read_text())
+    rec, depth, pose = metrics["reconstruction"], metrics["depth"], metrics.get("pose", {})
+    # Acc / Comp are in GT units after the protocol's alignment (metres in the synthetic room).
+    diag = scene_diagonal(out / "scene")
+    figures = {"acc": rec["acc"], "comp": rec["comp"], "nc": rec["nc"], "abs_rel": depth["abs_rel"],
+               "rre_deg": pose.get("rre_deg"), "scene_diagonal": diag,
+               "acc_over_diagonal": rec["acc"] / diag, "comp_over_diagonal": rec["comp"] / diag,
+               "frames": summary["frames"], "kv_bytes_peak": summary["kv_bytes_peak"],
+               "kv_bytes_full_cache": summary["kv_bytes_full_cache"], "mesh": "tsdf"}
+    bar = 0.02
+    lines = [
+        f"`ghost-pipe demo` (the default {figures['frames']} frames at 126x98, GHOST at 12 frames per layer, "
+        "fused cloud and TSDF mesh), measured by tests/benchmarks/ship_demo_model.py:",
+        "",
+        "| Acc | Comp | NC | Acc / diagonal | Comp / diagonal | depth AbsRel | RRE (deg) | KV peak / full |",
+        "|---:|---:|---:|---:|---:|---:|---:|---:|",
+        f"| {rec['acc']:.4f} | {rec['comp']:.4f} | {rec['nc']:.3f} | {figures['acc_over_diagonal']:.4f} | "
+        f"{figures['comp_over_diagonal']:.4f} | {depth['abs_rel']:.3f} | "
+        f"{pose.get('rre_deg', float('nan')):.2f} | "
+        f"{summary['kv_bytes_peak'] / 2**20:.1f} / {summary['kv_bytes_full_cache'] / 2**20:.1f} MiB |",
+        "",
+        f"Scene diagonal {diag:.2f} m. Issue 12's bar (Acc and Comp at most {bar:.0%} of the diagonal): "
+        f"Acc {'met' if figures['acc_over_diagonal'] <= bar else 'NOT met'}, "
+        f"Comp {'met' if figures['comp_over_diagonal'] <= bar else 'NOT met'}.",
+    ]
+    return {"title": "The demo", "key": "demo", "figures": figures, "lines": lines}
+
+
+def bench_section() -> dict:
+    if not (BENCH_SCENE / "seq-01").is_dir():
+        ghost_pipe("make-scene", "--frames", "320", "--width", "378", "--height", "294", str(BENCH_SCENE))
+    ghost_pipe("bench", "configs/bench/synthetic-demo.toml", "--root", str(REPO / "outputs"))
+    results = REPO / "outputs" / "bench" / "synthetic-demo" / "results.md"
+    text = results.read_text().splitlines()
+    table = [line for line in text if line.startswith("|")]
+    first = [i for i, line in enumerate(table) if line.startswith("| Method")]
+    block = table[first[0]:first[1]] if len(first) > 1 else table
+    lines = ["`ghost-pipe bench configs/bench/synthetic-demo.toml`: a 320-frame synthetic room, the same budget "
+             "(18,504 positions: 12 frames per layer, 1/27 of the full cache at the last frame) for every "
+             "bounded policy; Acc / Comp in metres after the protocol's alignment; RRE over 80 frames.", "",
+             *block]
+    return {"title": "Eviction policies at one budget", "key": "bench", "lines": lines, "table": block}
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("train_out", type=Path)
+    ap.add_argument("--skip-bench", action="store_true")
+    ap.add_argument("--pool-dir", type=Path, default=None, help="the run's clip pool, if its card does not say")
+    args = ap.parse_args()
+    WEIGHTS_DIR.mkdir(exist_ok=True)
+    weights = WEIGHTS_DIR / "demo.safetensors"
+    tensors = load_file(str(args.train_out / "model.safetensors"))
+    save_file({k: v.to(torch.float16).contiguous() for k, v in tensors.items()}, str(weights),
+              metadata={"format": "ghost-pipe-weights/1", "preset": "demo", "stored_dtype": "float16"})
+    card = json.loads((args.train_out / "model_card.json").read_text())
+    if args.pool_dir is not None:
+        card["training_data"]["pool_dir"] = str(args.pool_dir.resolve())
+    if not card.get("curve"):          # a run started before the card carried its curve: from its events
+        events = [json.loads(line) for line in (args.train_out / "events.jsonl").read_text().splitlines()]
+        card["curve"] = [{"step": e["step"], "clips": e["clips"], "model": e["model"]}
+                         for e in events if e["event"] == "held_out"]
+    card["weights"].update(file=weights.name, bytes=weights.stat().st_size, sha256=sha256_file(weights),
+                           dtype="float16 (stored; computed in float32)")
+    card["held_out_float32"] = card["held_out"]
+    card["held_out"] = remeasure(weights, card)
+    card["load"] = "load_streamvggt(builtin_weights('demo'), preset='demo')  # ghost_pipe.model.builtin"
+    card["sections"] = []
+    write_json_atomic(WEIGHTS_DIR / "model_card.json", card)
+    card["sections"].append(demo_section(REPO / "outputs" / "ship" / "demo"))
+    write_json_atomic(WEIGHTS_DIR / "model_card.json", card)
+    if not args.skip_bench:
+        card["sections"].append(bench_section())
+    write_json_atomic(WEIGHTS_DIR / "model_card.json", card)
+    write_text_atomic(WEIGHTS_DIR / "MODEL_CARD.md", render_markdown(card))
+    print(render_markdown(card))
+
+
+if __name__ == "__main__":
+    main()
