@@ -425,6 +425,10 @@ def export_cmd(job: str, fmt: str, out_dir: str | None, root: str | None) -> Non
               help="LayerScale initial value (1.0 learns faster on the shallow demo stacks).")
 @click.option("--ramp-steps", type=click.IntRange(min=0), default=0, show_default=True,
               help="Steps over which the camera and point losses ramp in (depth first); 0: all from the start.")
+@click.option("--init-weights", type=click.Path(exists=True, dir_okay=False), default=None,
+              help="Start from these weights (model.safetensors of an earlier run of the same preset).")
+@click.option("--stride-max", type=click.IntRange(min=1), default=8, show_default=True,
+              help="Largest frame stride of a training clip (camera motion per frame; drawn from 1..N).")
 @click.option("--eval-every", type=click.IntRange(min=0), default=0, show_default=True,
               help="Held-out metrics every N steps into events.jsonl (the learning curve); 0: only at the end.")
 @click.option("--resume", is_flag=True, help="Continue the run in --out from its latest valid checkpoint, with its recipe.")
@@ -436,7 +440,8 @@ def export_cmd(job: str, fmt: str, out_dir: str | None, root: str | None) -> Non
 @click.pass_context
 def train_demo_model_cmd(ctx: click.Context, out_dir: str, preset: str, steps: int | None, minutes: float | None,
                          frames: int, height: int, width: int, batch: int, lr: float, seed: int, pool_size: int,
-                         pool_dir: str | None, layer_scale: float, ramp_steps: int, eval_every: int, resume: bool,
+                         pool_dir: str | None, layer_scale: float, ramp_steps: int, init_weights: str,
+                         stride_max: int, eval_every: int, resume: bool,
                          checkpoint_minutes: float, eval_clips: int, device: str | None) -> None:
     """Train the small demo model from scratch on synthetic clips made on the fly; write its weights and a
     model card with held-out metrics against the trivial baselines."""
@@ -445,8 +450,11 @@ def train_demo_model_cmd(ctx: click.Context, out_dir: str, preset: str, steps: i
     from ghost_pipe.training import TrainConfig, TrainConfigError, TrainingError, train
 
     recipe = {"preset": preset, "steps": steps, "frames": frames, "height": height, "width": width, "batch": batch,
-              "lr": lr, "seed": seed, "pool_size": pool_size, "layer_scale": layer_scale, "ramp_steps": ramp_steps}
-    explicit = {k: v for k, v in recipe.items() if ctx.get_parameter_source(k) is not ParameterSource.DEFAULT}
+              "lr": lr, "seed": seed, "pool_size": pool_size, "layer_scale": layer_scale, "ramp_steps": ramp_steps,
+              "init_weights": init_weights or "", "stride_range": (1, stride_max)}
+    param_of = {"stride_range": "stride_max"}          # recipe keys whose option has another name
+    explicit = {k: v for k, v in recipe.items()
+                if ctx.get_parameter_source(param_of.get(k, k)) is not ParameterSource.DEFAULT}
     if not resume and steps is None and minutes is None:
         raise click.UsageError("give --steps N, --minutes M, or both")
     try:

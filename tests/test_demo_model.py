@@ -149,3 +149,15 @@ def test_shipped_model_beats_the_baselines_on_held_out_clips(shipped):
     streamed = torch.stack([model.step(f, state).depth for f in held.images])
     per_clip = median_scaled_depth_errors(streamed, held.depth, held.valid)["abs_rel"]
     assert per_clip == pytest.approx(result["per_clip"][0]["model"]["abs_rel"], rel=1e-3)
+
+
+def test_a_second_phase_starts_from_the_first_phases_weights(tmp_path):
+    from ghost_pipe.training.config import TrainConfigError
+    from ghost_pipe.training.loop import build_training_model
+    first = train(tmp_path / "one", dataclasses.replace(TINY, steps=2), eval_clips=0, progress=False)
+    second = dataclasses.replace(TINY, steps=2, frames=4, stride_range=(4, 12), init_weights=str(first.weights))
+    model = build_training_model(second)
+    saved = load_file(str(first.weights))
+    assert all(torch.equal(v, saved[k]) for k, v in model.state_dict().items())
+    with pytest.raises(TrainConfigError, match="init_weights"):
+        build_training_model(dataclasses.replace(DEMO, init_weights=str(first.weights)))   # another preset

@@ -47,6 +47,9 @@ class TrainConfig:
     ramp_steps: int = 0
     layer_scale: float = 0.01           # LayerScale start (init.py); 1.0 learns faster on shallow stacks
     pool_size: int = 0                  # clips pre-rendered once (pool.py) and drawn from; 0: a fresh clip a step
+    # Start from these weights (a model.safetensors of an earlier run of the same preset) instead of the
+    # initialisation: a second phase with another clip recipe (longer clips, faster camera motion).
+    init_weights: str = ""
 
     def __post_init__(self) -> None:
         try:

@@ -28,7 +28,8 @@ from tqdm import tqdm
 from ghost_pipe.datasets.synthetic import GENERATOR_VERSION
 from ghost_pipe.io.atomic import commit_file, sha256_file, tmp_name
 from ghost_pipe.jobs.events import EventLog
-from ghost_pipe.model import StreamVGGT, build_model, get_config
+from ghost_pipe.model import CheckpointError, StreamVGGT, build_model, get_config
+from ghost_pipe.model.checkpoint import check_and_load, read_state_dict
 from ghost_pipe.training.checkpointing import (
     has_checkpoints,
     load_latest_checkpoint,
@@ -82,6 +83,11 @@ def build_training_model(cfg: TrainConfig) -> StreamVGGT:
     """The preset's architecture with the training initialisation (made on the CPU, so it is device-independent)."""
     model = build_model(cfg.preset, device="cpu")
     init_for_training(model, cfg.seed, cfg.layer_scale)
+    if cfg.init_weights:
+        try:
+            check_and_load(model, read_state_dict(cfg.init_weights), source=cfg.init_weights)
+        except CheckpointError as exc:
+            raise TrainConfigError(f"init_weights: {exc}") from None
     return model
 
 
