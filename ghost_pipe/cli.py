@@ -528,7 +528,7 @@ def eval_cmd(run_dir: str, dataset: str | None, data_root: str | None, sequence:
     click.echo(summary_line(metrics))
     for line in metrics_lines(metrics):
         click.echo(line)
-    if "random" in str(metrics.get("weights", "")):
+    if str(metrics.get("weights", "")).startswith("fixed random weights"):
         click.echo("note: fixed random weights (no checkpoint): the numbers only exercise the machinery")
     click.echo(f"wrote {Path(run_dir) / 'metrics.json'}")
 

@@ -9,6 +9,7 @@ import tomllib
 import numpy as np
 import open3d as o3d
 import pyarrow.dataset as ds
+import pytest
 from click.testing import CliRunner
 
 from ghost_pipe.cli import main
@@ -43,3 +44,24 @@ def test_demo_end_to_end(tmp_path):
     assert {"acc", "comp", "nc"} <= set(metrics["reconstruction"])
     assert f"Acc {metrics['reconstruction']['acc']:.4f}" in text
     assert "full cache would hold" in text
+
+
+def test_default_demo_reproduces_the_model_cards_figures(tmp_path):
+    """The README's first command, as shipped (240 frames, built-in weights): its metrics are the ones the
+    model card reports (measured by tests/benchmarks/ship_demo_model.py), so a regression anywhere in the
+    model, the stream, fusion or evaluation shows here."""
+    from ghost_pipe.jobs.demo import run_demo
+    from ghost_pipe.model.builtin import builtin_card
+
+    card = json.loads(builtin_card("demo").read_text())
+    pinned = next(s for s in card["sections"] if s["key"] == "demo")["figures"]
+    result = run_demo(tmp_path / "demo", show_progress=False)
+    metrics = json.loads((result.run_dir / "metrics.json").read_text())
+    got = {"acc": metrics["reconstruction"]["acc"], "comp": metrics["reconstruction"]["comp"],
+           "nc": metrics["reconstruction"]["nc"], "abs_rel": metrics["depth"]["abs_rel"],
+           "rre_deg": metrics["pose"]["rre_deg"]}
+    assert result.summary["frames"] == pinned["frames"] == 240
+    for key, value in got.items():
+        # Same code and weights: equal up to float summation order on another CPU (ICP can amplify a little).
+        assert value == pytest.approx(pinned[key], rel=0.03, abs=1e-3), key
+    assert result.summary["kv_bytes_peak"] == pinned["kv_bytes_peak"]

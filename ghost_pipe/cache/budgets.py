@@ -8,7 +8,8 @@ from pathlib import Path
 import torch
 
 # The GHOST authors' 24-layer profile, the default for the full-size (24-layer) model.
-DEFAULT_PROFILE = Path(__file__).resolve().parents[2] / "configs" / "ghost_budget_cosine_24.json"
+# Package data (pyproject's package-data), so the cosine allocation works from a wheel, not only a checkout.
+DEFAULT_PROFILE = Path(__file__).resolve().parent / "profiles" / "ghost_budget_cosine_24.json"
 
 
 class BudgetError(ValueError):

@@ -56,7 +56,8 @@ def demo_job(out: Path, frames: int, checkpoint: Path | None, video: Path | None
         # Coarser voxels than the default keep the demo's cloud (and its evaluation) quick on a CPU.
         "fuse": {"voxel_fraction": 1 / 96},
         # Random weights give inconsistent depth that TSDF fusion cannot surface; Poisson meshes any cloud.
-        "mesh": {"method": "tsdf" if trained else "poisson", "poisson_depth": 8},
+        # TSDF voxels of 1/128 of the median depth: a mesh of about 10 MB at the demo's 126 x 98.
+        "mesh": {"method": "tsdf" if trained else "poisson", "poisson_depth": 8, "voxel_fraction": 1 / 128},
         "evaluate": {"max_frames": 4},   # 4 frames spread over the video keep ICP and the metrics quick
     }
     return spec

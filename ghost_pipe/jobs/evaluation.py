@@ -33,8 +33,9 @@ class EvalInputError(JobSpecError):
 def evaluation_extra(spec: JobSpec) -> dict[str, Any]:
     """The job fields metrics.json carries besides the metrics (as the pipeline's evaluate stage writes them)."""
     d = spec.data
-    return {"weights": d["model"]["checkpoint"] or "fixed random weights (no checkpoint): "
-            "the numbers only exercise the machinery", "model_preset": d["model"]["preset"],
+    from ghost_pipe.model.builtin import describe_weights
+    return {"weights": describe_weights(d["model"]["preset"], d["model"]["checkpoint"])[0],
+            "model_preset": d["model"]["preset"],
             "policy": d["stream"]["policy"], "budget": d["stream"]["budget"]}
 
 

@@ -81,8 +81,9 @@ def execute_stage(call: StageCall, ctx: StageContext) -> dict[str, Any]:
     if stage == "mesh":
         return run_mesh(ctx, s.params("mesh"))
     if stage == "evaluate":
-        extra = {"weights": s.data["model"]["checkpoint"] or "fixed random weights (no checkpoint): "
-                 "the numbers only exercise the machinery", "model_preset": s.data["model"]["preset"],
+        from ghost_pipe.model.builtin import describe_weights
+        extra = {"weights": describe_weights(s.data["model"]["preset"], s.data["model"]["checkpoint"])[0],
+                 "model_preset": s.data["model"]["preset"],
                  "policy": s.data["stream"]["policy"], "budget": s.data["stream"]["budget"]}
         return run_evaluate(ctx, s.input_path, s.input_kind, s.params("decode"), s.params("evaluate"), extra)
     raise ValueError(f"unknown stage {stage!r}")

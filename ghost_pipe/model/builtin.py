@@ -27,3 +27,14 @@ def builtin_weights(preset: str) -> Path | None:
 def builtin_card(preset: str) -> Path | None:
     """The shipped model card (JSON) beside the weights of `preset`."""
     return WEIGHTS_DIR / "model_card.json" if builtin_weights(preset) is not None else None
+
+
+def describe_weights(preset: str, checkpoint: str | None) -> tuple[str, bool]:
+    """What a job's `[model]` runs, in words, and whether those weights are trained: the checkpoint path, the
+    preset's shipped weights, or the fixed random initialisation (whose numbers only exercise the machinery)."""
+    if checkpoint:
+        return str(checkpoint), True
+    shipped = builtin_weights(preset)
+    if shipped is not None:
+        return f"built-in {preset} weights ({shipped.name}, trained on synthetic rooms; see MODEL_CARD.md)", True
+    return "fixed random weights (no checkpoint): the numbers only exercise the machinery", False

@@ -19,6 +19,7 @@ import pyarrow.dataset as ds
 import pyarrow.parquet as pq
 
 from ghost_pipe.io.parquet_schemas import read_metadata
+from ghost_pipe.model.builtin import describe_weights
 from ghost_pipe.stages.context import StageError
 from ghost_pipe.stages.decode import FRAMES_TABLE
 from ghost_pipe.stages.stream import PARTS_DIR, RETENTION_DIR, SIGNALS_DIR, read_stream_table
@@ -61,7 +62,8 @@ class RunData:
 
     @property
     def trained(self) -> bool:
-        return bool(self.job.get("model", {}).get("checkpoint"))
+        model = self.job.get("model", {})
+        return describe_weights(model.get("preset", ""), model.get("checkpoint"))[1]
 
     def image_path(self, frame: int) -> Path:
         return self.run_dir / str(self.frames["image_path"][frame])

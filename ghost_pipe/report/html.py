@@ -9,6 +9,7 @@ from dataclasses import dataclass
 from html import escape
 from typing import Any
 
+from ghost_pipe.model.builtin import describe_weights
 from ghost_pipe.report.data import RunData
 
 CSS = """
@@ -80,8 +81,8 @@ def _summary(run: RunData) -> list[tuple[str, Any]]:
     rows: list[tuple[str, Any]] = [
         ("frames streamed", run.num_frames),
         ("resolution", f"{int(stream['width_px'][0])} x {int(stream['height_px'][0])}"),
-        ("model", f"{model.get('preset', '?')} " + (f"from {model['checkpoint']}" if model.get("checkpoint")
-                                                    else "with fixed random weights (untrained)")),
+        ("model", f"{model.get('preset', '?')}: "
+                  + describe_weights(model.get("preset", ""), model.get("checkpoint"))[0]),
         ("eviction policy", st.get("policy", run.stream_meta.get("policy", "?"))),
         ("KV budget (positions, all layers)", int(st.get("budget", 0) or 0) or "none (full cache)"),
         ("allocation", st.get("allocation") or "policy default"),
