@@ -74,8 +74,11 @@ def execute_stage(call: StageCall, ctx: StageContext) -> dict[str, Any]:
     if stage == "decode":
         return run_decode(ctx, s.input_path, s.input_kind, s.params("decode"))
     if stage == "stream":
-        meta = {"job": s.name, "checkpoint_sha256": call.checkpoint_sha256 or "none (fixed random weights)"}
-        return run_stream(ctx, s.params("model"), s.params("stream"), call.key, table_meta=meta)
+        meta = {"job": s.name, "checkpoint_sha256": (
+            "none (oracle: ground truth)" if s.data["model"]["predictor"] == "oracle"
+            else call.checkpoint_sha256 or "none (fixed random weights)")}
+        return run_stream(ctx, s.params("model"), s.params("stream"), call.key, table_meta=meta,
+                          oracle_input=(s.input_path, s.input_kind, s.params("decode")))
     if stage == "fuse":
         return run_fuse(ctx, s.params("fuse"))
     if stage == "mesh":

@@ -128,7 +128,11 @@ class Runner:
         return info
 
     def _checkpoint_sha256(self) -> str | None:
-        checkpoint = self.spec.data["model"]["checkpoint"]
+        """SHA-256 of the weights the stream stage loads: the job's checkpoint, or the preset's shipped weights
+        (so a new built-in model re-runs the stream of an old run folder); None for random weights."""
+        from ghost_pipe.model.builtin import builtin_weights
+        model = self.spec.data["model"]
+        checkpoint = model["checkpoint"] or builtin_weights(model["preset"])
         if not checkpoint:
             return None
         path = Path(checkpoint)
@@ -153,7 +157,8 @@ class Runner:
         keys["decode"] = sha256_json({"stage": "decode", "v": STAGE_VERSION["decode"], "params": d["decode"],
                                       "input": {"path": d["input"]["path"], "kind": d["input"]["kind"],
                                                 "fingerprint": input_fingerprint(self.spec.input_path)}})
-        model = {"preset": d["model"]["preset"], "seed": d["model"]["seed"] if not d["model"]["checkpoint"] else None,
+        model = {"preset": d["model"]["preset"], "predictor": d["model"]["predictor"],
+                 "seed": d["model"]["seed"] if not d["model"]["checkpoint"] else None,
                  "checkpoint_sha256": self._checkpoint_sha256(),
                  # Numerics differ between devices: a resume on another device starts the stream over.
                  "device": self.executor.stream_device(self.spec)}

@@ -178,6 +178,10 @@ def parse(data: dict, origin: str, base_dir: Path, default_name: str = "") -> Jo
         get_config(model["preset"])
     except ValueError as exc:
         raise JobSpecError(f"{origin}: [model] {exc}") from None
+    if model["predictor"] not in ("model", "oracle"):
+        raise JobSpecError(f"{origin}: [model] predictor must be \"model\" or \"oracle\", got {model['predictor']!r}")
+    if model["predictor"] == "oracle" and stream["policy"] != "full":
+        raise JobSpecError(f"{origin}: [model] predictor = \"oracle\" has no KV cache: set [stream] policy = \"full\"")
     policies = known_policies()
     if stream["policy"] not in policies:
         raise JobSpecError(f"{origin}: [stream] policy {stream['policy']!r} is unknown; known: {', '.join(policies)}")

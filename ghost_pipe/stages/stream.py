@@ -55,6 +55,7 @@ KNOWN_POLICIES = ("full", "ghost", "keysim", "recent", "ghost-reference")
 @dataclass(frozen=True)
 class ModelParams:
     preset: str = "vggt-1b"
+    predictor: str = "model"      # model: the preset's network; oracle: the input's ground truth (stages/oracle.py)
     checkpoint: str = ""          # official checkpoints.pth / model.pt / .safetensors; "" = the preset's shipped
                                   # weights (demo) or, for a preset without any, fixed random weights
     device: str = "auto"          # auto = cuda, then mps, then cpu
@@ -217,8 +218,9 @@ def _frame_row(out, frame: dict, chunk: int, row: int, step_ms: float, kv_bytes:
 
 
 def run_stream(ctx: StageContext, m: ModelParams, p: StreamParams, stage_key: str,
-               table_meta: dict[str, Any] | None = None) -> dict:
-    """Stream every decoded frame; resumes from the newest valid snapshot made with `stage_key`."""
+               table_meta: dict[str, Any] | None = None, oracle_input: tuple | None = None) -> dict:
+    """Stream every decoded frame; resumes from the newest valid snapshot made with `stage_key`.
+    oracle_input: (input path, input kind, DecodeParams), read when `m.predictor` is "oracle"."""
     if p.chunk_size < 1:
         raise StageError(f"[stream] chunk_size must be >= 1, got {p.chunk_size}")
     dtype = {"float32": np.float32, "float16": np.float16}.get(p.array_dtype)
@@ -230,17 +232,23 @@ def run_stream(ctx: StageContext, m: ModelParams, p: StreamParams, stage_key: st
     if m.threads:
         torch.set_num_threads(m.threads)
     try:
-        return _stream(ctx, m, p, stage_key, table_meta, frames, dtype, stream_dir, snap_dir)
+        return _stream(ctx, m, p, stage_key, table_meta, frames, dtype, stream_dir, snap_dir, oracle_input)
     finally:
         torch.set_num_threads(threads)
 
 
 def _stream(ctx: StageContext, m: ModelParams, p: StreamParams, stage_key: str, table_meta: dict[str, Any] | None,
-            frames: list[dict], dtype, stream_dir: Path, snap_dir: Path) -> dict:
+            frames: list[dict], dtype, stream_dir: Path, snap_dir: Path, oracle_input: tuple | None) -> dict:
     n = len(frames)
     n_chunks = math.ceil(n / p.chunk_size)
     height, width = frames[0]["height_px"], frames[0]["width_px"]
-    model = load_model(m)
+    if m.predictor == "oracle":
+        from ghost_pipe.stages.oracle import OraclePredictor
+        if oracle_input is None:
+            raise StageError("[model] predictor = \"oracle\" needs the job's input (its ground truth)")
+        model = OraclePredictor(ctx.run_dir, *oracle_input)
+    else:
+        model = load_model(m)
     state = new_state(model, p, (height, width))
     device = str(model.device)
 

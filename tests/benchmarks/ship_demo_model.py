@@ -95,6 +95,32 @@ def demo_section(out: Path) -> dict:
     return {"title": "The demo", "key": "demo", "figures": figures, "lines": lines}
 
 
+def phase1_section(run: Path, card: dict) -> dict:
+    """The first phase of a two-phase recipe, from its events: recipe, steps done, held-out curve."""
+    events = [json.loads(line) for line in (run / "events.jsonl").read_text().splitlines()]
+    start = next(e for e in events if e["event"] == "start")
+    steps = [e for e in events if e["event"] == "step"]
+    checkpoints = [e["step"] for e in events if e["event"] == "checkpoint"]
+    curve = [e for e in events if e["event"] == "held_out"]
+    cfg = start["config"]
+    used = checkpoints[-1] if checkpoints else len(steps)
+    lines = [
+        f"Phase 1 ({run.name}): {cfg['frames']}-frame clips at {cfg['width']}x{cfg['height']}, batch {cfg['batch']}, "
+        f"frame stride {cfg['stride_range'][0]}-{cfg['stride_range'][1]}, a pool of {cfg['pool_size']} clips "
+        f"(seed {cfg['seed']}), AdamW lr {cfg['lr']:g} with warmup and cosine over {cfg['steps']} planned steps, "
+        f"LayerScale start {cfg['layer_scale']}, camera and point losses ramped in over {cfg['ramp_steps']} steps. "
+        f"Stopped by hand after {len(steps)} steps; its checkpoint at step {used} started phase 2 "
+        f"(the recipe above: longer clips, faster camera motion, for the camera head).",
+        "", "| phase-1 step | held-out depth AbsRel (baseline) | rotation error, all pairs (identity) |",
+        "|---|---|---|",
+        *[f"| {e['step']} | {e['model']['abs_rel']:.4f} ({e['baseline']['abs_rel']:.4f}) | "
+          f"{e['model']['rotation_deg_all_pairs']:.2f} ({e['baseline']['rotation_deg_all_pairs']:.2f}) |" for e in curve],
+    ]
+    card["phase1"] = {"config": cfg, "steps_done": len(steps), "steps_used": used,
+                      "curve": [{k: e[k] for k in ("step", "clips", "model", "baseline")} for e in curve]}
+    return {"title": "Phase 1 of the recipe", "key": "phase1", "lines": lines}
+
+
 def bench_section() -> dict:
     if not (BENCH_SCENE / "seq-01").is_dir():
         ghost_pipe("make-scene", "--frames", "320", "--width", "378", "--height", "294", str(BENCH_SCENE))
@@ -116,6 +142,8 @@ def main() -> None:
     ap.add_argument("train_out", type=Path)
     ap.add_argument("--skip-bench", action="store_true")
     ap.add_argument("--pool-dir", type=Path, default=None, help="the run's clip pool, if its card does not say")
+    ap.add_argument("--phase1", type=Path, default=None,
+                    help="the run whose weights TRAIN_OUT started from (--init-weights): its recipe and curve")
     args = ap.parse_args()
     WEIGHTS_DIR.mkdir(exist_ok=True)
     weights = WEIGHTS_DIR / "demo.safetensors"
@@ -134,7 +162,7 @@ def main() -> None:
     card["held_out_float32"] = card["held_out"]
     card["held_out"] = remeasure(weights, card)
     card["load"] = "load_streamvggt(builtin_weights('demo'), preset='demo')  # ghost_pipe.model.builtin"
-    card["sections"] = []
+    card["sections"] = [phase1_section(args.phase1, card)] if args.phase1 else []
     write_json_atomic(WEIGHTS_DIR / "model_card.json", card)
     card["sections"].append(demo_section(REPO / "outputs" / "ship" / "demo"))
     write_json_atomic(WEIGHTS_DIR / "model_card.json", card)

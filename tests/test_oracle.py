@@ -1,0 +1,80 @@
+"""The oracle predictor (issue 15): ground truth through the stream stage, so fuse, mesh and evaluate are
+checked on geometry whose answer is known: the scene generator's own surface samples."""
+
+from __future__ import annotations
+
+import json
+
+import numpy as np
+import open3d as o3d
+import pytest
+from scipy.spatial import cKDTree
+
+from ghost_pipe.datasets.synthetic import write_scene
+from ghost_pipe.jobs.spec import JobSpecError
+from tests.pipeline_support import cli, job_dict, write_job
+
+VOXEL = 0.03        # metres: the oracle's units are the GT's
+
+
+@pytest.fixture(scope="module")
+def oracle_run(tmp_path_factory):
+    root = tmp_path_factory.mktemp("oracle")
+    write_scene(root / "scene", 24, seed=3, width=126, height=98, gt_stride=2)
+    job = write_job(root / "oracle.toml", job_dict(
+        "oracle", root / "scene" / "seq-01", kind="7scenes",
+        model={"predictor": "oracle"}, stream={"chunk_size": 8},
+        fuse={"voxel_size": VOXEL, "conf_percentile": 0.0},
+        mesh={"method": "tsdf", "voxel_size": VOXEL / 2, "weight_threshold": 1.0},
+        evaluate={"max_frames": 6}))
+    result = cli("run", str(job), "--root", str(root / "out"))
+    assert result.exit_code == 0, result.output
+    return root / "out" / "oracle", root / "scene"
+
+
+def world_from_first(run_dir) -> np.ndarray:
+    """The oracle's world is frame 0's camera: back to the scene's world with frame 0's GT pose."""
+    pose = np.loadtxt(next((run_dir.parent.parent / "scene" / "seq-01").glob("frame-000000.pose.txt")))
+    return pose            # 7-Scenes pose files are camera-to-world
+
+
+def test_oracle_metrics_are_those_of_the_ground_truth(oracle_run):
+    run, _ = oracle_run
+    metrics = json.loads((run / "metrics.json").read_text())
+    assert metrics["depth"]["abs_rel"] < 1e-3
+    assert metrics["pose"]["rre_deg"] < 0.05
+    rec = metrics["reconstruction"]
+    assert rec["acc"] < 1e-3 and rec["comp"] < 1e-3 and rec["nc"] > 0.95
+
+
+def test_fused_cloud_and_tsdf_mesh_lie_on_the_true_surfaces(oracle_run):
+    run, scene = oracle_run
+    gt = o3d.io.read_point_cloud(str(scene / "seq-01" / "gt_cloud.ply"))
+    gt_pts, gt_normals = np.asarray(gt.points), np.asarray(gt.normals)
+    to_world = world_from_first(run)
+    tree = cKDTree(gt_pts)
+
+    fused = np.asarray(o3d.io.read_point_cloud(str(run / "fused.ply")).points)
+    fused_world = fused @ to_world[:3, :3].T + to_world[:3, 3]
+    acc = tree.query(fused_world)[0]
+    comp = cKDTree(fused_world).query(gt_pts)[0]
+    assert acc.mean() <= 1.5 * VOXEL and comp.mean() <= 1.5 * VOXEL, (acc.mean(), comp.mean())
+
+    mesh = o3d.io.read_triangle_mesh(str(run / "mesh.ply"))
+    mesh.compute_vertex_normals()
+    verts = np.asarray(mesh.vertices) @ to_world[:3, :3].T + to_world[:3, 3]
+    normals = np.asarray(mesh.vertex_normals) @ to_world[:3, :3].T
+    dist, nearest = tree.query(verts)
+    assert len(verts) > 1000 and np.median(dist) <= 1.5 * VOXEL
+    nc = np.abs(np.sum(normals * gt_normals[nearest], axis=1))
+    assert np.median(nc) >= 0.95
+
+
+def test_oracle_runs_without_a_cache_only(tmp_path):
+    write_scene(tmp_path / "scene", 2, seed=3, width=126, height=98)
+    from ghost_pipe.jobs.spec import load_job
+    job = write_job(tmp_path / "bad.toml", job_dict("bad", tmp_path / "scene" / "seq-01", kind="7scenes",
+                                                    model={"predictor": "oracle"},
+                                                    stream={"policy": "ghost", "budget": 10_000}))
+    with pytest.raises(JobSpecError, match="oracle"):
+        load_job(job)
