@@ -78,3 +78,14 @@ def test_oracle_runs_without_a_cache_only(tmp_path):
                                                     stream={"policy": "ghost", "budget": 10_000}))
     with pytest.raises(JobSpecError, match="oracle"):
         load_job(job)
+
+
+def test_depth_source_evaluates_the_unprojected_depth(oracle_run):
+    """With the oracle, the depth map unprojected by the camera is the point map: both sources agree."""
+    from ghost_pipe.stages.evaluate_stage import EvaluateParams, _evaluated_rows, _pred_points
+    run, _ = oracle_run
+    rows = _evaluated_rows(run, EvaluateParams(max_frames=3))
+    points, unprojected = _pred_points(run, rows, "points"), _pred_points(run, rows, "depth")
+    valid = np.isfinite(points).all(-1)
+    assert valid.mean() > 0.9
+    np.testing.assert_allclose(unprojected[valid], points[valid], atol=1e-4)

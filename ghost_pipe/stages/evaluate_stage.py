@@ -40,10 +40,13 @@ class EvaluateParams:
     max_frames: int = 0                # evaluate at most this many frames, spread evenly; 0 = all
     long3d_max_points: int = 1_200_000
     pose_max_frames: int = 64          # frames (spread evenly) whose relative rotations are scored; 0 = none
+    source: str = "points"             # the evaluated point maps: points (point head) or depth (+ camera), as [fuse]
 
     def validate(self) -> None:
         if self.run not in ("auto", "on", "off"):
             raise ValueError(f"[evaluate] run must be auto, on or off, got {self.run!r}")
+        if self.source not in ("points", "depth"):
+            raise ValueError(f"[evaluate] source must be 'points' or 'depth', got {self.source!r}")
         if self.max_frames < 0 or self.long3d_max_points < 1 or self.pose_max_frames < 0:
             raise ValueError("[evaluate] max_frames and pose_max_frames must be >= 0, long3d_max_points >= 1")
 
@@ -118,6 +121,18 @@ def _pose_metrics(run_dir: Path, source, max_frames: int) -> dict | None:
     return {"rre_deg": errors["all_pairs"], "rre_consecutive_deg": errors["consecutive"], "frames": len(kept)}
 
 
+def _pred_points(run_dir: Path, rows: list[dict], source: str) -> np.ndarray:
+    """World point maps [n, H, W, 3] of the rows: the point head's, or the depth map unprojected with the
+    predicted camera (fuse.unproject_depth, the same points the fuse stage uses with source = "depth")."""
+    if source == "points":
+        return _pred(run_dir, rows, "points")
+    from ghost_pipe.stages.fuse import unproject_depth
+    depth = _pred(run_dir, rows, "depth")
+    poses, intrinsics = _pred(run_dir, rows, "cam_from_world"), _pred(run_dir, rows, "intrinsic")
+    return np.stack([unproject_depth(d, T, K).reshape(*d.shape, 3).astype(np.float32)
+                     for d, T, K in zip(depth, poses, intrinsics)])
+
+
 def _pred(run_dir: Path, rows: list[dict], name: str) -> np.ndarray:
     cache: dict[int, dict] = {}
     out = []
@@ -183,7 +198,7 @@ def run_evaluate(ctx: StageContext, input_path: str | Path, kind: str, decode: D
                 if any(K is None for K in gt_K) or any(T is None for T in gt_pose):
                     raise StageError(f"{input_path}: GT poses or intrinsics missing")
                 gt_points, valid = gt_point_maps(np.stack(gt_depths), np.stack(gt_K), np.stack(gt_pose))
-                pred_points = _pred(ctx.run_dir, rows, "points")
+                pred_points = _pred_points(ctx.run_dir, rows, p.source)
                 aligned = align_reconstruction(pred_points, gt_points, valid)
                 metrics["reconstruction"] = reconstruction_metrics(aligned.pred, aligned.gt)
                 metrics["alignment"] = aligned.parameters()
@@ -208,7 +223,12 @@ def _long3d(ctx, source, rows, p, align_long3d, reconstruction_metrics, chamfer_
     for r in rows:
         if r["chunk_index"] not in cache:
             cache = {r["chunk_index"]: open_chunk(ctx.run_dir, r["chunk_index"])}
-        pts = np.asarray(cache[r["chunk_index"]]["points"][r["row_in_chunk"]], np.float64).reshape(-1, 3)
+        arrays, i = cache[r["chunk_index"]], r["row_in_chunk"]
+        if p.source == "depth":
+            from ghost_pipe.stages.fuse import unproject_depth
+            pts = unproject_depth(arrays["depth"][i], arrays["cam_from_world"][i], arrays["intrinsic"][i])
+        else:
+            pts = np.asarray(arrays["points"][i], np.float64).reshape(-1, 3)
         pts = pts[np.isfinite(pts).all(axis=1)]
         if len(pts) > per_frame:   # bounded memory: a per-frame share of the evaluator's 1.2 M sample
             pts = pts[np.sort(rng.choice(len(pts), per_frame, replace=False))]

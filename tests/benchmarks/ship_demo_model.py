@@ -63,9 +63,26 @@ def ghost_pipe(*args: str) -> None:
     subprocess.run([str(REPO / ".venv" / "bin" / "ghost-pipe"), *args], check=True, cwd=REPO)
 
 
+def oracle_reference(out: Path) -> dict:
+    """The demo's job with the oracle predictor (ground truth in place of the model): what perfect depth and
+    cameras score under the same stages and protocol (near zero: the error above is the model's)."""
+    import tomllib
+
+    from ghost_pipe.io.toml_writer import dumps
+    spec = tomllib.loads((out / "demo.toml").read_text())
+    spec["job"]["name"] = "demo-oracle"
+    spec["model"]["predictor"] = "oracle"
+    spec["stream"].update(policy="full", budget=0)
+    job = out / "demo-oracle.toml"
+    job.write_text(dumps(spec))
+    ghost_pipe("run", str(job), "--root", str(out))
+    return json.loads((out / "demo-oracle" / "metrics.json").read_text())
+
+
 def demo_section(out: Path) -> dict:
     ghost_pipe("demo", "--out", str(out), "--no-progress")
     run = out / "demo"
+    oracle = oracle_reference(out)["reconstruction"]
     metrics = json.loads((run / "metrics.json").read_text())
     summary = json.loads((run / "demo_summary.json").read_text())
     rec, depth, pose = metrics["reconstruction"], metrics["depth"], metrics.get("pose", {})
@@ -75,7 +92,8 @@ def demo_section(out: Path) -> dict:
                "rre_deg": pose.get("rre_deg"), "scene_diagonal": diag,
                "acc_over_diagonal": rec["acc"] / diag, "comp_over_diagonal": rec["comp"] / diag,
                "frames": summary["frames"], "kv_bytes_peak": summary["kv_bytes_peak"],
-               "kv_bytes_full_cache": summary["kv_bytes_full_cache"], "mesh": "tsdf"}
+               "kv_bytes_full_cache": summary["kv_bytes_full_cache"], "mesh": "tsdf",
+               "oracle": {k: oracle[k] for k in ("acc", "comp", "nc")}}
     bar = 0.02
     lines = [
         f"`ghost-pipe demo` (the default {figures['frames']} frames at 126x98, GHOST at 12 frames per layer, "
@@ -87,6 +105,10 @@ def demo_section(out: Path) -> dict:
         f"{figures['comp_over_diagonal']:.4f} | {depth['abs_rel']:.3f} | "
         f"{pose.get('rre_deg', float('nan')):.2f} | "
         f"{summary['kv_bytes_peak'] / 2**20:.1f} / {summary['kv_bytes_full_cache'] / 2**20:.1f} MiB |",
+        "",
+        f"The same job with the oracle predictor (GT depth and cameras through the same stages) scores Acc "
+        f"{oracle['acc']:.4f}, Comp {oracle['comp']:.4f}, NC {oracle['nc']:.3f}: the error above is the model's, "
+        "not the pipeline's.",
         "",
         f"Scene diagonal {diag:.2f} m. Issue 12's bar (Acc and Comp at most {bar:.0%} of the diagonal): "
         f"Acc {'met' if figures['acc_over_diagonal'] <= bar else 'NOT met'}, "
