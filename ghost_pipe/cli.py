@@ -387,18 +387,22 @@ def cancel_cmd(job: str, root: str | None) -> None:
 
 @main.command("export")
 @click.argument("job")
-@click.option("--format", "fmt", type=click.Choice(["ply", "colmap", "nerfstudio"]), required=True,
-              help="ply: cloud, mesh and camera centres; colmap: text sparse model + images; "
-                   "nerfstudio: transforms.json + images + sparse_pc.ply.")
+@click.option("--format", "fmt", type=click.Choice(["ply", "colmap", "nerfstudio", "tum", "glb"]), required=True,
+              help="ply: cloud, mesh and camera centres; colmap: binary + text sparse model + images; "
+                   "nerfstudio: transforms.json + images + sparse_pc.ply; tum: trajectory.txt; glb: decimated mesh.")
+@click.option("--max-points", type=click.IntRange(min=1), default=200_000, show_default=True,
+              help="colmap: points3D is the fused cloud voxel-downsampled to at most this many points.")
+@click.option("--max-faces", type=click.IntRange(min=1), default=300_000, show_default=True,
+              help="glb: the mesh decimated to at most this many triangles.")
 @click.option("--out", "out_dir", type=click.Path(file_okay=False, path_type=str), default=None,
               help="Output folder [default: <run>/export/<format>].")
 @_root_option
 @_job_errors
-def export_cmd(job: str, fmt: str, out_dir: str | None, root: str | None) -> None:
+def export_cmd(job: str, fmt: str, max_points: int, max_faces: int, out_dir: str | None, root: str | None) -> None:
     """Export a finished JOB for other tools."""
     from ghost_pipe.jobs.queue import run_dir_of
     from ghost_pipe.stages.export import run_export
-    out = run_export(run_dir_of(_root(root), job), fmt, out_dir)
+    out = run_export(run_dir_of(_root(root), job), fmt, out_dir, max_points=max_points, max_faces=max_faces)
     click.echo(f"exported {job} as {fmt} to {out}")
 
 

@@ -81,3 +81,19 @@ def assert_same_outputs(a: Path, b: Path) -> None:
             assert json.loads(fa.read_text()) == json.loads(fb.read_text()), rel
         else:
             assert fa.read_bytes() == fb.read_bytes(), rel
+
+
+def oracle_run(root: Path, frames: int = 24, voxel: float = 0.03, seed: int = 3) -> tuple[Path, Path]:
+    """A synthetic room streamed by the oracle predictor (ground truth), fused, meshed and evaluated:
+    (run folder, scene folder). Exact geometry for the stages after the model and for the exports."""
+    from ghost_pipe.datasets.synthetic import write_scene
+    write_scene(root / "scene", frames, seed=seed, width=126, height=98, gt_stride=2)
+    job = write_job(root / "oracle.toml", job_dict(
+        "oracle", root / "scene" / "seq-01", kind="7scenes",
+        model={"predictor": "oracle"}, stream={"chunk_size": 8},
+        fuse={"voxel_size": voxel, "conf_percentile": 0.0},
+        mesh={"method": "tsdf", "voxel_size": voxel / 2, "weight_threshold": 1.0},
+        evaluate={"max_frames": 6}))
+    result = cli("run", str(job), "--root", str(root / "out"))
+    assert result.exit_code == 0, result.output
+    return root / "out" / "oracle", root / "scene"

@@ -5,9 +5,7 @@ from __future__ import annotations
 import json
 
 import cv2
-import numpy as np
 import open3d as o3d
-import pyarrow.dataset as ds
 import pytest
 import torch
 from safetensors.torch import save_file
@@ -139,28 +137,15 @@ def test_worker_runs_the_queue_and_survives_a_failing_job(tmp_path):
     table = cli("status", "--root", str(root)).output
     assert "good" in table and "failed" in table and "4/4" in table
 
-    # Export the finished job in all three formats.
+    # Export the finished job. The tiny model's random weights predict an infinite focal length: formats that
+    # carry intrinsics refuse, naming the frame (tests/test_export_readers.py checks them on exact cameras).
     run_dir = root / "good"
-    parts = ds.dataset(run_dir / "stream/parts").to_table().sort_by("frame_index")
-    assert cli("export", "good", "--format", "colmap", "--root", str(root)).exit_code == 0
-    sparse = run_dir / "export/colmap/sparse/0"
-    images = [l for l in (sparse / "images.txt").read_text().splitlines() if l and not l.startswith("#")]
-    assert len(images) == 4 and len(list((run_dir / "export/colmap/images").iterdir())) == 4
-    first = images[0].split()
-    np.testing.assert_allclose([float(v) for v in first[1:8]],
-                               [parts.column(f"cam_from_world_{c}")[0].as_py() for c in
-                                ("qw", "qx", "qy", "qz", "tx", "ty", "tz")])
-    cams = [l.split() for l in (sparse / "cameras.txt").read_text().splitlines() if not l.startswith("#")]
-    assert cams[0][1] == "PINHOLE" and float(cams[0][6]) == parts.column("cx_px")[0].as_py() + 0.5
-    points = [l for l in (sparse / "points3D.txt").read_text().splitlines() if not l.startswith("#")]
-    assert len(points) == len(o3d.io.read_point_cloud(str(run_dir / "fused.ply")).points)
-
-    assert cli("export", "good", "--format", "nerfstudio", "--root", str(root)).exit_code == 0
-    transforms = json.loads((run_dir / "export/nerfstudio/transforms.json").read_text())
-    assert len(transforms["frames"]) == 4 and transforms["ply_file_path"] == "sparse_pc.ply"
-    c2w = np.asarray(parts.column("world_from_cam")[1].as_py()).reshape(4, 4)
-    np.testing.assert_allclose(transforms["frames"][1]["transform_matrix"], c2w @ np.diag([1.0, -1, -1, 1]))
-
+    for fmt in ("colmap", "nerfstudio"):
+        refused = cli("export", "good", "--format", fmt, "--root", str(root))
+        assert refused.exit_code == 1 and "frame 0 has a non-finite camera" in refused.output
+        assert not (run_dir / "export" / fmt / "transforms.json").exists()
+    tum = cli("export", "good", "--format", "tum", "--root", str(root))
+    assert tum.exit_code == 0 and len((run_dir / "export/tum/trajectory.txt").read_text().splitlines()) == 5
     assert cli("export", "good", "--format", "ply", "--root", str(root)).exit_code == 0
     assert len(o3d.io.read_point_cloud(str(run_dir / "export/ply/cameras.ply")).points) == 4
     _fails(cli("export", "broken", "--format", "ply", "--root", str(root)), 1, "has not finished")

@@ -12,24 +12,15 @@ from scipy.spatial import cKDTree
 
 from ghost_pipe.datasets.synthetic import write_scene
 from ghost_pipe.jobs.spec import JobSpecError
-from tests.pipeline_support import cli, job_dict, write_job
+from tests.pipeline_support import job_dict, write_job
+from tests.pipeline_support import oracle_run as make_oracle_run
 
 VOXEL = 0.03        # metres: the oracle's units are the GT's
 
 
 @pytest.fixture(scope="module")
-def oracle_run(tmp_path_factory):
-    root = tmp_path_factory.mktemp("oracle")
-    write_scene(root / "scene", 24, seed=3, width=126, height=98, gt_stride=2)
-    job = write_job(root / "oracle.toml", job_dict(
-        "oracle", root / "scene" / "seq-01", kind="7scenes",
-        model={"predictor": "oracle"}, stream={"chunk_size": 8},
-        fuse={"voxel_size": VOXEL, "conf_percentile": 0.0},
-        mesh={"method": "tsdf", "voxel_size": VOXEL / 2, "weight_threshold": 1.0},
-        evaluate={"max_frames": 6}))
-    result = cli("run", str(job), "--root", str(root / "out"))
-    assert result.exit_code == 0, result.output
-    return root / "out" / "oracle", root / "scene"
+def oracle(tmp_path_factory):
+    return make_oracle_run(tmp_path_factory.mktemp("oracle"), voxel=VOXEL)
 
 
 def world_from_first(run_dir) -> np.ndarray:
@@ -38,8 +29,8 @@ def world_from_first(run_dir) -> np.ndarray:
     return pose            # 7-Scenes pose files are camera-to-world
 
 
-def test_oracle_metrics_are_those_of_the_ground_truth(oracle_run):
-    run, _ = oracle_run
+def test_oracle_metrics_are_those_of_the_ground_truth(oracle):
+    run, _ = oracle
     metrics = json.loads((run / "metrics.json").read_text())
     assert metrics["depth"]["abs_rel"] < 1e-3
     assert metrics["pose"]["rre_deg"] < 0.05
@@ -47,8 +38,8 @@ def test_oracle_metrics_are_those_of_the_ground_truth(oracle_run):
     assert rec["acc"] < 1e-3 and rec["comp"] < 1e-3 and rec["nc"] > 0.95
 
 
-def test_fused_cloud_and_tsdf_mesh_lie_on_the_true_surfaces(oracle_run):
-    run, scene = oracle_run
+def test_fused_cloud_and_tsdf_mesh_lie_on_the_true_surfaces(oracle):
+    run, scene = oracle
     gt = o3d.io.read_point_cloud(str(scene / "seq-01" / "gt_cloud.ply"))
     gt_pts, gt_normals = np.asarray(gt.points), np.asarray(gt.normals)
     to_world = world_from_first(run)
@@ -80,10 +71,10 @@ def test_oracle_runs_without_a_cache_only(tmp_path):
         load_job(job)
 
 
-def test_depth_source_evaluates_the_unprojected_depth(oracle_run):
+def test_depth_source_evaluates_the_unprojected_depth(oracle):
     """With the oracle, the depth map unprojected by the camera is the point map: both sources agree."""
     from ghost_pipe.stages.evaluate_stage import EvaluateParams, _evaluated_rows, _pred_points
-    run, _ = oracle_run
+    run, _ = oracle
     rows = _evaluated_rows(run, EvaluateParams(max_frames=3))
     points, unprojected = _pred_points(run, rows, "points"), _pred_points(run, rows, "depth")
     valid = np.isfinite(points).all(-1)

@@ -2,7 +2,6 @@
 
 from __future__ import annotations
 
-import io
 
 import torch
 from safetensors.torch import load as st_load, save as st_save

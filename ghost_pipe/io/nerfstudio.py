@@ -3,6 +3,9 @@
 `transform_matrix` is camera-to-world in OpenGL camera axes (x right, y up, z back): our world_from_cam
 (OpenCV axes) times diag(1, -1, -1, 1). Intrinsics per frame (and their median at the top level, which
 nerfstudio uses where a frame has none); nerfstudio, like COLMAP, puts pixel centres at +0.5.
+`applied_transform` (3 x 4) is the identity: the poses are in our world frame as they are, with no world
+re-orientation of the kind nerfstudio's COLMAP converter records there. Strict JSON: a NaN or an infinity
+is an error, never written as `NaN` / `Infinity` (which strict parsers refuse).
 """
 
 from __future__ import annotations
@@ -25,6 +28,7 @@ def write_transforms(path: str | Path, names: list[str], widths: list[int], heig
         "fl_x": float(median[0, 0]), "fl_y": float(median[1, 1]),
         "cx": float(median[0, 2] + 0.5), "cy": float(median[1, 2] + 0.5),
         "w": int(widths[0]), "h": int(heights[0]), "k1": 0.0, "k2": 0.0, "p1": 0.0, "p2": 0.0,
+        "applied_transform": np.eye(4)[:3].tolist(),
         "frames": [],
     }
     for i, name in enumerate(names):
@@ -37,4 +41,4 @@ def write_transforms(path: str | Path, names: list[str], widths: list[int], heig
         })
     if ply_file:
         data["ply_file_path"] = ply_file
-    write_text_atomic(path, json.dumps(data, indent=2) + "\n", durable=False)
+    write_text_atomic(path, json.dumps(data, indent=2, allow_nan=False) + "\n", durable=False)

@@ -1,5 +1,14 @@
-"""Export a finished run for other tools: `ply` (cloud, mesh, camera centres), `colmap` (text sparse model +
-images), `nerfstudio` (transforms.json + images + sparse_pc.ply). Reads only the run folder."""
+"""Export a finished run for other tools. Reads only the run folder.
+
+    ply         fused cloud, mesh, camera centres (Open3D, MeshLab, CloudCompare, plyfile)
+    colmap      sparse model in binary and text (sparse/0/*.bin and *.txt) + images; points3D is the fused
+                cloud voxel-downsampled to at most `max_points` (tracks empty: no 2D-3D correspondences)
+    nerfstudio  transforms.json (OpenGL camera axes, applied_transform, strict JSON) + images + sparse_pc.ply
+    tum         trajectory.txt, one `timestamp tx ty tz qx qy qz qw` line per frame (camera-to-world), for evo
+    glb         the mesh decimated to at most `max_faces` triangles as binary glTF (browser viewers)
+
+Non-finite cameras are refused with the first bad frame named, never written; a format whose input a stage
+has not produced yet (no fused cloud, no mesh) is refused with the stage to run."""
 
 from __future__ import annotations
 
@@ -8,7 +17,7 @@ from pathlib import Path
 
 import numpy as np
 
-from ghost_pipe.io.colmap import write_colmap_text
+from ghost_pipe.io.colmap import write_colmap_binary, write_colmap_text
 from ghost_pipe.io.nerfstudio import write_transforms
 from ghost_pipe.io.ply import write_point_cloud
 from ghost_pipe.stages.context import StageError
@@ -16,7 +25,9 @@ from ghost_pipe.stages.fuse import FUSED_PLY
 from ghost_pipe.stages.mesh import MESH_PLY
 from ghost_pipe.stages.stream import PARTS_DIR, read_stream_table
 
-FORMATS = ("ply", "colmap", "nerfstudio")
+FORMATS = ("ply", "colmap", "nerfstudio", "tum", "glb")
+MAX_POINTS = 200_000      # COLMAP points3D: a cloud size that COLMAP's GUI and text readers handle quickly
+MAX_FACES = 300_000       # GLB: a mesh a browser viewer opens in a second or two
 
 
 def _read_cloud(path: Path) -> tuple[np.ndarray, np.ndarray] | None:
@@ -39,12 +50,42 @@ def _copy_images(run_dir: Path, image_paths: list[str], dest: Path) -> list[str]
     return names
 
 
-def run_export(run_dir: str | Path, fmt: str, out_dir: str | Path | None = None) -> Path:
+def downsample_cloud(xyz: np.ndarray, rgb: np.ndarray, max_points: int) -> tuple[np.ndarray, np.ndarray]:
+    """At most `max_points` points: the voxel means over the smallest power-of-two multiple of the cloud's
+    extent / 1024 that leaves few enough voxels (deterministic, keeps the cloud's shape, not a random draw)."""
+    if len(xyz) <= max_points:
+        return xyz, rgb
+    extent = float(np.max(xyz.max(0) - xyz.min(0))) or 1.0
+    voxel = extent / 1024
+    while True:
+        keys = np.floor((xyz - xyz.min(0)) / voxel).astype(np.int64)
+        uniq, inverse = np.unique(keys, axis=0, return_inverse=True)
+        if len(uniq) <= max_points:
+            break
+        voxel *= 2
+    inverse = inverse.reshape(-1)
+    count = np.bincount(inverse).astype(np.float64)[:, None]
+    mean_xyz = np.stack([np.bincount(inverse, weights=xyz[:, j]) for j in range(3)], axis=1) / count
+    mean_rgb = np.stack([np.bincount(inverse, weights=rgb[:, j].astype(np.float64)) for j in range(3)], axis=1) / count
+    return mean_xyz, np.round(mean_rgb).astype(np.uint8)
+
+
+def _first_bad_frame(frames: list[int], *arrays: np.ndarray) -> int | None:
+    bad = ~np.all([np.isfinite(a.reshape(len(frames), -1)).all(axis=1) for a in arrays], axis=0)
+    return frames[int(np.argmax(bad))] if bad.any() else None
+
+
+def run_export(run_dir: str | Path, fmt: str, out_dir: str | Path | None = None,
+               max_points: int = MAX_POINTS, max_faces: int = MAX_FACES) -> Path:
     run_dir = Path(run_dir)
     if fmt not in FORMATS:
         raise StageError(f"unknown export format {fmt!r}; known: {', '.join(FORMATS)}")
     if not (run_dir / PARTS_DIR).is_dir() or not (run_dir / "manifests" / "stream.json").is_file():
         raise StageError(f"{run_dir}: the stream stage has not finished; nothing to export yet")
+    needs = {"ply": (FUSED_PLY, "fuse"), "glb": (MESH_PLY, "mesh")}.get(fmt)
+    if needs and not (run_dir / needs[0]).is_file():
+        raise StageError(f"{run_dir}: no {needs[0]} to export as {fmt}: run the {needs[1]} stage first "
+                         f"(ghost-pipe run JOB_FILE, or resume the job)")
     out = Path(out_dir) if out_dir else run_dir / "export" / fmt
     out.mkdir(parents=True, exist_ok=True)
     table = read_stream_table(run_dir)
@@ -61,7 +102,12 @@ def run_export(run_dir: str | Path, fmt: str, out_dir: str | Path | None = None)
     K[:, 2, 2] = 1.0
     widths = table.column("width_px").to_pylist()
     heights = table.column("height_px").to_pylist()
-    cloud = _read_cloud(run_dir / FUSED_PLY)
+    written = {"ply": (world_from_cam,), "tum": (world_from_cam,), "glb": ()}.get(fmt, (world_from_cam, K))
+    bad = _first_bad_frame(idx, *written) if written else None
+    if bad is not None:
+        raise StageError(f"{run_dir}: frame {bad} has a non-finite camera (pose or intrinsics); refusing to "
+                         f"export {fmt} (the model's prediction for that frame is unusable)")
+    cloud = _read_cloud(run_dir / FUSED_PLY) if fmt in ("ply", "colmap", "nerfstudio") else None
     if fmt == "ply":
         for name in (FUSED_PLY, MESH_PLY):
             if (run_dir / name).is_file():
@@ -76,8 +122,14 @@ def run_export(run_dir: str | Path, fmt: str, out_dir: str | Path | None = None)
         names = _copy_images(run_dir, [frames[i] for i in idx], out / "images")
         quats = np.stack([table.column(f"cam_from_world_{c}").to_numpy() for c in ("qw", "qx", "qy", "qz")], axis=1)
         trans = np.stack([table.column(f"cam_from_world_{c}").to_numpy() for c in ("tx", "ty", "tz")], axis=1)
-        write_colmap_text(out / "sparse" / "0", names, widths, heights, K, quats, trans,
-                          *(cloud if cloud is not None else (None, None)))
+        sparse = cloud if cloud is None else downsample_cloud(*cloud, max_points)
+        for writer in (write_colmap_binary, write_colmap_text):
+            writer(out / "sparse" / "0", names, widths, heights, K, quats, trans,
+                   *(sparse if sparse is not None else (None, None)))
+    elif fmt == "tum":
+        write_tum(out / "trajectory.txt", _timestamps(run_dir, table), world_from_cam)
+    elif fmt == "glb":
+        write_glb(run_dir / MESH_PLY, out / "mesh.glb", max_faces)
     else:
         names = _copy_images(run_dir, [frames[i] for i in idx], out / "images")
         ply_name = None
@@ -87,3 +139,39 @@ def run_export(run_dir: str | Path, fmt: str, out_dir: str | Path | None = None)
         write_transforms(out / "transforms.json", [f"images/{n}" for n in names], widths, heights, K,
                          world_from_cam, ply_name)
     return out
+
+
+def _timestamps(run_dir: Path, table) -> np.ndarray:
+    """Seconds per frame: the container time where the input has one, else the frame index (images)."""
+    stamps = table.column("timestamp_s").to_pylist()
+    idx = table.column("frame_index").to_pylist()
+    return np.asarray([s if s is not None else float(i) for s, i in zip(stamps, idx)], dtype=np.float64)
+
+
+def write_tum(path: Path, timestamps: np.ndarray, world_from_cam: np.ndarray) -> None:
+    """TUM RGB-D trajectory format: `timestamp tx ty tz qx qy qz qw`, the camera's pose in the world."""
+    import torch
+
+    from ghost_pipe.io.atomic import write_text_atomic
+    from ghost_pipe.model.pose_encoding import rotation_to_quat
+    quats = rotation_to_quat(torch.from_numpy(world_from_cam[:, :3, :3].copy())).numpy()   # x, y, z, w
+    lines = ["# ghost-pipe trajectory (TUM format): timestamp tx ty tz qx qy qz qw; camera-to-world, "
+             "world = first frame's camera (OpenCV axes), normalised units"]
+    for t, pose, q in zip(timestamps, world_from_cam, quats):
+        lines.append(" ".join(repr(float(v)) for v in (t, *pose[:3, 3], *q)))
+    write_text_atomic(path, "\n".join(lines) + "\n", durable=False)
+
+
+def write_glb(mesh_path: Path, out_path: Path, max_faces: int) -> None:
+    """The mesh decimated (quadric error) to at most `max_faces` triangles, as binary glTF."""
+    import open3d as o3d
+    mesh = o3d.io.read_triangle_mesh(str(mesh_path))
+    if len(mesh.triangles) == 0:
+        raise StageError(f"{mesh_path}: the mesh is empty; nothing to export as glb")
+    if len(mesh.triangles) > max_faces:
+        mesh = mesh.simplify_quadric_decimation(target_number_of_triangles=max_faces)
+    mesh.compute_vertex_normals()
+    tmp = out_path.with_name(f".{out_path.stem}.tmp.glb")
+    if not o3d.io.write_triangle_mesh(str(tmp), mesh):
+        raise StageError(f"{out_path}: Open3D could not write the glb")
+    tmp.replace(out_path)

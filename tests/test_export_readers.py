@@ -1,0 +1,149 @@
+"""Exports of an oracle run (exact cameras) read back by the readers people use: pycolmap, a strict JSON
+parser, plyfile, Open3D, trimesh; each checked against the ground truth, computed here independently."""
+
+from __future__ import annotations
+
+import json
+import shutil
+
+import numpy as np
+import open3d as o3d
+import pyarrow.parquet as pq
+import pycolmap
+import pytest
+import trimesh
+from plyfile import PlyData
+
+from tests.pipeline_support import cli, oracle_run
+
+FRAMES = 12
+
+
+@pytest.fixture(scope="module")
+def run(tmp_path_factory):
+    root = tmp_path_factory.mktemp("exports")
+    run_dir, scene = oracle_run(root, frames=FRAMES)
+    return run_dir, scene, root / "out"
+
+
+def gt_cam_from_first(scene, frames: int) -> np.ndarray:
+    """Camera i from camera 0 (4 x 4) from the scene's own camera-to-world pose files."""
+    c2w = [np.loadtxt(scene / "seq-01" / f"frame-{i:06d}.pose.txt") for i in range(frames)]
+    return np.stack([np.linalg.inv(p) @ c2w[0] for p in c2w])
+
+
+def export(run_dir, root, fmt, *extra):
+    result = cli("export", run_dir.name, "--format", fmt, "--root", str(root), *extra)
+    assert result.exit_code == 0, result.output
+    return run_dir / "export" / fmt
+
+
+def _matrix(image) -> np.ndarray:
+    pose = image.cam_from_world() if callable(image.cam_from_world) else image.cam_from_world
+    return np.vstack([pose.matrix(), [0, 0, 0, 1]])
+
+
+def test_pycolmap_reads_binary_and_text_with_the_true_cameras(run):
+    run_dir, scene, root = run
+    out = export(run_dir, root, "colmap", "--max-points", "5000")
+    gt = gt_cam_from_first(scene, FRAMES)
+    binary, text = pycolmap.Reconstruction(), pycolmap.Reconstruction()
+    binary.read_binary(str(out / "sparse" / "0"))
+    text.read_text(str(out / "sparse" / "0"))
+    for rec in (binary, text):
+        assert rec.num_images() == FRAMES and rec.num_cameras() == FRAMES
+        assert 0 < rec.num_points3D() <= 5000
+        for image_id, image in rec.images.items():
+            np.testing.assert_allclose(_matrix(image), gt[image_id - 1], atol=1e-6)
+            assert rec.cameras[image.camera_id].verify_params()
+    # Reprojection: a pixel's ground-truth 3D point projects back onto that pixel (COLMAP: +0.5 centres).
+    parts = pq.read_table(run_dir / "stream" / "parts").sort_by("frame_index")
+    points = np.load(run_dir / "stream" / "chunk-00000" / "points.npy")
+    frame, v, u = 5, 40, 77
+    X = points[frame, v, u].astype(np.float64)
+    assert np.isfinite(X).all() and parts.column("frame_index")[frame].as_py() == frame
+    image = binary.images[frame + 1]
+    cam = _matrix(image) @ np.append(X, 1.0)
+    pixel = binary.cameras[image.camera_id].img_from_cam(cam[None, :3])[0]
+    np.testing.assert_allclose(pixel, [u + 0.5, v + 0.5], atol=2e-3)
+
+
+def test_nerfstudio_transforms_are_strict_json_in_opengl_axes(run):
+    run_dir, scene, root = run
+    out = export(run_dir, root, "nerfstudio")
+
+    def refuse(name):
+        raise ValueError(f"non-standard JSON constant {name}")
+    data = json.loads((out / "transforms.json").read_text(), parse_constant=refuse)
+    assert data["applied_transform"] == np.eye(4)[:3].tolist() and len(data["frames"]) == FRAMES
+    gt = gt_cam_from_first(scene, FRAMES)
+    for i, frame in enumerate(data["frames"]):
+        c2w = np.linalg.inv(gt[i])
+        # OpenGL camera axes: the camera's y and z axes point the other way (columns 1 and 2 negated).
+        expected = c2w.copy()
+        expected[:3, 1:3] *= -1
+        np.testing.assert_allclose(frame["transform_matrix"], expected, atol=1e-6)
+        assert (out / frame["file_path"]).is_file()
+
+
+def test_ply_reads_in_plyfile_and_open3d_alike(run):
+    run_dir, _, root = run
+    out = export(run_dir, root, "ply")
+    ply = PlyData.read(str(out / "fused.ply"))
+    vertex = ply["vertex"]
+    names = [p.name for p in vertex.properties]
+    assert names[:6] == ["x", "y", "z", "red", "green", "blue"] and "scalar_confidence" in names
+    cloud = o3d.io.read_point_cloud(str(out / "fused.ply"))
+    xyz = np.stack([vertex["x"], vertex["y"], vertex["z"]], axis=1)
+    np.testing.assert_array_equal(xyz.astype(np.float64), np.asarray(cloud.points))
+    mesh = PlyData.read(str(out / "mesh.ply"))
+    assert mesh["face"].count == len(o3d.io.read_triangle_mesh(str(out / "mesh.ply")).triangles) > 0
+
+
+def test_tum_trajectory_gives_the_true_camera_centres(run):
+    run_dir, scene, root = run
+    out = export(run_dir, root, "tum")
+    rows = np.array([[float(v) for v in line.split()] for line in (out / "trajectory.txt").read_text().splitlines()
+                     if not line.startswith("#")])
+    assert rows.shape == (FRAMES, 8)
+    c2w = np.linalg.inv(gt_cam_from_first(scene, FRAMES))
+    np.testing.assert_allclose(rows[:, 1:4], c2w[:, :3, 3], atol=1e-6)
+    np.testing.assert_allclose(np.linalg.norm(rows[:, 4:8], axis=1), 1.0, atol=1e-9)
+    # qx qy qz qw of the camera-to-world rotation: rotate the z axis and compare with the true one.
+    x, y, z, w = rows[3, 4:8]
+    R = np.array([[1 - 2 * (y * y + z * z), 2 * (x * y - z * w), 2 * (x * z + y * w)],
+                  [2 * (x * y + z * w), 1 - 2 * (x * x + z * z), 2 * (y * z - x * w)],
+                  [2 * (x * z - y * w), 2 * (y * z + x * w), 1 - 2 * (x * x + y * y)]])
+    np.testing.assert_allclose(R, c2w[3, :3, :3], atol=1e-6)
+
+
+def test_glb_is_a_decimated_mesh_trimesh_opens(run):
+    run_dir, _, root = run
+    out = export(run_dir, root, "glb", "--max-faces", "2000")
+    scene = trimesh.load(str(out / "mesh.glb"))
+    mesh = scene.to_geometry() if hasattr(scene, "to_geometry") else scene.dump(concatenate=True)
+    assert 0 < len(mesh.faces) <= 2000
+    full = np.asarray(o3d.io.read_triangle_mesh(str(run_dir / "mesh.ply")).vertices)
+    lo, hi = full.min(0), full.max(0)
+    assert np.all(mesh.vertices.min(0) >= lo - 0.05) and np.all(mesh.vertices.max(0) <= hi + 0.05)
+
+
+def test_exports_refuse_non_finite_cameras_and_missing_inputs(run, tmp_path):
+    run_dir, _, root = run
+    copy_root = tmp_path / "root"
+    shutil.copytree(run_dir, copy_root / run_dir.name)
+    bad = copy_root / run_dir.name
+    shutil.rmtree(bad / "export", ignore_errors=True)       # exports the other tests made
+    part = bad / "stream" / "parts" / "part-00000.parquet"
+    table = pq.read_table(part)
+    fx = table.column("fx_px").to_pylist()
+    fx[3] = float("inf")
+    meta = table.schema.metadata
+    table = table.set_column(table.schema.get_field_index("fx_px"), "fx_px", [fx])
+    pq.write_table(table.replace_schema_metadata(meta), part)
+    result = cli("export", bad.name, "--format", "nerfstudio", "--root", str(copy_root))
+    assert result.exit_code == 1 and "frame 3" in result.output and "non-finite" in result.output
+    assert not (bad / "export" / "nerfstudio" / "transforms.json").exists()
+    (bad / "mesh.ply").unlink()
+    result = cli("export", bad.name, "--format", "glb", "--root", str(copy_root))
+    assert result.exit_code == 1 and "run the mesh stage" in result.output
