@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import json
+import shutil
 
 import cv2
 import open3d as o3d
@@ -82,11 +83,22 @@ def test_bad_job_files(tmp_path):
 def test_checkpoint_with_wrong_keys_fails_without_complete_looking_output(tmp_path):
     save_file({"not.a.streamvggt.key": torch.zeros(2)}, str(tmp_path / "wrong.safetensors"))
     data = job_dict("a", BUILDING, model={"checkpoint": str(tmp_path / "wrong.safetensors")})
-    _fails(_run(tmp_path, data), 1, "failed in stream", "missing key")
+    # Checked before decode: a usage error (2) in seconds, no run folder work done.
+    _fails(_run(tmp_path, data), 2, "wrong.safetensors", "missing key")
     run_dir = tmp_path / "out" / "a"
-    assert json.loads((run_dir / "state.json").read_text())["state"] == "failed"
-    assert not (run_dir / "manifests" / "stream.json").exists() and not (run_dir / "fused.ply").exists()
-    assert not list((run_dir / "stream").glob("chunk-*")) if (run_dir / "stream").exists() else True
+    assert not (run_dir / "frames").exists() and not (run_dir / "fused.ply").exists()
+
+
+class Pickled:
+    """A class a checkpoint refers to: loading it would import and run this module's code."""
+
+
+def test_a_pickled_object_is_refused_in_our_words(tmp_path):
+    torch.save({"weights": torch.zeros(1), "extra": Pickled()}, tmp_path / "objects.pth")
+    data = job_dict("p", BUILDING, model={"checkpoint": str(tmp_path / "objects.pth")})
+    result = _run(tmp_path, data)
+    _fails(result, 2, "objects.pth", "does not load")
+    assert "weights_only" not in result.output
 
 
 def test_run_folder_of_a_different_job(tmp_path):
@@ -118,21 +130,30 @@ def test_two_workers_on_one_job(tmp_path):
 def test_worker_runs_the_queue_and_survives_a_failing_job(tmp_path):
     root = tmp_path / "out"
     save_file({"bad": torch.zeros(1)}, str(tmp_path / "bad.safetensors"))
+    # A checkpoint of the wrong schema is refused when submitted (checked before any work, exit 2) ...
+    refused = cli("submit", str(write_job(tmp_path / "wrong.toml", job_dict(
+        "wrong", BUILDING, model={"checkpoint": str(tmp_path / "bad.safetensors")}))), "--root", str(root))
+    _fails(refused, 2, "bad.safetensors", "missing key")
+    # ... a job whose input disappears after it was queued fails when it runs, and the worker goes on.
+    vanishing = tmp_path / "vanishing"
+    shutil.copytree(BUILDING, vanishing)
     jobs = {
         "good": job_dict("good", BUILDING, decode={"max_frames": 4}),
-        "broken": job_dict("broken", BUILDING, model={"checkpoint": str(tmp_path / "bad.safetensors")}),
+        "broken": job_dict("broken", vanishing),
         "dropped": job_dict("dropped", BUILDING),
     }
     for name, data in jobs.items():
         result = cli("submit", str(write_job(tmp_path / f"{name}.toml", data)), "--root", str(root))
         assert result.exit_code == 0 and f"queued {name}" in result.output
+    for image in vanishing.glob("*.jpg"):
+        image.unlink()
     assert "cancelled" in cli("cancel", "dropped", "--root", str(root)).output
     result = cli("worker", "--root", str(root))
     assert result.exit_code == 0, result.output
     assert "1 done, 1 failed, 0 cancelled" in result.output
     rows = {r["job"]: r for r in json.loads(cli("status", "--json", "--root", str(root)).output)}
     assert rows["good"]["state"] == "done" and rows["good"]["frames_done"] == 4
-    assert rows["broken"]["state"] == "failed" and "missing key" in rows["broken"]["error"]
+    assert rows["broken"]["state"] == "failed" and "vanishing" in rows["broken"]["error"]
     assert rows["dropped"]["state"] == "cancelled"
     table = cli("status", "--root", str(root)).output
     assert "good" in table and "failed" in table and "4/4" in table

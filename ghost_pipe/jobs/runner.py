@@ -121,11 +121,32 @@ class Runner:
         checkpoint = self.spec.data["model"]["checkpoint"]
         if checkpoint and not Path(checkpoint).is_file():
             raise JobSpecError(f"{self.spec.origin}: [model] checkpoint {checkpoint}: file not found")
+        if checkpoint and not self._checkpoint_checked():
+            from ghost_pipe.model import CheckpointError
+            from ghost_pipe.model.checkpoint import check_schema
+            try:
+                # Keys, shapes and readability before decode: a wrong file fails in seconds, not after it.
+                check_schema(checkpoint, self.spec.data["model"]["preset"])
+            except CheckpointError as exc:
+                raise JobSpecError(f"{self.spec.origin}: [model] {exc}") from None
         if self.spec.data["evaluate"]["run"] == "on" and info["kind"] not in GT_KINDS:
             raise JobSpecError(f"{self.spec.origin}: [evaluate] run = \"on\" but input kind {info['kind']!r} "
                                "has no ground truth")
         self._probe = info
         return info
+
+    def _checkpoint_checked(self) -> bool:
+        """Whether the stream stage of this run already loaded this very checkpoint file (same size and
+        mtime as hashed before): then its schema is known to be right and a re-run need not read it again."""
+        import json
+        checkpoint = Path(self.spec.data["model"]["checkpoint"])
+        try:
+            cached = json.loads((self.run_dir / MANIFEST_DIR / "checkpoint.json").read_text())
+            st = checkpoint.stat()
+            return (cached.get("path"), cached.get("size"), cached.get("mtime_ns")) == \
+                (str(checkpoint), st.st_size, st.st_mtime_ns) and (self.run_dir / MANIFEST_DIR / "stream.json").is_file()
+        except (OSError, ValueError):
+            return False
 
     def _checkpoint_sha256(self) -> str | None:
         """SHA-256 of the weights the stream stage loads: the job's checkpoint, or the preset's shipped weights

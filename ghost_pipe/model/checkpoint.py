@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import math
+import pickle
 from pathlib import Path
 from typing import Iterable
 
@@ -79,6 +80,14 @@ def read_state_dict(path: str | Path) -> dict[str, torch.Tensor]:
                 sd = torch.load(path, map_location="cpu", weights_only=True)   # legacy (non-zip) format
     except CheckpointError:
         raise
+    except pickle.UnpicklingError as exc:
+        message = str(exc)
+        if "Unsupported global" not in message:      # not a refused object: a damaged or foreign file
+            raise CheckpointError(f"{path}: not a readable checkpoint (its pickle data is malformed)") from None
+        # torch's own message advises weights_only=False, which would run code from the file: never that.
+        raise CheckpointError(f"{path}: holds Python objects besides tensors, which ghost-pipe does not load "
+                              "(loading them could run code from the file); save the model's state dict alone "
+                              "(torch.save(model.state_dict(), ...)) or as .safetensors, then point to that") from None
     except Exception as exc:  # noqa: BLE001 - any reader failure is a bad file for the user
         raise CheckpointError(f"{path}: not a readable checkpoint ({type(exc).__name__}: {exc})") from exc
     for key in ("model", "state_dict"):
@@ -92,10 +101,17 @@ def read_state_dict(path: str | Path) -> dict[str, torch.Tensor]:
     return sd
 
 
-def check_and_load(model: StreamVGGT, sd: dict[str, torch.Tensor], source: str = "checkpoint") -> None:
-    """Strict key and shape check (track-head keys dropped), then copy into the model."""
+def check_schema(path: str | Path, preset: str | ModelConfig) -> None:
+    """Read `path` (memory-mapped where possible) and check its keys and shapes against `preset`, without
+    building the model's weights (meta device): CheckpointError with what is wrong."""
+    with torch.device("meta"):
+        model = StreamVGGT(get_config(preset))
+    expected = {k: tuple(v.shape) for k, v in model.state_dict().items()}
+    _check_keys(expected, read_state_dict(path), source=str(path))
+
+
+def _check_keys(expected: dict[str, tuple], sd: dict[str, torch.Tensor], source: str) -> dict[str, torch.Tensor]:
     sd = {k: v for k, v in sd.items() if not k.startswith(DROPPED_PREFIXES)}
-    expected = model.state_dict()
     missing = [k for k in expected if k not in sd]
     unexpected = [k for k in sd if k not in expected]
     if missing or unexpected:
@@ -108,9 +124,16 @@ def check_and_load(model: StreamVGGT, sd: dict[str, torch.Tensor], source: str =
             parts.append(f"{len(unexpected)} unexpected key(s) ({first(unexpected)})")
         raise CheckpointError(f"{source}: does not match model preset: " + "; ".join(parts)
                               + ". Is it a StreamVGGT/VGGT checkpoint of the same preset?")
-    wrong = [f"{k} {tuple(sd[k].shape)} != {tuple(t.shape)}" for k, t in expected.items() if sd[k].shape != t.shape]
+    wrong = [f"{k} {tuple(sd[k].shape)} != {shape}" for k, shape in expected.items() if tuple(sd[k].shape) != shape]
     if wrong:
         raise CheckpointError(f"{source}: {len(wrong)} tensor(s) have the wrong shape ({'; '.join(wrong[:3])})")
+    return sd
+
+
+def check_and_load(model: StreamVGGT, sd: dict[str, torch.Tensor], source: str = "checkpoint") -> None:
+    """Strict key and shape check (track-head keys dropped), then copy into the model."""
+    expected = model.state_dict()
+    sd = _check_keys({k: tuple(t.shape) for k, t in expected.items()}, sd, source)
     with torch.no_grad():
         for k, t in expected.items():
             t.copy_(sd[k])
