@@ -83,11 +83,12 @@ def assert_same_outputs(a: Path, b: Path) -> None:
             assert fa.read_bytes() == fb.read_bytes(), rel
 
 
-def oracle_run(root: Path, frames: int = 24, voxel: float = 0.03, seed: int = 3) -> tuple[Path, Path]:
+def oracle_run(root: Path, frames: int = 24, voxel: float = 0.03, seed: int = 3,
+               scene_size: tuple[int, int] = (126, 98)) -> tuple[Path, Path]:
     """A synthetic room streamed by the oracle predictor (ground truth), fused, meshed and evaluated:
     (run folder, scene folder). Exact geometry for the stages after the model and for the exports."""
     from ghost_pipe.datasets.synthetic import write_scene
-    write_scene(root / "scene", frames, seed=seed, width=126, height=98, gt_stride=2)
+    write_scene(root / "scene", frames, seed=seed, width=scene_size[0], height=scene_size[1], gt_stride=2)
     job = write_job(root / "oracle.toml", job_dict(
         "oracle", root / "scene" / "seq-01", kind="7scenes",
         model={"predictor": "oracle"}, stream={"chunk_size": 8},

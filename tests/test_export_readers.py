@@ -147,3 +147,20 @@ def test_exports_refuse_non_finite_cameras_and_missing_inputs(run, tmp_path):
     (bad / "mesh.ply").unlink()
     result = cli("export", bad.name, "--format", "glb", "--root", str(copy_root))
     assert result.exit_code == 1 and "run the mesh stage" in result.output
+
+
+def test_exports_carry_the_source_resolution_cameras(tmp_path):
+    """Frames rendered at 252 x 196, decoded to 126 x 98: nerfstudio's source_* keys and COLMAP's
+    source_cameras.txt give the scene's own camera (COLMAP / nerfstudio pixel centres at +0.5)."""
+    run_dir, scene = oracle_run(tmp_path, frames=3, scene_size=(252, 196))
+    K = np.asarray(json.loads((scene / "scene.json").read_text())["intrinsic"])
+    ns = export(run_dir, tmp_path / "out", "nerfstudio")
+    frame = json.loads((ns / "transforms.json").read_text())["frames"][1]
+    assert (frame["source_w"], frame["source_h"], frame["w"]) == (252, 196, 126)
+    np.testing.assert_allclose([frame["source_fl_x"], frame["source_cx"], frame["source_cy"]],
+                               [K[0, 0], K[0, 2] + 0.5, K[1, 2] + 0.5], atol=1e-3)
+    colmap = export(run_dir, tmp_path / "out", "colmap")
+    cams = [line.split() for line in (colmap / "source_cameras.txt").read_text().splitlines() if line[0] != "#"]
+    assert len(cams) == 3 and cams[0][1:4] == ["PINHOLE", "252", "196"]
+    np.testing.assert_allclose([float(v) for v in cams[0][4:8]], [K[0, 0], K[1, 1], K[0, 2] + 0.5, K[1, 2] + 0.5],
+                               atol=1e-3)

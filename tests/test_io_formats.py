@@ -167,7 +167,9 @@ def test_mesh_ply_opens_in_open3d(tmp_path):
 def test_parquet_schema_and_metadata(tmp_path):
     columns = {"frame_index": [0, 1], "source_frame_index": [0, 5], "timestamp_s": [0.0, None],
                "image_path": ["frames/images/000000.png", "frames/images/000001.png"], "width_px": [126, 126],
-               "height_px": [98, 98], "orig_width_px": [512, 512], "orig_height_px": [384, 384]}
+               "height_px": [98, 98], "orig_width_px": [512, 512], "orig_height_px": [384, 384],
+               "src_scale_x": [0.25, 0.25], "src_scale_y": [0.25, 0.25], "src_offset_x": [-0.375, -0.375],
+               "src_offset_y": [-0.375, -0.375]}
     path = tmp_path / "frames.parquet"
     write_table_atomic(make_table(columns, FRAMES_SCHEMA, {"source_kind": "images", "fps": None}), path)
     table = pq.read_table(path)

@@ -22,6 +22,24 @@ import numpy as np
 from ghost_pipe.datasets.frame import Frame
 
 
+def source_to_model(img_w: int, img_h: int, intrinsic: np.ndarray | None, width: int, height: int
+                    ) -> tuple[float, float, float]:
+    """The pixel map of `crop_resize_frame` (pixel centres at integers): u_model = s u_src + ox, v_model =
+    s v_src + oy, as (s, ox, oy). `intrinsic` None: the dummy intrinsics of frames without any."""
+    cx, cy = (np.round(intrinsic[:2, 2]).astype(int) if intrinsic is not None
+              else np.round([(img_w - 1) / 2, (img_h - 1) / 2]).astype(int))
+    half_w, half_h = min(cx, img_w - cx), min(cy, img_h - cy)
+    left1, top1 = cx - half_w, cy - half_h
+    crop_w, crop_h = 2 * half_w, 2 * half_h
+    scale = max(width / crop_w, height / crop_h) + 1e-8
+    out_w, out_h = int(np.floor(crop_w * scale)), int(np.floor(crop_h * scale))
+    margin_x, margin_y = crop_w * scale - out_w, crop_h * scale - out_h
+    left2, top2 = np.round(0.5 * np.array([out_w - width, out_h - height])).astype(int)
+    ox = (0.5 - left1) * scale - 0.5 - 0.5 * margin_x - left2
+    oy = (0.5 - top1) * scale - 0.5 - 0.5 * margin_y - top2
+    return float(scale), float(ox), float(oy)
+
+
 def crop_resize_frame(frame: Frame, width: int = 518, height: int = 392) -> Frame:
     """A copy of `frame` at width x height with depth and intrinsics transformed to match."""
     if frame.intrinsic is None:

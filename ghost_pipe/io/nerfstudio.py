@@ -21,7 +21,10 @@ OPENCV_TO_OPENGL = np.diag([1.0, -1.0, -1.0, 1.0])
 
 
 def write_transforms(path: str | Path, names: list[str], widths: list[int], heights: list[int],
-                     intrinsics: np.ndarray, world_from_cam: np.ndarray, ply_file: str | None = None) -> None:
+                     intrinsics: np.ndarray, world_from_cam: np.ndarray, ply_file: str | None = None,
+                     source: tuple[np.ndarray, list[tuple[int, int]]] | None = None) -> None:
+    """source: (intrinsics N x 3 x 3, [(width, height)]) at the source frames' resolution, written per frame as
+    source_fl_x / source_fl_y / source_cx / source_cy / source_w / source_h (extra keys nerfstudio ignores)."""
     median = np.median(intrinsics, axis=0)
     data: dict = {
         "camera_model": "OPENCV",
@@ -39,6 +42,11 @@ def write_transforms(path: str | Path, names: list[str], widths: list[int], heig
             "fl_x": float(K[0, 0]), "fl_y": float(K[1, 1]), "cx": float(K[0, 2] + 0.5), "cy": float(K[1, 2] + 0.5),
             "w": int(widths[i]), "h": int(heights[i]), "colmap_im_id": i + 1,
         })
+        if source is not None:
+            Ks, (sw, sh) = source[0][i], source[1][i]
+            data["frames"][-1].update(source_fl_x=float(Ks[0, 0]), source_fl_y=float(Ks[1, 1]),
+                                      source_cx=float(Ks[0, 2] + 0.5), source_cy=float(Ks[1, 2] + 0.5),
+                                      source_w=int(sw), source_h=int(sh))
     if ply_file:
         data["ply_file_path"] = ply_file
     write_text_atomic(path, json.dumps(data, indent=2, allow_nan=False) + "\n", durable=False)

@@ -38,7 +38,14 @@ FRAMES_SCHEMA = pa.schema([
     pa.field("height_px", pa.int32(), nullable=False),
     pa.field("orig_width_px", pa.int32(), nullable=False),        # the source frame's size
     pa.field("orig_height_px", pa.int32(), nullable=False),
+    # Source pixel -> model pixel (centres at integers): u_model = src_scale_x u_source + src_offset_x, and v
+    # alike: the resize and the crop (negative offset) or pad (positive) of the preprocessing.
+    pa.field("src_scale_x", pa.float64(), nullable=False),
+    pa.field("src_scale_y", pa.float64(), nullable=False),
+    pa.field("src_offset_x", pa.float64(), nullable=False),
+    pa.field("src_offset_y", pa.float64(), nullable=False),
 ])
+SOURCE_MAP_COLUMNS = ("src_scale_x", "src_scale_y", "src_offset_x", "src_offset_y")
 
 _F64 = pa.float64()
 _F32 = pa.float32()
@@ -58,6 +65,14 @@ STREAM_SCHEMA = pa.schema([
     pa.field("cy_px", _F64, nullable=False),
     pa.field("width_px", pa.int32(), nullable=False),
     pa.field("height_px", pa.int32(), nullable=False),
+    # The same intrinsics at the source frame's resolution (through frames.parquet's src_* map), to project
+    # into the original video frames.
+    pa.field("fx_src_px", _F64, nullable=False),
+    pa.field("fy_src_px", _F64, nullable=False),
+    pa.field("cx_src_px", _F64, nullable=False),
+    pa.field("cy_src_px", _F64, nullable=False),
+    pa.field("src_width_px", pa.int32(), nullable=False),
+    pa.field("src_height_px", pa.int32(), nullable=False),
     pa.field("pose_enc", pa.list_(_F32, 9), nullable=False),      # the camera head's absT_quaR_FoV
     pa.field("depth_min", _F32, nullable=False),
     pa.field("depth_median", _F32, nullable=False),

@@ -32,7 +32,9 @@ from ghost_pipe.stages.context import StageContext, StageError, StopRequested
 
 STAGES = ("decode", "stream", "fuse", "mesh", "evaluate")
 # Bump a stage's version when its outputs change meaning: old run folders then re-run it.
-STAGE_VERSION = {"decode": 1, "stream": 1, "fuse": 1, "mesh": 1, "evaluate": 1}
+# Bumped when a stage's outputs change for the same parameters (decode 2 / stream 2: source-resolution
+# intrinsics; evaluate 2: rotation error), so older run folders re-run that stage and those after it.
+STAGE_VERSION = {"decode": 2, "stream": 2, "fuse": 1, "mesh": 1, "evaluate": 2}
 OUTPUTS = {"decode": ("frames",), "stream": ("stream", "snapshots"), "fuse": ("fused.ply",),
            "mesh": ("mesh.ply",), "evaluate": ("metrics.json",)}
 CHECKED_OUTPUTS = {"stream": ("stream",)}    # snapshots are pruned as they go; not part of "done"

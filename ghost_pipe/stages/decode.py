@@ -24,7 +24,7 @@ import torch
 
 from ghost_pipe.datasets.frame import DatasetError, Frame, FrameSource, IndexedFrameSource
 from ghost_pipe.io.atomic import commit_dir
-from ghost_pipe.io.parquet_schemas import FRAMES_SCHEMA, make_table, write_table_atomic
+from ghost_pipe.io.parquet_schemas import FRAMES_SCHEMA, SOURCE_MAP_COLUMNS, make_table, write_table_atomic
 from ghost_pipe.model.preprocess import preprocess_image, target_size
 from ghost_pipe.stages.context import StageContext, StageError
 
@@ -187,6 +187,26 @@ def probe(path: str | Path, kind: str, p: DecodeParams) -> dict:
     return {"kind": kind, "height": height, "width": width, "frames_estimate": estimate}
 
 
+def source_to_model(frame: Frame, p: DecodeParams, height: int, width: int) -> tuple[float, float, float, float]:
+    """(scale_x, scale_y, offset_x, offset_y) with u_model = scale_x u_source + offset_x (and v alike), pixel
+    centres at integer coordinates: the resize, crop or pad the preprocessing applied to this frame. With it,
+    K_source = [[fx / sx, 0, (cx - ox) / sx], [0, fy / sy, (cy - oy) / sy], [0, 0, 1]]."""
+    w, h = frame.width, frame.height
+    if p.mode == "eval":
+        from ghost_pipe.datasets.crop_resize import source_to_model as crop_resize_map
+        s, ox, oy = crop_resize_map(w, h, frame.intrinsic, width, height)
+        return s, s, ox, oy
+    new_w, new_h = target_size(w, h, mode=p.mode, target=p.width)
+    sx, sy = new_w / w, new_h / h
+    ox, oy = 0.5 * sx - 0.5, 0.5 * sy - 0.5               # resizing scales pixel corners, not centres
+    if p.mode == "crop" and new_h > height:
+        oy -= (new_h - height) // 2
+    elif p.mode == "pad":
+        ox += (width - new_w) // 2
+        oy += (height - new_h) // 2
+    return sx, sy, ox, oy
+
+
 def preprocess(frame: Frame, p: DecodeParams) -> torch.Tensor:
     """One source frame -> the float [3, H, W] model input of the job's preprocessing mode."""
     if p.mode == "eval":
@@ -254,6 +274,8 @@ def run_decode(ctx: StageContext, input_path: str | Path, kind: str, p: DecodePa
             columns["height_px"].append(size[0])
             columns["orig_width_px"].append(frame.width)
             columns["orig_height_px"].append(frame.height)
+            for key, value in zip(SOURCE_MAP_COLUMNS, source_to_model(frame, p, *size)):
+                columns[key].append(value)
             bar.update(1)
             ctx.on_progress("decode", len(columns["frame_index"]), total or 0)
     except DatasetError as exc:

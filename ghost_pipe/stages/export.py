@@ -17,7 +17,7 @@ from pathlib import Path
 
 import numpy as np
 
-from ghost_pipe.io.colmap import write_colmap_binary, write_colmap_text
+from ghost_pipe.io.colmap import write_colmap_binary, write_colmap_cameras_text, write_colmap_text
 from ghost_pipe.io.nerfstudio import write_transforms
 from ghost_pipe.io.ply import write_point_cloud
 from ghost_pipe.stages.context import StageError
@@ -102,6 +102,11 @@ def run_export(run_dir: str | Path, fmt: str, out_dir: str | Path | None = None,
     K[:, 2, 2] = 1.0
     widths = table.column("width_px").to_pylist()
     heights = table.column("height_px").to_pylist()
+    K_src = np.zeros_like(K)
+    for col, (r, c) in (("fx_src_px", (0, 0)), ("fy_src_px", (1, 1)), ("cx_src_px", (0, 2)), ("cy_src_px", (1, 2))):
+        K_src[:, r, c] = table.column(col).to_numpy()
+    K_src[:, 2, 2] = 1.0
+    src_sizes = list(zip(table.column("src_width_px").to_pylist(), table.column("src_height_px").to_pylist()))
     written = {"ply": (world_from_cam,), "tum": (world_from_cam,), "glb": ()}.get(fmt, (world_from_cam, K))
     bad = _first_bad_frame(idx, *written) if written else None
     if bad is not None:
@@ -126,6 +131,10 @@ def run_export(run_dir: str | Path, fmt: str, out_dir: str | Path | None = None,
         for writer in (write_colmap_binary, write_colmap_text):
             writer(out / "sparse" / "0", names, widths, heights, K, quats, trans,
                    *(sparse if sparse is not None else (None, None)))
+        # The same cameras at the source frames' resolution, for the original video frames (same poses).
+        write_colmap_cameras_text(out / "source_cameras.txt", [w for w, _ in src_sizes], [h for _, h in src_sizes],
+                                  K_src, comment="cameras.txt of the model at the SOURCE resolution: use with the "
+                                                 "original frames and sparse/0/images.txt")
     elif fmt == "tum":
         write_tum(out / "trajectory.txt", _timestamps(run_dir, table), world_from_cam)
     elif fmt == "glb":
@@ -137,7 +146,7 @@ def run_export(run_dir: str | Path, fmt: str, out_dir: str | Path | None = None,
             shutil.copyfile(run_dir / FUSED_PLY, out / "sparse_pc.ply")
             ply_name = "sparse_pc.ply"
         write_transforms(out / "transforms.json", [f"images/{n}" for n in names], widths, heights, K,
-                         world_from_cam, ply_name)
+                         world_from_cam, ply_name, source=(K_src, src_sizes))
     return out
 
 

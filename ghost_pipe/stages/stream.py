@@ -186,6 +186,14 @@ def _last_pose_enc(stream_dir: Path, chunk: int, device) -> torch.Tensor:
     return torch.tensor(last, dtype=torch.float32, device=device)
 
 
+def source_intrinsics(K: torch.Tensor, frame: dict) -> dict:
+    """Model-resolution intrinsics K taken to the source frame through frames.parquet's src_* pixel map."""
+    sx, sy, ox, oy = (frame[k] for k in ("src_scale_x", "src_scale_y", "src_offset_x", "src_offset_y"))
+    return {"fx_src_px": float(K[0, 0]) / sx, "fy_src_px": float(K[1, 1]) / sy,
+            "cx_src_px": (float(K[0, 2]) - ox) / sx, "cy_src_px": (float(K[1, 2]) - oy) / sy,
+            "src_width_px": frame["orig_width_px"], "src_height_px": frame["orig_height_px"]}
+
+
 def _frame_row(out, frame: dict, chunk: int, row: int, step_ms: float, kv_bytes: int, kv_tokens: int) -> dict:
     ext = out.extrinsic.detach().double().cpu()
     cam_from_world = torch.eye(4, dtype=torch.float64)
@@ -208,6 +216,7 @@ def _frame_row(out, frame: dict, chunk: int, row: int, step_ms: float, kv_bytes:
         "cam_from_world": cam_from_world.reshape(16).tolist(), "world_from_cam": world_from_cam.reshape(16).tolist(),
         "fx_px": float(K[0, 0]), "fy_px": float(K[1, 1]), "cx_px": float(K[0, 2]), "cy_px": float(K[1, 2]),
         "width_px": frame["width_px"], "height_px": frame["height_px"],
+        **source_intrinsics(K, frame),
         "pose_enc": out.pose_enc.detach().float().cpu().tolist(),
         "depth_min": float(depth.min()), "depth_median": float(np.median(depth)), "depth_max": float(depth.max()),
         "depth_conf_median": float(np.median(depth_conf)),
