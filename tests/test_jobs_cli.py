@@ -161,6 +161,9 @@ def test_worker_runs_the_queue_and_survives_a_failing_job(tmp_path):
     # Export the finished job. The tiny model's random weights predict an infinite focal length: formats that
     # carry intrinsics refuse, naming the frame (tests/test_export_readers.py checks them on exact cameras).
     run_dir = root / "good"
+    events = [json.loads(line) for line in (run_dir / "events.jsonl").read_text().splitlines()]
+    warned = [e for e in events if e["event"] == "nonfinite_cameras"]
+    assert len(warned) == 1 and warned[0]["frames"] == 4 and warned[0]["first_frames"][0] == 0
     for fmt in ("colmap", "nerfstudio"):
         refused = cli("export", "good", "--format", fmt, "--root", str(root))
         assert refused.exit_code == 1 and "frame 0 has a non-finite camera" in refused.output

@@ -385,11 +385,28 @@ def _stream(ctx: StageContext, m: ModelParams, p: StreamParams, stage_key: str, 
     finally:
         bar.close()
     elapsed = time.perf_counter() - session_start
+    bad = nonfinite_camera_frames(ctx.run_dir)
+    if bad:
+        # Said where it first appears; fuse drops such points, and exports that carry cameras refuse them.
+        ctx.warn(f"{len(bad)} of {n} frames have a non-finite predicted camera (first: frame {bad[0]}); "
+                 "exports with cameras will refuse this run (wrong checkpoint, or untrained weights?)")
+        ctx.emit("nonfinite_cameras", frames=len(bad), first_frames=bad[:10])
     return {"frames": n, "chunks": n_chunks, "resumed_from_chunk": start_chunk if start_chunk else None,
+            "nonfinite_camera_frames": len(bad),
             "frames_this_session": session_frames,
             "session_fps": round(session_frames / elapsed, 3) if elapsed > 0 and session_frames else None,
             "model_fps": round(session_frames / step_total, 3) if step_total > 0 else None,
             "kv_bytes_final": state.kv_bytes(), "device": device, "height": height, "width": width}
+
+
+def nonfinite_camera_frames(run_dir: str | Path) -> list[int]:
+    """Frame indices whose predicted pose or intrinsics hold a NaN or an infinity, in order."""
+    table = read_stream_table(run_dir).select(["frame_index", "cam_from_world", "fx_px", "fy_px", "cx_px", "cy_px"])
+    poses = np.asarray(table.column("cam_from_world").to_pylist(), dtype=np.float64).reshape(len(table), -1)
+    K = np.stack([table.column(c).to_numpy() for c in ("fx_px", "fy_px", "cx_px", "cy_px")], axis=1)
+    ok = np.isfinite(poses).all(axis=1) & np.isfinite(K).all(axis=1)
+    frames = table.column("frame_index").to_numpy()
+    return [int(f) for f in frames[~ok]]
 
 
 def read_stream_table(run_dir: str | Path):
