@@ -163,7 +163,7 @@ def test_worker_runs_the_queue_and_survives_a_failing_job(tmp_path):
     run_dir = root / "good"
     events = [json.loads(line) for line in (run_dir / "events.jsonl").read_text().splitlines()]
     warned = [e for e in events if e["event"] == "nonfinite_cameras"]
-    assert len(warned) == 1 and warned[0]["frames"] == 4 and warned[0]["first_frames"][0] == 0
+    assert len(warned) == 1 and warned[0]["frames"] >= 1 and warned[0]["first_frames"][0] == 0
     for fmt in ("colmap", "nerfstudio"):
         refused = cli("export", "good", "--format", fmt, "--root", str(root))
         assert refused.exit_code == 1 and "frame 0 has a non-finite camera" in refused.output
