@@ -433,6 +433,8 @@ def export_cmd(job: str, fmt: str, max_points: int, max_faces: int, out_dir: str
               help="Start from these weights (model.safetensors of an earlier run of the same preset).")
 @click.option("--stride-max", type=click.IntRange(min=1), default=8, show_default=True,
               help="Largest frame stride of a training clip (camera motion per frame; drawn from 1..N).")
+@click.option("--camera-weight", type=click.FloatRange(min=0), default=1.0, show_default=True,
+              help="Weight of the camera loss against depth and points (VGGT: 1).")
 @click.option("--eval-every", type=click.IntRange(min=0), default=0, show_default=True,
               help="Held-out metrics every N steps into events.jsonl (the learning curve); 0: only at the end.")
 @click.option("--resume", is_flag=True, help="Continue the run in --out from its latest valid checkpoint, with its recipe.")
@@ -445,7 +447,7 @@ def export_cmd(job: str, fmt: str, max_points: int, max_faces: int, out_dir: str
 def train_demo_model_cmd(ctx: click.Context, out_dir: str, preset: str, steps: int | None, minutes: float | None,
                          frames: int, height: int, width: int, batch: int, lr: float, seed: int, pool_size: int,
                          pool_dir: str | None, layer_scale: float, ramp_steps: int, init_weights: str,
-                         stride_max: int, eval_every: int, resume: bool,
+                         stride_max: int, camera_weight: float, eval_every: int, resume: bool,
                          checkpoint_minutes: float, eval_clips: int, device: str | None) -> None:
     """Train the small demo model from scratch on synthetic clips made on the fly; write its weights and a
     model card with held-out metrics against the trivial baselines."""
@@ -455,7 +457,7 @@ def train_demo_model_cmd(ctx: click.Context, out_dir: str, preset: str, steps: i
 
     recipe = {"preset": preset, "steps": steps, "frames": frames, "height": height, "width": width, "batch": batch,
               "lr": lr, "seed": seed, "pool_size": pool_size, "layer_scale": layer_scale, "ramp_steps": ramp_steps,
-              "init_weights": init_weights or "", "stride_range": (1, stride_max)}
+              "init_weights": init_weights or "", "stride_range": (1, stride_max), "camera_weight": camera_weight}
     param_of = {"stride_range": "stride_max"}          # recipe keys whose option has another name
     explicit = {k: v for k, v in recipe.items()
                 if ctx.get_parameter_source(param_of.get(k, k)) is not ParameterSource.DEFAULT}

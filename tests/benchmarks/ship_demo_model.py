@@ -172,6 +172,7 @@ def main() -> None:
     tensors = load_file(str(args.train_out / "model.safetensors"))
     save_file({k: v.to(torch.float16).contiguous() for k, v in tensors.items()}, str(weights),
               metadata={"format": "ghost-pipe-weights/1", "preset": "demo", "stored_dtype": "float16"})
+    weights.chmod(0o644)      # package data, readable by everyone (safetensors creates it owner-only)
     card = json.loads((args.train_out / "model_card.json").read_text())
     if args.pool_dir is not None:
         card["training_data"]["pool_dir"] = str(args.pool_dir.resolve())
