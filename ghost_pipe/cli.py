@@ -198,9 +198,19 @@ def _backend_options(func):
                              "(pip install 'ghost-pipe[ray]'; the run root must be on storage every node sees).")(func)
 
 
+# What an interrupted command can do next: commands that stream resume from a snapshot; the others start over.
+_INTERRUPTED = {
+    "eval_cmd": "interrupted; nothing was written: `ghost-pipe eval` again evaluates from the start",
+    "export_cmd": "interrupted; the export is incomplete: run `ghost-pipe export` again",
+    "bench_cmd": "interrupted; finished cells are kept: `ghost-pipe bench` again runs only the rest",
+}
+_INTERRUPTED_DEFAULT = "interrupted; `ghost-pipe resume JOB` continues from the last snapshot"
+
+
 def _job_errors(func):
     """Map the jobs layer's expected errors onto one-line click errors (2: config, 1: failure)."""
     import functools
+    interrupted = _INTERRUPTED.get(func.__name__, _INTERRUPTED_DEFAULT)
 
     @functools.wraps(func)
     def wrapper(*args, **kwargs):
@@ -222,7 +232,7 @@ def _job_errors(func):
         except (JobLockedError, JobFailed, JobCancelled, StageError) as exc:
             raise click.ClickException(str(exc)) from None
         except KeyboardInterrupt:
-            click.echo("interrupted; `ghost-pipe resume JOB` continues from the last snapshot", err=True)
+            click.echo(interrupted, err=True)
             raise SystemExit(130) from None
         finally:
             if previous is not None:

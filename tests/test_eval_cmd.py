@@ -98,3 +98,18 @@ def test_run_without_gt_or_unfinished(tmp_path):
     assert result.exit_code == 0, result.output
     fails(cli("eval", str(run)), "kind 'images'", "has no ground truth")
     assert not (run / "metrics.json").exists()
+
+
+def test_an_interrupted_eval_says_what_to_do_next(monkeypatch, tmp_path):
+    """Ctrl-C / SIGTERM during `eval`: its own hint (eval has no snapshot to resume from), exit 130."""
+    import ghost_pipe.jobs.evaluation as evaluation
+    from click.testing import CliRunner
+
+    from ghost_pipe.cli import main
+
+    def interrupted(*args, **kwargs):
+        raise KeyboardInterrupt
+    monkeypatch.setattr(evaluation, "evaluate_run", interrupted)
+    result = CliRunner().invoke(main, ["eval", str(tmp_path)])
+    assert result.exit_code == 130
+    assert "ghost-pipe eval` again" in result.output and "resume" not in result.output

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import json
+import time
 import os
 import shutil
 import signal
@@ -58,6 +59,8 @@ def test_sigkill_after_a_snapshot_then_resume_gives_identical_outputs(job_file, 
     # The dead process left its RUNNING state and lock record behind; status tells the truth.
     assert json.loads((run_dir / "state.json").read_text())["state"] == "running"
     holder = json.loads((run_dir / "lock.json").read_text())
+    # At once, with the heartbeat still fresh: the holder's pid is gone on this host.
+    assert time.time() - holder["heartbeat"] < 30 and job_status(run_dir)["state"] == "interrupted"
     (run_dir / "lock.json").write_text(json.dumps({**holder, "heartbeat": holder["heartbeat"] - 3600}))
     assert job_status(run_dir)["state"] == "interrupted"
     result = cli("resume", "building", "--root", str(root))
@@ -131,3 +134,25 @@ def test_changing_a_fuse_parameter_reruns_fuse_and_later_only(job_file, referenc
     run_job(tmp_path / "outputs", load_job(tmp_path / "building.toml"))
     again = read_events(run_dir)
     assert [e["event"] for e in again[len(events):]].count("stage_skip") == 5
+
+
+def test_resume_removes_what_killed_writers_left(job_file, reference, tmp_path):
+    """A writer killed mid-write leaves `.NAME.tmp-PID` behind (a decode folder, a PLY, a chunk, a state
+    file); the next run removes them under the lock, says so, and still writes the reference outputs."""
+    root = tmp_path / "outputs"
+    killed = cli_subprocess("run", str(job_file), "--root", str(root), env={"GHOST_PIPE_FAULT": "snapshot:1"})
+    assert killed.returncode == -signal.SIGKILL
+    run_dir = root / "building"
+    dead = 999_999
+    leftovers = [run_dir / f".frames.tmp-{dead}", run_dir / "stream" / f".chunk-00003.tmp-{dead}"]
+    for folder in leftovers:
+        (folder / "images").mkdir(parents=True)
+        (folder / "images" / "000000.png").write_bytes(b"partial")
+    for name in (f".fused.ply.tmp-{dead}", f".state.json.tmp-{dead}"):
+        (run_dir / name).write_bytes(b"")
+    result = cli("resume", "building", "--root", str(root))
+    assert result.exit_code == 0, result.output
+    assert not [p for p in run_dir.rglob(".*") if ".tmp-" in p.name]
+    removed = _events(run_dir, "leftovers_removed")[0]["paths"]
+    assert len(removed) == 4 and f".frames.tmp-{dead}" in removed
+    assert_same_outputs(reference, run_dir)

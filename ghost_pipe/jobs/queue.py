@@ -10,6 +10,7 @@ worker and the other way round. A `ray` worker runs several jobs at once (`paral
 from __future__ import annotations
 
 import os
+import socket
 import time
 from collections.abc import Callable
 from concurrent.futures import FIRST_COMPLETED, Future, ThreadPoolExecutor, wait
@@ -104,9 +105,25 @@ def resume_job(root: Path, job: str, **runner_options) -> tuple[Path, dict[str, 
 
 
 def live(run_dir: Path) -> bool:
-    """True while a process holds the job and its heartbeat is fresh."""
-    age = heartbeat_age(read_holder(run_dir))
-    return age is not None and age < STALE_AFTER_S
+    """True while a process holds the job and its heartbeat is fresh. On the holder's own host the process is
+    looked up directly, so a SIGKILLed run shows as interrupted at once, not after the heartbeat goes stale."""
+    holder = read_holder(run_dir)
+    age = heartbeat_age(holder)
+    if age is None or age >= STALE_AFTER_S:
+        return False
+    if holder.get("host") == socket.gethostname() and isinstance(holder.get("pid"), int):
+        return pid_alive(holder["pid"])
+    return True
+
+
+def pid_alive(pid: int) -> bool:
+    try:
+        os.kill(pid, 0)              # signal 0: existence check only
+    except ProcessLookupError:
+        return False
+    except PermissionError:          # alive, owned by another user
+        return True
+    return True
 
 
 def job_status(run_dir: Path) -> dict[str, Any]:

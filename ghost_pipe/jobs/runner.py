@@ -15,6 +15,7 @@ job-level events, always runs in the process that called `run()` (the worker, th
 from __future__ import annotations
 
 import os
+import shutil
 import time
 import traceback
 from collections.abc import Callable, Iterable
@@ -78,6 +79,20 @@ def _list_outputs(run_dir: Path, names: Iterable[str]) -> dict[str, dict[str, An
                 entry["sha256"] = sha256_file(f)
             out[str(f.relative_to(run_dir))] = entry
     return out
+
+
+def remove_leftovers(run_dir: Path) -> list[str]:
+    """Temporary files and folders (`.NAME.tmp-PID`) that killed writers left in the run folder and in its
+    stream/ and snapshots/ folders. Called with the job's lock held, so none of them belongs to a live writer."""
+    removed = []
+    for folder in (run_dir, run_dir / "stream", run_dir / "snapshots", run_dir / "stream" / "parts"):
+        if not folder.is_dir():
+            continue
+        for child in folder.iterdir():
+            if child.name.startswith(".") and ".tmp-" in child.name:
+                shutil.rmtree(child) if child.is_dir() and not child.is_symlink() else child.unlink()
+                removed.append(str(child.relative_to(run_dir)))
+    return sorted(removed)
 
 
 class Runner:
@@ -258,6 +273,9 @@ class Runner:
             self._emit("lock_recovered", previous_pid=lock.previous.get("pid"), previous_host=lock.previous.get("host"))
             self.log(f"recovered the lock of a dead run (pid {lock.previous.get('pid')} on {lock.previous.get('host')})")
         (self.run_dir / CANCEL_FILE).unlink(missing_ok=True)
+        removed = remove_leftovers(self.run_dir)
+        if removed:
+            self._emit("leftovers_removed", paths=removed)
         write_text_atomic(self.run_dir / JOB_FILE, self.spec.to_toml())
         start = time.time()
         summaries: dict[str, Any] = {}
