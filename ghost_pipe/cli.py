@@ -7,6 +7,7 @@ Expected problems (bad input files, bad configuration) are raised as `click.Usag
 from __future__ import annotations
 
 import os
+from pathlib import Path
 
 import click
 
@@ -231,6 +232,11 @@ def _job_errors(func):
             raise ConfigError(str(exc)) from None
         except (JobLockedError, JobFailed, JobCancelled, StageError) as exc:
             raise click.ClickException(str(exc)) from None
+        except OSError as exc:
+            from ghost_pipe.jobs.runner import DISK_ERRNOS, disk_error_message
+            if exc.errno not in DISK_ERRNOS:
+                raise
+            raise click.ClickException(disk_error_message(exc, Path.cwd())) from None
         except KeyboardInterrupt:
             click.echo(interrupted, err=True)
             raise SystemExit(130) from None

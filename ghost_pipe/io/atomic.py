@@ -111,3 +111,19 @@ def sha256_json(obj: Any) -> str:
     """Hash of a JSON-serialisable value, independent of dict order."""
     text = json.dumps(obj, sort_keys=True, separators=(",", ":"), ensure_ascii=True)
     return hashlib.sha256(text.encode("ascii")).hexdigest()
+
+
+def save_safetensors(tensors: dict, path: str | Path, metadata: dict[str, str] | None = None) -> None:
+    """safetensors' save_file, with its I/O failures as the OSError they are (safetensors reports a full disk
+    as `SafetensorError: ... I/O error: No space left on device (os error 28)`), so callers see ENOSPC."""
+    import re
+
+    from safetensors.torch import save_file
+    try:
+        save_file(tensors, str(path), metadata=metadata)
+    except Exception as exc:  # noqa: BLE001 - re-raised unchanged unless it is an OS error in disguise
+        code = re.search(r"os error (\d+)", str(exc))
+        if code is None:
+            raise
+        number = int(code.group(1))
+        raise OSError(number, os.strerror(number), str(path)) from None

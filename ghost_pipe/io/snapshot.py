@@ -24,9 +24,9 @@ from pathlib import Path
 from typing import Any
 
 import torch
-from safetensors.torch import load_file, save_file
+from safetensors.torch import load_file
 
-from ghost_pipe.io.atomic import fsync_dir, fsync_file, sha256_file
+from ghost_pipe.io.atomic import fsync_dir, fsync_file, save_safetensors, sha256_file
 
 FORMAT = "ghost-pipe-snapshot/1"
 TENSORS = "tensors.safetensors"
@@ -88,7 +88,7 @@ def write_snapshot(root: str | Path, index: int, state: dict[str, Any], meta: di
     tmp.mkdir()
     tensors, values = _separate(state)
     meta = dict(meta or {})
-    save_file(tensors, str(tmp / TENSORS), metadata={"format": FORMAT})
+    save_safetensors(tensors, tmp / TENSORS, metadata={"format": FORMAT})
     (tmp / VALUES).write_text(json.dumps({"format": FORMAT, "values": values}, sort_keys=True))
     files = {}
     for name in (TENSORS, VALUES):

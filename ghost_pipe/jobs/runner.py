@@ -14,6 +14,7 @@ job-level events, always runs in the process that called `run()` (the worker, th
 
 from __future__ import annotations
 
+import errno
 import os
 import shutil
 import time
@@ -79,6 +80,25 @@ def _list_outputs(run_dir: Path, names: Iterable[str]) -> dict[str, dict[str, An
                 entry["sha256"] = sha256_file(f)
             out[str(f.relative_to(run_dir))] = entry
     return out
+
+
+DISK_ERRNOS = (errno.ENOSPC, errno.EROFS, errno.EACCES, errno.EPERM, errno.EDQUOT)
+
+
+def disk_error_message(exc: OSError, run_dir: Path) -> str:
+    """`PATH: No space left on device (N MiB free on that file system)`: what, where, and what to do."""
+    path = exc.filename or run_dir
+    what = exc.strerror or str(exc)
+    hint = {errno.ENOSPC: "free space there (or choose another --root), then `ghost-pipe resume`",
+            errno.EDQUOT: "raise the quota or free space, then `ghost-pipe resume`",
+            errno.EROFS: "the file system is read-only: choose a writable --root",
+            }.get(exc.errno, "check the folder's permissions, or choose another --root")
+    try:
+        free = shutil.disk_usage(Path(path).parent if not Path(path).is_dir() else path).free / 2**20
+        where = f" ({free:.0f} MiB free there)"
+    except OSError:
+        where = ""
+    return f"{path}: {what}{where}; {hint}"
 
 
 def remove_leftovers(run_dir: Path) -> list[str]:
@@ -326,6 +346,19 @@ class Runner:
             write_state(self.run_dir, state="failed", stage=stage, error=str(exc))
             self._emit("job_failed", stage=stage, error=str(exc))
             raise
+        except OSError as exc:
+            if exc.errno not in DISK_ERRNOS:
+                raise
+            # A full, read-only or forbidden disk: one line naming the path, the state recorded where it can
+            # be, and this run's temporary files removed (the lock is held: they are all ours).
+            error = disk_error_message(exc, self.run_dir)
+            remove_leftovers(self.run_dir)
+            try:
+                write_state(self.run_dir, state="failed", stage=stage, error=error)
+                self._emit("job_failed", stage=stage, error=error)
+            except OSError:
+                pass              # the run folder itself cannot be written: the message says so
+            raise JobFailed(f"job {self.spec.name} failed in {stage}: {error}") from None
         except (StageError, DatasetError) as exc:
             message = f"job {self.spec.name} failed in {stage}: {exc}"
             write_state(self.run_dir, state="failed", stage=stage, error=str(exc))

@@ -33,6 +33,7 @@ import torch
 from ghost_pipe.cache.retention import retention_record
 from ghost_pipe.cache.signals import SignalTable, compute_frame_signals
 from ghost_pipe.io.atomic import commit_dir
+from ghost_pipe.io.npy_rows import NpyRowWriter
 from ghost_pipe.io.parquet_schemas import (RETENTION_SCHEMA, SIGNALS_SCHEMA, STREAM_SCHEMA, make_table,
                                            write_table_atomic)
 from ghost_pipe.io.snapshot import latest_valid_snapshot, prune_snapshots, write_snapshot
@@ -314,11 +315,11 @@ def _stream(ctx: StageContext, m: ModelParams, p: StreamParams, stage_key: str, 
             if tmp.exists():
                 shutil.rmtree(tmp)
             tmp.mkdir()
-            shapes = {"depth": (k, height, width), "depth_conf": (k, height, width),
-                      "points": (k, height, width, 3), "points_conf": (k, height, width)}
-            # Memory-mapped outputs: a chunk never needs to fit in RAM.
-            arrays = {name: np.lib.format.open_memmap(tmp / f"{name}.npy", mode="w+", dtype=dtype, shape=shape)
-                      for name, shape in shapes.items()}
+            shapes = {"depth": (height, width), "depth_conf": (height, width),
+                      "points": (height, width, 3), "points_conf": (height, width)}
+            # Rows appended with plain writes: a chunk never needs to fit in RAM, and a full disk is an
+            # OSError (ENOSPC) the runner reports, not the SIGBUS a memory-mapped store would raise.
+            arrays = {name: NpyRowWriter(tmp / f"{name}.npy", dtype, k, shape) for name, shape in shapes.items()}
             poses = np.zeros((k, 4, 4)), np.zeros((k, 3, 3))
             rows, signal_rows = [], []
             t_chunk = time.perf_counter()
@@ -334,10 +335,10 @@ def _stream(ctx: StageContext, m: ModelParams, p: StreamParams, stage_key: str, 
                         torch.cuda.synchronize()
                     step_ms = (time.perf_counter() - t0) * 1000.0
                     step_total += step_ms / 1000.0
-                    arrays["depth"][r] = out.depth.detach().float().cpu().numpy()
-                    arrays["depth_conf"][r] = out.depth_conf.detach().float().cpu().numpy()
-                    arrays["points"][r] = out.points.detach().float().cpu().numpy()
-                    arrays["points_conf"][r] = out.points_conf.detach().float().cpu().numpy()
+                    arrays["depth"].write(out.depth.detach().float().cpu().numpy())
+                    arrays["depth_conf"].write(out.depth_conf.detach().float().cpu().numpy())
+                    arrays["points"].write(out.points.detach().float().cpu().numpy())
+                    arrays["points_conf"].write(out.points_conf.detach().float().cpu().numpy())
                     row = _frame_row(out, frame, c, r, step_ms, state.kv_bytes(), _kv_tokens(state))
                     row["camera_kv_bytes"] = state.camera_cache.nbytes
                     row["kv_layer_tokens"] = [layer.length for layer in state.cache.layers]
@@ -351,12 +352,14 @@ def _stream(ctx: StageContext, m: ModelParams, p: StreamParams, stage_key: str, 
                     bar.update(1)
                     ctx.on_progress("stream", done, n)
                 for name in FRAME_ARRAYS:
-                    arrays[name].flush()
+                    arrays[name].close()
                 arrays.clear()
                 np.save(tmp / "cam_from_world.npy", poses[0])
                 np.save(tmp / "intrinsic.npy", poses[1])
                 commit_dir(tmp, stream_dir / chunk_name(c))
             except BaseException:
+                for writer in arrays.values():
+                    writer.abort()
                 arrays.clear()
                 shutil.rmtree(tmp, ignore_errors=True)
                 raise

@@ -22,11 +22,10 @@ from pathlib import Path
 from typing import Any
 
 import torch
-from safetensors.torch import save_file
 from tqdm import tqdm
 
 from ghost_pipe.datasets.synthetic import GENERATOR_VERSION
-from ghost_pipe.io.atomic import commit_file, sha256_file, tmp_name
+from ghost_pipe.io.atomic import commit_file, save_safetensors, sha256_file, tmp_name
 from ghost_pipe.jobs.events import EventLog
 from ghost_pipe.model import CheckpointError, StreamVGGT, build_model, get_config
 from ghost_pipe.model.checkpoint import check_and_load, read_state_dict
@@ -347,7 +346,7 @@ def save_weights(model: StreamVGGT, path: Path, preset: str) -> None:
     """The model's state dict alone (fp32), the layout `load_streamvggt` reads; atomically."""
     tensors = {k: v.detach().to("cpu", torch.float32).contiguous() for k, v in model.state_dict().items()}
     tmp = tmp_name(path)
-    save_file(tensors, str(tmp), metadata={"format": "ghost-pipe-weights/1", "preset": preset})
+    save_safetensors(tensors, tmp, metadata={"format": "ghost-pipe-weights/1", "preset": preset})
     tmp.chmod(0o644)     # a shipped artefact, readable by everyone (the writer creates it owner-only)
     commit_file(tmp, path)
 

@@ -20,10 +20,10 @@ from pathlib import Path
 import numpy as np
 import torch
 from safetensors import safe_open
-from safetensors.torch import load_file, save_file
+from safetensors.torch import load_file
 
 from ghost_pipe.datasets.synthetic import GENERATOR_VERSION
-from ghost_pipe.io.atomic import commit_file, tmp_name
+from ghost_pipe.io.atomic import commit_file, save_safetensors, tmp_name
 from ghost_pipe.training.config import TrainConfig
 from ghost_pipe.training.data import ClipSpec, TrainingClip, render_training_clip, train_clip_spec
 
@@ -81,7 +81,7 @@ def build_pool(pool_dir: str | Path, cfg: TrainConfig, size: int, device: str | 
             if progress:
                 progress(1)
         tmp = tmp_name(path)
-        save_file(tensors, str(tmp), metadata={"specs": json.dumps(specs)})
+        save_safetensors(tensors, tmp, metadata={"specs": json.dumps(specs)})
         commit_file(tmp, path)
         manifest_path.write_text(json.dumps({"key": key, "shards": shards, "complete": False}, indent=1))
     manifest_path.write_text(json.dumps({"key": key, "shards": shards, "complete": True}, indent=1))

@@ -1,0 +1,53 @@
+"""A .npy file written row by row with plain writes.
+
+The stream stage used to write its chunk arrays through memory maps; on a full disk a store into a mapped
+page that cannot be backed raises SIGBUS and kills the process without a word. Plain `write` calls turn the
+same condition into an OSError (ENOSPC) the pipeline reports, and a chunk still never has to fit in RAM.
+The file is an ordinary .npy (format 1.0 header, C order), readable by `np.load`, memory-mapped or not.
+"""
+
+from __future__ import annotations
+
+import os
+from pathlib import Path
+
+import numpy as np
+
+
+class NpyRowWriter:
+    """`rows` arrays of `row_shape` and `dtype`, appended in order; `close()` checks that all were written."""
+
+    def __init__(self, path: str | Path, dtype, rows: int, row_shape: tuple[int, ...]) -> None:
+        self.path = Path(path)
+        self.dtype = np.dtype(dtype)
+        self.rows, self.row_shape = rows, tuple(row_shape)
+        self.written = 0
+        self._file = open(self.path, "wb")
+        header = {"descr": np.lib.format.dtype_to_descr(self.dtype), "fortran_order": False,
+                  "shape": (rows, *self.row_shape)}
+        np.lib.format.write_array_header_1_0(self._file, header)
+
+    def write(self, row: np.ndarray) -> None:
+        row = np.ascontiguousarray(row, dtype=self.dtype)
+        if row.shape != self.row_shape:
+            raise ValueError(f"{self.path}: row of shape {row.shape}, expected {self.row_shape}")
+        if self.written >= self.rows:
+            raise ValueError(f"{self.path}: all {self.rows} rows are written")
+        self._file.write(row.tobytes())
+        self.written += 1
+
+    def close(self) -> None:
+        """Flush and fsync; raises if fewer rows than declared were written (the file would be torn)."""
+        if self._file.closed:
+            return
+        try:
+            self._file.flush()
+            os.fsync(self._file.fileno())
+        finally:
+            self._file.close()
+        if self.written != self.rows:
+            raise ValueError(f"{self.path}: {self.written} of {self.rows} rows written")
+
+    def abort(self) -> None:
+        if not self._file.closed:
+            self._file.close()

@@ -1,0 +1,97 @@
+"""Faults of the disk, made for real on small tmpfs mounts: a disk that fills up during the stream, a
+read-only output root, a run folder that turns read-only between stages. For each: the exit code, a
+one-line message naming the path, the recorded state, no temporary leftovers, and a resume (once the
+disk is fixed) whose outputs equal an uninterrupted run's. Needs root for `mount`; skipped otherwise."""
+
+from __future__ import annotations
+
+import json
+import subprocess
+import uuid
+from pathlib import Path
+
+import pytest
+
+from tests.pipeline_support import BUILDING, assert_same_outputs, cli_subprocess, job_dict, write_job
+
+JOB = job_dict("disk", BUILDING, decode={"max_frames": 6})
+
+
+def _mount(where: Path, size: str, read_only: bool = False) -> None:
+    where.mkdir(parents=True, exist_ok=True)
+    options = f"size={size}" + (",ro" if read_only else "")
+    done = subprocess.run(["mount", "-t", "tmpfs", "-o", options, "tmpfs", str(where)], capture_output=True, text=True)
+    if done.returncode:
+        pytest.skip(f"cannot mount a tmpfs here ({done.stderr.strip() or 'mount failed'}): needs root")
+
+
+def _remount(where: Path, options: str) -> None:
+    subprocess.run(["mount", "-o", f"remount,{options}", str(where)], check=True)
+
+
+@pytest.fixture
+def mount_point(tmp_path):
+    where = tmp_path / f"mnt-{uuid.uuid4().hex[:6]}"
+    yield where
+    subprocess.run(["umount", "-l", str(where)], capture_output=True)
+
+
+@pytest.fixture(scope="module")
+def reference(tmp_path_factory):
+    root = tmp_path_factory.mktemp("reference")
+    job = write_job(root / "disk.toml", JOB)
+    done = cli_subprocess("run", str(job), "--root", str(root / "out"))
+    assert done.returncode == 0, done.stderr
+    return root / "out" / "disk"
+
+
+def _one_line_error(result, *needles: str) -> str:
+    assert "Traceback" not in result.stderr + result.stdout, result.stderr
+    line = result.stderr.strip().splitlines()[-1]
+    assert line.startswith("Error: "), result.stderr
+    for needle in needles:
+        assert needle in line, line
+    return line
+
+
+def _leftovers(run_dir: Path) -> list[Path]:
+    return [p for p in run_dir.rglob(".*") if ".tmp-" in p.name]
+
+
+def test_disk_full_during_stream_then_resume(tmp_path, mount_point, reference):
+    # Room for the decoded frames (~0.2 MB) but not for the stream's arrays (~0.3 MB a frame).
+    _mount(mount_point, "900k")
+    job = write_job(tmp_path / "disk.toml", JOB)
+    result = cli_subprocess("run", str(job), "--root", str(mount_point))
+    assert result.returncode == 1, result.stderr
+    _one_line_error(result, "No space left on device", "failed in stream")
+    run_dir = mount_point / "disk"
+    state = json.loads((run_dir / "state.json").read_text())
+    assert state["state"] == "failed" and state["stage"] == "stream" and "No space left" in state["error"]
+    assert not _leftovers(run_dir)
+    _remount(mount_point, "size=64m")
+    resumed = cli_subprocess("resume", str(run_dir))
+    assert resumed.returncode == 0, resumed.stderr
+    assert_same_outputs(reference, run_dir)
+
+
+def test_read_only_root_is_one_line(tmp_path, mount_point):
+    _mount(mount_point, "1m", read_only=True)
+    job = write_job(tmp_path / "disk.toml", JOB)
+    result = cli_subprocess("run", str(job), "--root", str(mount_point))
+    assert result.returncode == 1
+    _one_line_error(result, "Read-only file system", str(mount_point))
+
+
+def test_run_folder_turns_read_only_between_stages(tmp_path, mount_point, reference):
+    _mount(mount_point, "64m")
+    job = write_job(tmp_path / "disk.toml", JOB)
+    assert cli_subprocess("run", str(job), "--root", str(mount_point), "--until", "decode").returncode == 0
+    _remount(mount_point, "ro")
+    result = cli_subprocess("run", str(job), "--root", str(mount_point))
+    assert result.returncode == 1
+    _one_line_error(result, "Read-only file system")
+    _remount(mount_point, "rw")
+    resumed = cli_subprocess("run", str(job), "--root", str(mount_point))
+    assert resumed.returncode == 0, resumed.stderr
+    assert_same_outputs(reference, mount_point / "disk")
