@@ -37,12 +37,18 @@ class MeshParams:
     conf_percentile: float = 20.0      # drop each frame's lowest depth-confidence pixels before integrating
     weight_threshold: float = 3.0      # voxels seen by fewer frames than this are not surfaced
     block_resolution: int = 8
+    # TSDF memory limit (grid + extracted mesh): the voxel blocks the frames touch are counted before
+    # integrating; over it, the voxel is doubled until they fit (a warning and the summary say so), or the
+    # stage refuses naming the voxel that would fit.
+    max_memory_gb: float = 2.0
     poisson_depth: int = 8
     poisson_density_quantile: float = 0.02
 
     def validate(self) -> None:
         if self.method not in ("tsdf", "poisson", "none"):
             raise ValueError(f"[mesh] method must be tsdf, poisson or none, got {self.method!r}")
+        if self.max_memory_gb <= 0:
+            raise ValueError(f"[mesh] max_memory_gb must be positive, got {self.max_memory_gb}")
         if not 0 <= self.conf_percentile < 100:
             raise ValueError(f"[mesh] conf_percentile must be in [0, 100), got {self.conf_percentile}")
         if self.voxel_size < 0 or self.voxel_fraction <= 0 or self.trunc_voxels <= 0:
@@ -79,17 +85,55 @@ def _to_u8(colors: np.ndarray) -> np.ndarray:
     return np.clip(np.rint(colors * 255.0), 0, 255).astype(np.uint8)
 
 
+# Bytes of one voxel block: tsdf, weight (float32) and colour (3 x float32) per voxel, plus the hash map's
+# key, value index and bucket overhead (about 100 bytes a block on Open3D 0.18-0.19).
+VOXEL_BYTES = 4 + 4 + 12
+BLOCK_OVERHEAD = 100
+# Extraction: a block crossed by a surface yields up to about 2 res^2 triangles; each costs ~200 bytes while
+# the mesh is extracted, de-duplicated and written (positions, colours, normals, indices, their sorted copies).
+FACE_BYTES = 200
+
+
+def grid_bytes(blocks: int, block_resolution: int) -> int:
+    """Peak bytes of meshing `blocks` voxel blocks: the grid, and the mesh extracted from it."""
+    per_block = block_resolution ** 3 * VOXEL_BYTES + BLOCK_OVERHEAD + 2 * block_resolution ** 2 * FACE_BYTES
+    return blocks * per_block
+
+
+def count_blocks(views: Iterable[tuple[np.ndarray, np.ndarray, np.ndarray]], voxel: float, depth_max: float,
+                 trunc_voxels: float, block_resolution: int) -> int:
+    """The number of distinct voxel blocks integration would allocate for (depth, K, cam_from_world) views:
+    Open3D's own block selection per frame, merged as packed keys (no voxel memory is touched)."""
+    import open3d as o3d
+    probe = o3d.t.geometry.VoxelBlockGrid(
+        attr_names=("tsdf",), attr_dtypes=(o3d.core.float32,), attr_channels=((1),), voxel_size=voxel,
+        block_resolution=block_resolution, block_count=16, device=o3d.core.Device("CPU:0"))
+    seen = np.empty(0, dtype=np.int64)
+    for depth, K, cam_from_world in views:
+        depth_img = o3d.t.geometry.Image(o3d.core.Tensor(np.ascontiguousarray(depth, dtype=np.float32)))
+        blocks = probe.compute_unique_block_coordinates(
+            depth_img, o3d.core.Tensor(np.asarray(K, dtype=np.float64)),
+            o3d.core.Tensor(np.asarray(cam_from_world, dtype=np.float64)), 1.0, depth_max, trunc_voxels).numpy()
+        if len(blocks):
+            keys = ((blocks[:, 0].astype(np.int64) & 0x1FFFFF) << 42 | (blocks[:, 1].astype(np.int64) & 0x1FFFFF) << 21
+                    | (blocks[:, 2].astype(np.int64) & 0x1FFFFF))
+            seen = np.union1d(seen, keys)
+    return int(len(seen))
+
+
 def integrate_tsdf(views: Iterable[tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]], voxel: float,
                    depth_max: float, trunc_voxels: float = 4.0, block_resolution: int = 8,
-                   weight_threshold: float = 3.0) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray | None, int]:
+                   weight_threshold: float = 3.0, block_count: int = 10000
+                   ) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray | None, int]:
     """TSDF fusion in Open3D's VoxelBlockGrid of (depth H x W float, colour H x W x 3 in [0, 1],
     K 3 x 3, cam_from_world 4 x 4) views; depth <= 0 is ignored. Returns vertices, colours, faces, normals
-    and the number of views integrated."""
+    and the number of views integrated. `block_count`: the hash map's capacity, sized by `count_blocks` so
+    that it never rehashes (a growing map briefly holds two copies: the peak that made it run out of memory)."""
     import open3d as o3d
     grid = o3d.t.geometry.VoxelBlockGrid(
         attr_names=("tsdf", "weight", "color"), attr_dtypes=(o3d.core.float32, o3d.core.float32, o3d.core.float32),
         attr_channels=((1), (1), (3)), voxel_size=voxel, block_resolution=block_resolution,
-        block_count=10000, device=o3d.core.Device("CPU:0"))   # the block hash map grows on demand
+        block_count=max(16, block_count), device=o3d.core.Device("CPU:0"))
     count = 0
     for depth, color, K, cam_from_world in views:
         intrinsic = o3d.core.Tensor(np.asarray(K, dtype=np.float64))
@@ -116,8 +160,7 @@ def _tsdf(ctx: StageContext, p: MeshParams, scale: float) -> tuple[np.ndarray, n
     conf_filter = FuseParams(conf_filter="percentile", conf_percentile=p.conf_percentile)
     bar = ctx.progress(total=len(rows), desc="mesh")
 
-    def views():
-        done = 0
+    def depths():
         for c in chunk_indices(ctx.run_dir):
             arrays = open_chunk(ctx.run_dir, c)
             for r in sorted((r for r in rows if r["chunk_index"] == c), key=lambda r: r["row_in_chunk"]):
@@ -126,18 +169,40 @@ def _tsdf(ctx: StageContext, p: MeshParams, scale: float) -> tuple[np.ndarray, n
                 depth = np.array(arrays["depth"][i], dtype=np.float32)
                 mask, _ = frame_mask(np.asarray(arrays["depth_conf"][i], dtype=np.float64), conf_filter)
                 depth[~mask | ~np.isfinite(depth)] = 0.0
-                color = load_rgb(ctx.path(images[r["frame_index"]])).astype(np.float32) / 255.0
-                yield depth, color, arrays["intrinsic"][i], arrays["cam_from_world"][i]
-                done += 1
-                bar.update(1)
-                ctx.on_progress("mesh", done, len(rows))
+                yield r, depth, arrays["intrinsic"][i], arrays["cam_from_world"][i]
 
+    def views():
+        done = 0
+        for r, depth, K, pose in depths():
+            color = load_rgb(ctx.path(images[r["frame_index"]])).astype(np.float32) / 255.0
+            yield depth, color, K, pose
+            done += 1
+            bar.update(1)
+            ctx.on_progress("mesh", done, len(rows))
+
+    # Memory first: count the blocks at this voxel size; double the voxel until they fit the limit.
+    limit = p.max_memory_gb * 2**30
+    requested = voxel
+    for _ in range(6):
+        blocks = count_blocks(((d, K, T) for _, d, K, T in depths()), voxel, depth_max, p.trunc_voxels,
+                              p.block_resolution)
+        if grid_bytes(blocks, p.block_resolution) <= limit:
+            break
+        voxel *= 2
+    else:
+        raise StageError(f"[mesh] the TSDF grid needs {grid_bytes(blocks, p.block_resolution) / 2**30:.1f} GiB even at "
+                         f"voxel {voxel / 2:.4g} ({blocks:,} blocks), over max_memory_gb = {p.max_memory_gb}: "
+                         f"set [mesh] voxel_size >= {voxel:.4g} or raise max_memory_gb")
+    if voxel != requested:
+        ctx.warn(f"mesh: voxel {requested:.4g} would need more than {p.max_memory_gb} GB; using {voxel:.4g}")
     try:
         vertices, colors, faces, normals, done = integrate_tsdf(
-            views(), voxel, depth_max, p.trunc_voxels, p.block_resolution, p.weight_threshold)
+            views(), voxel, depth_max, p.trunc_voxels, p.block_resolution, p.weight_threshold,
+            block_count=int(blocks * 1.1) + 16)
     finally:
         bar.close()
-    info = {"voxel_size": voxel, "depth_max": depth_max, "frames_integrated": done}
+    info = {"voxel_size": voxel, "voxel_size_requested": requested, "blocks": blocks,
+            "grid_bytes": grid_bytes(blocks, p.block_resolution), "depth_max": depth_max, "frames_integrated": done}
     if len(faces) == 0:
         raise StageError(f"TSDF mesh is empty after integrating {done} frames (voxel {voxel:.4g}, depth_max "
                          f"{depth_max:.4g}, weight_threshold {p.weight_threshold}, conf_percentile "
