@@ -50,7 +50,7 @@ def stream_cmd(images: str, preset: str, checkpoint: str | None, device: str | N
     paths = sorted(p for p in Path(images).iterdir() if p.suffix.lower() in IMAGE_SUFFIXES)[:max_frames]
     if not paths:
         raise click.UsageError(f"{images}: no images ({', '.join(IMAGE_SUFFIXES)}) in this folder")
-    from ghost_pipe.stages.stream import resolve_device
+    from ghost_pipe.model.device import resolve_device
     device = resolve_device(device or "auto")
     try:
         model = load_streamvggt(checkpoint, preset=preset, device=device)
@@ -115,7 +115,7 @@ def profile_layers_cmd(inputs, out_path, preset, checkpoint, total_budget, tau, 
         for frame in source:
             yield preprocess_image(frame.rgb, target=width)
 
-    from ghost_pipe.stages.stream import resolve_device
+    from ghost_pipe.model.device import resolve_device
     device = resolve_device(device or "auto")
     try:
         model = load_streamvggt(checkpoint, preset=preset, device=device)
@@ -168,7 +168,7 @@ def make_scene_cmd(frames: int, seed: int, width: int, height: int, video: bool,
                + f" ({time.perf_counter() - start:.1f} s)")
 
 
-# ---- jobs: run / submit / worker / status / resume / cancel / export (issue 4) ----------------------------
+# ---- jobs: run / submit / worker / status / resume / cancel / export ----------------------------------------
 
 class ConfigError(click.ClickException):
     """A job spec or input that cannot run: one line, exit code 2 (click's usage-error code)."""
@@ -190,7 +190,7 @@ def _root(root: str | None, spec=None):
 
 
 def _backend_options(func):
-    """--backend local|ray and --address (issue 9)."""
+    """--backend local|ray and --address."""
     func = click.option("--address", default=None, metavar="ADDR",
                         help="Ray cluster address (host:port, ray://host:port or auto) [default: $RAY_ADDRESS, "
                              "a running local cluster, else a new local Ray instance]. Ray backend only.")(func)
@@ -528,7 +528,7 @@ def demo_cmd(out_dir: str, frames: int, checkpoint: str | None, video: str | Non
         click.echo(line)
 
 
-# ---- evaluation and benchmarks: eval / bench (issue 5) ---------------------------------------------------
+# ---- evaluation and benchmarks: eval / bench -------------------------------------------------------------
 
 @main.command("eval")
 @click.argument("run_dir", type=click.Path(file_okay=False, path_type=str))
@@ -585,7 +585,7 @@ def bench_cmd(matrix_file: str, out_dir: str | None, dry_run: bool, progress: bo
                                    + "; ".join(f"{c}: {result.errors[c]}" for c in result.failed[:3]))
 
 
-# ---- report (issue 8) -------------------------------------------------------------------------------------
+# ---- report -----------------------------------------------------------------------------------------------
 
 @main.command("report")
 @click.argument("job")

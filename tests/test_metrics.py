@@ -6,7 +6,7 @@ import numpy as np
 import pytest
 
 from ghost_pipe.datasets.synthetic import SyntheticScene
-from ghost_pipe.stages.evaluate import (
+from ghost_pipe.stages.metrics import (
     aggregate_depth_metrics,
     align_long3d,
     align_reconstruction,

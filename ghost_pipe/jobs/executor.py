@@ -102,7 +102,7 @@ class Executor:
 
     def stream_device(self, spec: JobSpec) -> str:
         """The device the stream stage will run on (part of its stage key): resolved where it runs."""
-        from ghost_pipe.stages.stream import resolve_device
+        from ghost_pipe.model.device import resolve_device
         return resolve_device(spec.data["model"]["device"])
 
     def run_stage(self, call: StageCall, ctx: StageContext) -> dict[str, Any]:

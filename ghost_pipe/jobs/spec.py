@@ -24,7 +24,7 @@ from ghost_pipe.stages.decode import INPUT_KINDS, DecodeParams
 from ghost_pipe.stages.evaluate_stage import EvaluateParams
 from ghost_pipe.stages.fuse import FuseParams
 from ghost_pipe.stages.mesh import MeshParams
-from ghost_pipe.stages.stream import KNOWN_POLICIES, ModelParams, StreamParams
+from ghost_pipe.stages.stream import ModelParams, StreamParams
 
 SPEC_VERSION = 1
 NAME = re.compile(r"^[A-Za-z0-9][A-Za-z0-9._-]{0,99}$")
@@ -46,15 +46,9 @@ def defaults() -> dict[str, dict[str, Any]]:
 
 
 def known_policies() -> tuple[str, ...]:
-    """Eviction policies this build offers: the cache package's registry when it has one."""
-    try:
-        from ghost_pipe import cache
-        names = getattr(cache, "POLICIES", None) or getattr(cache, "POLICY_NAMES", None)
-        if names:
-            return tuple(sorted(set(names) | {"full"}))
-    except ImportError:
-        pass
-    return KNOWN_POLICIES
+    """Eviction policies this build offers: the names the eviction package's registry knows."""
+    from ghost_pipe.cache import POLICIES
+    return tuple(sorted(set(POLICIES) | {"full"}))
 
 
 def merge_tables(base: dict, top: dict) -> dict:
@@ -221,14 +215,10 @@ def check_budget(spec: JobSpec, height: int, width: int) -> None:
     from ghost_pipe.model import get_config
     cfg = get_config(spec.data["model"]["preset"])
     per_frame = cfg.tokens_per_frame(height, width)
+    from ghost_pipe.cache import make_policy
     try:
-        from ghost_pipe.cache import make_policy
         policy = make_policy(s["policy"], s["budget"], cfg.depth, s["allocation"] or None, **dict(s["policy_params"]))
         policy.set_tokens_per_frame(per_frame)
-    except (ImportError, AttributeError):
-        if s["budget"] < 2 * per_frame * cfg.depth:
-            raise JobSpecError(f"{spec.origin}: [stream] budget {s['budget']} is below two frames per layer "
-                               f"({width}x{height} frames have {per_frame} tokens; {cfg.depth} layers)") from None
     except (ValueError, TypeError) as exc:
         raise JobSpecError(f"{spec.origin}: [stream] {exc} ({width}x{height} frames have {per_frame} tokens, "
                            f"{cfg.depth} layers)") from None

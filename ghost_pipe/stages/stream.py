@@ -33,6 +33,7 @@ import torch
 from ghost_pipe.cache.retention import retention_record
 from ghost_pipe.cache.signals import SignalTable, compute_frame_signals
 from ghost_pipe.io.atomic import commit_dir
+from ghost_pipe.model.device import resolve_device
 from ghost_pipe.io.npy_rows import NpyRowWriter
 from ghost_pipe.io.parquet_schemas import (RETENTION_SCHEMA, SIGNALS_SCHEMA, STREAM_SCHEMA, make_table,
                                            write_table_atomic)
@@ -50,7 +51,6 @@ RETENTION_BINS = 64
 SNAPSHOT_DIR = "snapshots"
 FRAME_ARRAYS = ("depth", "depth_conf", "points", "points_conf")
 POSE_ARRAYS = ("cam_from_world", "intrinsic")
-KNOWN_POLICIES = ("full", "ghost", "keysim", "recent", "ghost-reference")
 
 
 @dataclass(frozen=True)
@@ -84,16 +84,6 @@ def chunk_name(index: int) -> str:
 
 def part_name(index: int) -> str:
     return f"part-{index:05d}.parquet"
-
-
-def resolve_device(device: str) -> str:
-    if device != "auto":
-        return device
-    if torch.cuda.is_available():
-        return "cuda"
-    if getattr(torch.backends, "mps", None) is not None and torch.backends.mps.is_available():
-        return "mps"
-    return "cpu"
 
 
 def load_model(m: ModelParams):

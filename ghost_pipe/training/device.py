@@ -6,11 +6,12 @@ import contextlib
 
 import torch
 
+from ghost_pipe.model.device import resolve_device as _auto_device
 from ghost_pipe.training.config import TrainConfigError
 
 
 def resolve_device(name: str | None) -> torch.device:
-    """`name`, or cuda when available, else cpu."""
+    """`name`, or the first of cuda, mps, cpu that this machine has."""
     if name:
         try:
             device = torch.device(name)
@@ -19,7 +20,7 @@ def resolve_device(name: str | None) -> torch.device:
         if device.type == "cuda" and not torch.cuda.is_available():
             raise TrainConfigError(f"--device {name}: CUDA is not available on this machine")
         return device
-    return torch.device("cuda" if torch.cuda.is_available() else "cpu")
+    return torch.device(_auto_device("auto"))
 
 
 def autocast_dtype(device: torch.device) -> torch.dtype | None:

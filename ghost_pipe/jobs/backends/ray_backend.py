@@ -194,7 +194,7 @@ def run_stage_task(call: StageCall, attempt: int, fault: str, token: str = "") -
 
 
 def resolve_device_task(device: str) -> str:
-    from ghost_pipe.stages.stream import resolve_device
+    from ghost_pipe.model.device import resolve_device
     return resolve_device(device)
 
 
