@@ -454,6 +454,8 @@ def export_cmd(job: str, fmt: str, max_points: int, max_faces: int, out_dir: str
 @click.option("--eval-every", type=click.IntRange(min=0), default=0, show_default=True,
               help="Held-out metrics every N steps into events.jsonl (the learning curve); 0: only at the end.")
 @click.option("--resume", is_flag=True, help="Continue the run in --out from its latest valid checkpoint, with its recipe.")
+@click.option("--export", "export_only", is_flag=True,
+              help="Write --out/model.safetensors from its latest checkpoint and stop (no training, no card).")
 @click.option("--checkpoint-minutes", type=click.FloatRange(min=0), default=5.0, show_default=True,
               help="Minutes between checkpoints (0: after every step); one is always written at the end.")
 @click.option("--eval-clips", type=click.IntRange(min=0), default=8, show_default=True,
@@ -463,13 +465,21 @@ def export_cmd(job: str, fmt: str, max_points: int, max_faces: int, out_dir: str
 def train_demo_model_cmd(ctx: click.Context, out_dir: str, preset: str, steps: int | None, minutes: float | None,
                          frames: int, height: int, width: int, batch: int, lr: float, seed: int, pool_size: int,
                          pool_dir: str | None, layer_scale: float, ramp_steps: int, init_weights: str,
-                         stride_max: int, camera_weight: float, eval_every: int, resume: bool,
+                         stride_max: int, camera_weight: float, eval_every: int, resume: bool, export_only: bool,
                          checkpoint_minutes: float, eval_clips: int, device: str | None) -> None:
     """Train the small demo model from scratch on synthetic clips made on the fly; write its weights and a
     model card with held-out metrics against the trivial baselines."""
     from click.core import ParameterSource
 
     from ghost_pipe.training import TrainConfig, TrainConfigError, TrainingError, train
+    if export_only:
+        from ghost_pipe.training.loop import export_latest_weights
+        try:
+            step, path = export_latest_weights(out_dir)
+        except TrainingError as exc:
+            raise click.ClickException(str(exc)) from None
+        click.echo(f"wrote {path} from the checkpoint at step {step}")
+        return
 
     recipe = {"preset": preset, "steps": steps, "frames": frames, "height": height, "width": width, "batch": batch,
               "lr": lr, "seed": seed, "pool_size": pool_size, "layer_scale": layer_scale, "ramp_steps": ramp_steps,

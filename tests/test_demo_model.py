@@ -161,3 +161,19 @@ def test_a_second_phase_starts_from_the_first_phases_weights(tmp_path):
     assert all(torch.equal(v, saved[k]) for k, v in model.state_dict().items())
     with pytest.raises(TrainConfigError, match="init_weights"):
         build_training_model(dataclasses.replace(DEMO, init_weights=str(first.weights)))   # another preset
+
+
+def test_export_writes_the_latest_checkpoints_weights(tmp_path):
+    from click.testing import CliRunner
+
+    from ghost_pipe.cli import main
+    cfg = dataclasses.replace(TINY, steps=3)
+    stopped = train(tmp_path / "run", cfg, eval_clips=0, checkpoint_minutes=0, max_session_steps=2, progress=False)
+    assert stopped.steps_done == 2 and not stopped.complete
+    weights = tmp_path / "run" / "model.safetensors"
+    reference = load_file(str(weights))                  # written by the interrupted session at step 2
+    weights.unlink()
+    result = CliRunner().invoke(main, ["train-demo-model", "--out", str(tmp_path / "run"), "--export"])
+    assert result.exit_code == 0 and "step 2" in result.output
+    exported = load_file(str(weights))
+    assert exported.keys() == reference.keys() and all(torch.equal(exported[k], reference[k]) for k in exported)

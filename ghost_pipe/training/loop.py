@@ -342,6 +342,23 @@ def train(
                        wall_time_s=wall_time_s, losses=losses, held_out=held_out)
 
 
+def export_latest_weights(out_dir: str | Path) -> tuple[int, Path]:
+    """OUT/model.safetensors from the run's newest valid checkpoint, without training (a run stopped by hand,
+    whose weights start another phase): (its step, the weights file)."""
+    out_dir = Path(out_dir)
+    found = load_latest_checkpoint(out_dir)
+    if found is None:
+        raise TrainingError(f"{out_dir / 'checkpoints'}: no usable training checkpoint to export")
+    step, state = found
+    cfg = TrainConfig.from_dict(run_record(state)["config"])
+    model = build_model(cfg.preset, device="cpu")
+    check_and_load(model, {k[len("model."):]: v for k, v in state.items() if k.startswith("model.")},
+                   source=str(out_dir))
+    path = out_dir / WEIGHTS_FILE
+    save_weights(model, path, cfg.preset)
+    return step, path
+
+
 def save_weights(model: StreamVGGT, path: Path, preset: str) -> None:
     """The model's state dict alone (fp32), the layout `load_streamvggt` reads; atomically."""
     tensors = {k: v.detach().to("cpu", torch.float32).contiguous() for k, v in model.state_dict().items()}
@@ -406,5 +423,6 @@ def model_card(cfg: TrainConfig, model: StreamVGGT, weights_path: Path, device: 
     }
 
 
-__all__ = ["TrainResult", "TrainingError", "build_training_model", "make_optimizer", "measure_step_seconds",
+__all__ = ["TrainResult", "TrainingError", "build_training_model", "export_latest_weights", "make_optimizer",
+           "measure_step_seconds",
            "save_weights", "train", "train_step"]
