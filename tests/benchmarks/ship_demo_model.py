@@ -54,7 +54,7 @@ def remeasure(weights: Path, card: dict) -> dict:
 def scene_diagonal(scene_dir: Path) -> float:
     """Diagonal of the GT cloud's bounding box (the scale the bars are stated in)."""
     import open3d as o3d
-    cloud = o3d.io.read_point_cloud(str(next(scene_dir.glob("*.ply"))))
+    cloud = o3d.io.read_point_cloud(str(scene_dir / "seq-01" / "gt_cloud.ply"))
     pts = np.asarray(cloud.points)
     return float(np.linalg.norm(pts.max(0) - pts.min(0)))
 
@@ -79,10 +79,41 @@ def oracle_reference(out: Path) -> dict:
     return json.loads((out / "demo-oracle" / "metrics.json").read_text())
 
 
-def demo_section(out: Path) -> dict:
+def demo_baselines(out: Path, card: dict) -> dict:
+    """The demo's trivial baselines under its own protocol: the training pool's mean depth map for every
+    frame (one scale for the sequence, as the evaluate stage), and the identity rotation over the same frames
+    the rotation error uses."""
+    import pyarrow.parquet as pq
+
+    from ghost_pipe.stages.metrics import depth_metrics
+    from ghost_pipe.stages.metrics.pose import relative_rotation_errors
+    from ghost_pipe.training import TrainConfig
+    from ghost_pipe.training.loop import ClipSource
+    run = out / "demo"
+    metrics = json.loads((run / "metrics.json").read_text())
+    cfg = TrainConfig.from_dict(card["recipe"])
+    source = ClipSource(cfg, Path(card["training_data"]["pool_dir"]), torch.device("cpu"), progress=False)
+    mean_depth = source.mean_depth(0)[0].numpy()
+    frames = pq.read_table(run / "stream" / "parts").sort_by("frame_index").column("source_frame_index").to_pylist()
+    from ghost_pipe.stages.decode import open_source
+    scene, _ = open_source(out / "scene" / "seq-01", "7scenes")
+    # The frames the depth metric used (evaluate max_frames, spread evenly) and those the rotation error used.
+    n_depth = metrics["frames_evaluated"]
+    depth_frames = [frames[i] for i in np.linspace(0, len(frames) - 1, n_depth, dtype=int)]
+    gts = [scene[i].depth for i in depth_frames]
+    depth = depth_metrics([mean_depth] * len(gts), gts)
+    pose_frames = [frames[i] for i in np.linspace(0, len(frames) - 1, metrics["pose"]["frames"], dtype=int)]
+    rotations = np.stack([np.asarray(scene[i].cam_from_world, dtype=np.float64)[:3, :3] for i in pose_frames])
+    identity = relative_rotation_errors(torch.eye(3, dtype=torch.float64).expand(len(rotations), 3, 3),
+                                        torch.from_numpy(rotations))
+    return {"abs_rel_mean_depth_map": depth["abs_rel"], "rre_deg_identity": identity["all_pairs"]}
+
+
+def demo_section(out: Path, card: dict) -> dict:
     ghost_pipe("demo", "--out", str(out), "--no-progress")
     run = out / "demo"
     oracle = oracle_reference(out)["reconstruction"]
+    baselines = demo_baselines(out, card)
     metrics = json.loads((run / "metrics.json").read_text())
     summary = json.loads((run / "demo_summary.json").read_text())
     rec, depth, pose = metrics["reconstruction"], metrics["depth"], metrics.get("pose", {})
@@ -93,7 +124,7 @@ def demo_section(out: Path) -> dict:
                "acc_over_diagonal": rec["acc"] / diag, "comp_over_diagonal": rec["comp"] / diag,
                "frames": summary["frames"], "kv_bytes_peak": summary["kv_bytes_peak"],
                "kv_bytes_full_cache": summary["kv_bytes_full_cache"], "mesh": "tsdf",
-               "oracle": {k: oracle[k] for k in ("acc", "comp", "nc")}}
+               "oracle": {k: oracle[k] for k in ("acc", "comp", "nc")}, "baselines": baselines}
     bar = 0.02
     lines = [
         f"`ghost-pipe demo` (the default {figures['frames']} frames at 126x98, GHOST at 12 frames per layer, "
@@ -105,6 +136,10 @@ def demo_section(out: Path) -> dict:
         f"{figures['comp_over_diagonal']:.4f} | {depth['abs_rel']:.3f} | "
         f"{pose.get('rre_deg', float('nan')):.2f} | "
         f"{summary['kv_bytes_peak'] / 2**20:.1f} / {summary['kv_bytes_full_cache'] / 2**20:.1f} MiB |",
+        "",
+        f"Baselines under the same protocol: the training pool's mean depth map gives depth AbsRel "
+        f"{baselines['abs_rel_mean_depth_map']:.3f}; the identity rotation gives RRE "
+        f"{baselines['rre_deg_identity']:.2f} deg.",
         "",
         f"The same job with the oracle predictor (GT depth and cameras through the same stages) scores Acc "
         f"{oracle['acc']:.4f}, Comp {oracle['comp']:.4f}, NC {oracle['nc']:.3f}: the error above is the model's, "
@@ -180,6 +215,7 @@ def main() -> None:
         events = [json.loads(line) for line in (args.train_out / "events.jsonl").read_text().splitlines()]
         card["curve"] = [{"step": e["step"], "clips": e["clips"], "model": e["model"]}
                          for e in events if e["event"] == "held_out"]
+    card["parameters"] = sum(t.numel() for t in tensors.values())
     card["weights"].update(file=weights.name, bytes=weights.stat().st_size, sha256=sha256_file(weights),
                            dtype="float16 (stored; computed in float32)")
     card["held_out_float32"] = card["held_out"]
@@ -187,7 +223,7 @@ def main() -> None:
     card["load"] = "load_streamvggt(builtin_weights('demo'), preset='demo')  # ghost_pipe.model.builtin"
     card["sections"] = [phase1_section(args.phase1, card)] if args.phase1 else []
     write_json_atomic(WEIGHTS_DIR / "model_card.json", card)
-    card["sections"].append(demo_section(REPO / "outputs" / "ship" / "demo"))
+    card["sections"].append(demo_section(REPO / "outputs" / "ship" / "demo", card))
     write_json_atomic(WEIGHTS_DIR / "model_card.json", card)
     if not args.skip_bench:
         card["sections"].append(bench_section())
