@@ -7,7 +7,7 @@ import json
 import pytest
 import torch
 
-from ghost_pipe.cache import BudgetError
+from ghost_pipe.cache import BudgetError, new_state
 from ghost_pipe.cache.budgets import layer_budgets
 from tests.conftest import random_frames
 
@@ -32,7 +32,7 @@ def full_outputs(tiny_model, frames):
 def test_invariants_under_eviction_every_frame(tiny_model, frames, policy):
     # 2.5 frames per layer: after frame 2, every step must evict.
     budget = 4 * (2 * P + P // 2)
-    state = tiny_model.new_state(policy=policy, budget=budget, allocation="uniform", image_size=(H, W))
+    state = new_state(tiny_model, policy=policy, budget=budget, allocation="uniform", image_size=(H, W))
     for t, f in enumerate(frames):
         tiny_model.step(f, state)
         for layer in state.cache.layers:
@@ -60,7 +60,7 @@ def test_invariants_under_eviction_every_frame(tiny_model, frames, policy):
 
 @pytest.mark.parametrize("policy", POLICIES)
 def test_budget_covering_the_sequence_equals_full(tiny_model, frames, full_outputs, policy):
-    state = tiny_model.new_state(policy=policy, budget=4 * P * len(frames), allocation="uniform")
+    state = new_state(tiny_model, policy=policy, budget=4 * P * len(frames), allocation="uniform")
     for f, ref in zip(frames, full_outputs):
         out = tiny_model.step(f, state)
         for name in FIELDS:
@@ -70,12 +70,12 @@ def test_budget_covering_the_sequence_equals_full(tiny_model, frames, full_outpu
 @pytest.mark.parametrize("policy", POLICIES)
 def test_snapshot_round_trip_with_evictions(tiny_model, frames, policy):
     kw = dict(policy=policy, budget=4 * (2 * P + 3), allocation="uniform")
-    state = tiny_model.new_state(**kw)
+    state = new_state(tiny_model, **kw)
     straight = [tiny_model.step(f, state) for f in frames]
-    first = tiny_model.new_state(**kw)
+    first = new_state(tiny_model, **kw)
     for f in frames[:6]:
         tiny_model.step(f, first)
-    resumed = tiny_model.new_state(**kw)
+    resumed = new_state(tiny_model, **kw)
     resumed.load_state_dict({k: (v.clone() if isinstance(v, torch.Tensor) else v) for k, v in first.state_dict().items()})
     for i in range(6, len(frames)):
         out = tiny_model.step(frames[i], resumed)
@@ -84,7 +84,7 @@ def test_snapshot_round_trip_with_evictions(tiny_model, frames, policy):
 
 
 def test_ghost_signals_kept_only_for_retained_frames(tiny_model, frames):
-    state = tiny_model.new_state(policy="ghost", budget=4 * (2 * P + 4), allocation="uniform")
+    state = new_state(tiny_model, policy="ghost", budget=4 * (2 * P + 4), allocation="uniform")
     for f in frames:
         tiny_model.step(f, state)
     retained = set()
@@ -98,15 +98,15 @@ def test_ghost_signals_kept_only_for_retained_frames(tiny_model, frames):
 
 def test_too_small_budget_is_a_configuration_error(tiny_model):
     with pytest.raises(BudgetError, match="needs at least 50"):
-        tiny_model.new_state(policy="ghost", budget=4 * 49, allocation="uniform", image_size=(H, W))
+        new_state(tiny_model, policy="ghost", budget=4 * 49, allocation="uniform", image_size=(H, W))
     with pytest.raises(BudgetError, match="unknown eviction policy"):
-        tiny_model.new_state(policy="lru", budget=1000)
+        new_state(tiny_model, policy="lru", budget=1000)
     with pytest.raises(BudgetError, match="unknown ghost parameter"):
-        tiny_model.new_state(policy="ghost", budget=1000, w_bogus=1.0)
+        new_state(tiny_model, policy="ghost", budget=1000, w_bogus=1.0)
 
 
 def test_bounded_camera_cache(tiny_model, frames):
-    state = tiny_model.new_state(camera_cache=2)
+    state = new_state(tiny_model, camera_cache=2)
     for t, f in enumerate(frames):
         tiny_model.step(f, state)
         for layer in state.camera_cache.layers:

@@ -6,6 +6,7 @@ import json
 
 import torch
 
+from ghost_pipe.cache import new_state
 from ghost_pipe.cache.profiling import profile_layers
 from ghost_pipe.model import load_streamvggt
 from tests.conftest import random_frames
@@ -25,5 +26,5 @@ def test_identity_layer_has_cosine_one_and_profile_drives_budgets(tmp_path):
     assert prof["budgets_per_layer"][2] == min(prof["budgets_per_layer"])   # least change -> smallest share
     path = tmp_path / "tiny_profile.json"
     path.write_text(json.dumps(prof))
-    state = model.new_state(policy="ghost", budget=4000, allocation=str(path))
+    state = new_state(model, policy="ghost", budget=4000, allocation=str(path))
     assert [layer.budget for layer in state.cache.layers] == prof["budgets_per_layer"]

@@ -13,8 +13,23 @@ from ghost_pipe.cache.recent import RecentCache
 POLICIES = ("full", "ghost", "keysim", "recent")
 
 
+def new_state(model, policy: str = "full", budget: int | None = None, allocation=None,
+              camera_cache: str | int = "full", image_size: tuple[int, int] | None = None, **params):
+    """A streaming state for `model` with the named eviction policy built by the registry and bound to it.
+
+    policy: "full" (no eviction, the default), "ghost", "keysim", "recent"; budget: total KV tokens over all
+    global layers; allocation: "uniform", "cosine" (the shipped 24-layer profile), a profile path, or for
+    keysim "dynamic"; camera_cache: "full" or N (anchor + newest N frames); image_size (H, W) validates the
+    budget now rather than at the first frame; params: policy weights (paper defaults otherwise).
+    """
+    state = model.new_state(make_policy(policy, budget, model.cfg.depth, allocation, **params), image_size=image_size)
+    if camera_cache != "full":
+        bound_camera_cache(state.camera_cache, int(camera_cache), model.cfg.camera_iterations)
+    return state
+
+
 def make_policy(name: str, budget: int | None, num_layers: int, allocation=None, **params) -> EvictionPolicy:
-    """The policy object for `model.new_state(policy=..., budget=..., allocation=..., **params)`."""
+    """The policy object of `name` (the only list of policy names: POLICIES) for `model.new_state(policy)`."""
     if name == "full":
         if params:
             raise BudgetError(f"policy 'full' takes no parameters (got {', '.join(params)})")
@@ -42,4 +57,4 @@ def make_policy(name: str, budget: int | None, num_layers: int, allocation=None,
 
 
 __all__ = ["BudgetError", "EvictionPolicy", "FullCache", "GhostCache", "GhostWeights", "KeySimCache", "POLICIES",
-           "RecentCache", "bound_camera_cache", "layer_budgets", "make_policy"]
+           "RecentCache", "bound_camera_cache", "layer_budgets", "make_policy", "new_state"]

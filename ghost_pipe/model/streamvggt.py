@@ -49,33 +49,20 @@ class StreamVGGT(nn.Module):
     def device(self) -> torch.device:
         return self.aggregator.camera_token.device
 
-    def new_state(
-        self,
-        policy: str = "full",
-        budget: int | None = None,
-        allocation: str | None = None,
-        camera_cache: str | int = "full",
-        image_size: tuple[int, int] | None = None,
-        **policy_params,
-    ) -> StreamState:
-        """An empty streaming state with its eviction policy bound to it.
+    def new_state(self, policy=None, image_size: tuple[int, int] | None = None) -> StreamState:
+        """An empty streaming state, with `policy` (an eviction policy object: `attach(state)`,
+        `set_tokens_per_frame(n)`, the hooks the store and `step` call) bound to it; None keeps every position.
 
-        policy: "full" (no eviction, the default), "ghost", "keysim", "recent"; budget: total KV tokens over all
-        global layers; allocation: "uniform", "cosine" (the shipped 24-layer profile), a profile path, or for
-        keysim "dynamic"; camera_cache: "full" or N (anchor + newest N frames); image_size (H, W) validates the
-        budget now rather than at the first frame. policy_params: policy weights (paper defaults otherwise).
+        The model is handed a policy, it never builds one (DESIGN.md): `ghost_pipe.cache.new_state(model,
+        policy="ghost", budget=..., ...)` builds it by name from the one registry. image_size (H, W) lets the
+        policy check its budget now rather than at the first frame.
         """
-        # The policies live in ghost_pipe.cache, which builds on the model's types; imported here, at use,
-        # so the model package itself stays free of policy code.
-        from ghost_pipe.cache import bound_camera_cache, make_policy
-
         state = self._empty_state()
-        state.policy = make_policy(policy, budget, self.cfg.depth, allocation, **policy_params)
-        state.policy.attach(state)
-        if image_size is not None:
-            state.policy.set_tokens_per_frame(self.cfg.tokens_per_frame(*image_size))
-        if camera_cache != "full":
-            bound_camera_cache(state.camera_cache, int(camera_cache), self.cfg.camera_iterations)
+        if policy is not None:
+            state.policy = policy
+            policy.attach(state)
+            if image_size is not None:
+                policy.set_tokens_per_frame(self.cfg.tokens_per_frame(*image_size))
         return state
 
     def _empty_state(self) -> StreamState:

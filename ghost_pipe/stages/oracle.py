@@ -57,7 +57,8 @@ class OraclePredictor:
                              f"{self.source_index[frame_index]} has no finite GT pose; the oracle needs one per frame")
         return np.asarray(pose, dtype=np.float64)
 
-    def new_state(self, **_ignored) -> StreamState:
+    def new_state(self, policy=None, image_size=None) -> StreamState:
+        """The frame counter alone: no KV cache, so no policy is bound (the job spec allows only "full")."""
         return StreamState(cache=KVCache([]), camera_cache=KVCache([]), device="cpu")
 
     @torch.no_grad()

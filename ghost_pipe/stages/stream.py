@@ -31,6 +31,7 @@ import pyarrow.parquet as pq
 import torch
 
 from ghost_pipe.cache.retention import retention_record
+from ghost_pipe.cache import new_state as eviction_state
 from ghost_pipe.cache.signals import SignalTable, compute_frame_signals
 from ghost_pipe.io.atomic import commit_dir
 from ghost_pipe.model.device import resolve_device
@@ -98,7 +99,7 @@ def load_model(m: ModelParams):
 
 
 def state_kwargs(p: StreamParams, image_size: tuple[int, int] | None = None) -> dict:
-    """`model.new_state` keyword arguments for the job's eviction settings (none for the plain full cache)."""
+    """`ghost_pipe.cache.new_state` keyword arguments for the job's eviction settings (none: the full cache)."""
     kwargs: dict[str, Any] = {}
     if p.policy != "full":
         kwargs.update(policy=p.policy, budget=p.budget, allocation=p.allocation or None, **p.policy_params)
@@ -112,10 +113,8 @@ def state_kwargs(p: StreamParams, image_size: tuple[int, int] | None = None) -> 
 def new_state(model, p: StreamParams, image_size: tuple[int, int] | None = None):
     """A fresh streaming state with the job's eviction settings."""
     kwargs = state_kwargs(p, image_size)
-    if not kwargs:
-        return model.new_state()
     try:
-        return model.new_state(**kwargs)
+        return eviction_state(model, **kwargs)
     except TypeError as exc:
         raise StageError(f"eviction policy {p.policy!r} with {dict(p.policy_params)} is not available "
                          f"in this build ({exc})") from None

@@ -180,7 +180,7 @@ def phase1_section(run: Path, card: dict) -> dict:
 
 def bench_section() -> dict:
     if not (BENCH_SCENE / "seq-01").is_dir():
-        ghost_pipe("make-scene", "--frames", "320", "--width", "378", "--height", "294", str(BENCH_SCENE))
+        ghost_pipe("make-scene", "--frames", "320", "--width", "378", "--height", "294", "--seed", "1", str(BENCH_SCENE))
     ghost_pipe("bench", "configs/bench/synthetic-demo.toml", "--out", str(REPO / "outputs" / "bench" / "synthetic-demo"))
     results = REPO / "outputs" / "bench" / "synthetic-demo" / "results.md"
     text = results.read_text().splitlines()
