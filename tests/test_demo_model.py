@@ -18,8 +18,8 @@ from ghost_pipe.training import TrainConfig, train
 from ghost_pipe.training.data import held_out_clip_spec, render_training_clip, train_clip_spec
 from ghost_pipe.training.evaluation import evaluate_held_out, median_scaled_depth_errors
 from ghost_pipe.training.init import init_for_training
-from ghost_pipe.training.loop import ClipSource, loss_weights
-from ghost_pipe.training.pool import ClipPool, PoolError, build_pool
+from ghost_pipe.training.loop import loss_weights
+from ghost_pipe.training.pool import ClipPool, ClipSource, PoolError, build_pool
 from tests.conftest import random_frames
 
 TINY = TrainConfig(preset="tiny", frames=3, height=56, width=70)

@@ -44,14 +44,13 @@ from ghost_pipe.training.data import (
     TrainingClip,
     calibration_clip_spec,
     render_training_clip,
-    train_clip_spec,
 )
 from ghost_pipe.training.device import autocast, autocast_dtype, resolve_device
-from ghost_pipe.training.evaluation import evaluate_held_out, mean_depth_map
+from ghost_pipe.training.evaluation import evaluate_held_out
 from ghost_pipe.training.init import init_for_training
 from ghost_pipe.training.losses import FOV_WEIGHT, LossWeights, clip_loss
 from ghost_pipe.training.model_card import held_out_summary, write_model_card
-from ghost_pipe.training.pool import ClipPool, build_pool
+from ghost_pipe.training.pool import ClipSource
 from ghost_pipe.training.schedule import make_scheduler
 
 WEIGHTS_FILE = "model.safetensors"
@@ -96,44 +95,6 @@ def loss_weights(cfg: TrainConfig, step: int | None = None) -> LossWeights:
     ramp = 1.0 if not cfg.ramp_steps or step is None else min(1.0, step / cfg.ramp_steps)
     return LossWeights(alpha=cfg.alpha, camera=cfg.camera_weight * ramp, depth=cfg.depth_weight,
                        points=cfg.points_weight * ramp, gradient=cfg.gradient_weight)
-
-
-class ClipSource:
-    """Where a run's training clips come from: the pre-rendered pool (cfg.pool_size > 0) or the renderer."""
-
-    def __init__(self, cfg: TrainConfig, pool_dir: Path, device: torch.device, progress: bool = True) -> None:
-        self.cfg, self.device, self.pool = cfg, device, None
-        if cfg.pool_size:
-            bar = tqdm(total=cfg.pool_size, desc="clip pool", unit="clip", disable=None if progress else True)
-            try:
-                build_pool(pool_dir, cfg, cfg.pool_size, progress=bar.update)
-            finally:
-                bar.close()
-            self.pool = ClipPool(pool_dir, cfg, cfg.pool_size)
-
-    def train(self, step: int, item: int) -> TrainingClip:
-        if self.pool is not None:
-            return self.pool.draw(step, item, self.device)
-        return render_training_clip(train_clip_spec(self.cfg, step, item), self.cfg, self.device)
-
-    def calibration(self, index: int) -> TrainingClip:
-        if self.pool is not None:
-            return self.pool.clip(index % len(self.pool), self.device)
-        return render_training_clip(calibration_clip_spec(self.cfg, index), self.cfg, self.device)
-
-    def mean_depth(self, baseline_clips: int) -> tuple[torch.Tensor, int]:
-        """The training data's mean depth map and the number of clips it averages (the whole pool if any)."""
-        if self.pool is None:
-            n = max(1, baseline_clips)
-            return mean_depth_map(self.cfg, n, self.device), n
-        total = torch.zeros(self.cfg.height, self.cfg.width, dtype=torch.float64)
-        count = torch.zeros_like(total)
-        for clip in self.pool.clips:
-            depth = clip["depth"].double()
-            valid = torch.isfinite(depth) & (depth > 0)
-            total += torch.where(valid, depth, 0.0).sum(0)
-            count += valid.sum(0)
-        return (total / count.clamp(min=1)).float().to(self.device), len(self.pool)
 
 
 def make_optimizer(model: StreamVGGT, cfg: TrainConfig) -> torch.optim.AdamW:

@@ -1,9 +1,11 @@
 """A pre-rendered pool of training clips on disk, so the training loop spends its time on the model.
 
-Rendering a clip ray-casts every pixel of every frame (0.2-0.8 s a clip on a CPU core): done once per step it
-leaves a time-budgeted schedule only a few hundred steps. The pool renders `size` clips once, deterministically
-from the run seed (pool clip i is `train_clip_spec(cfg, i, 0)`), in shards of safetensors; a run then draws its
-clips from the pool by (seed, step, item), so resuming still needs nothing but the step counter.
+Rendering a clip ray-casts every pixel of every frame (about 45 ms for 8 frames at 126 x 98 on one core here,
+more for larger clips and on a busy machine): the pool renders `size` clips once, deterministically from the
+run seed (pool clip i is `train_clip_spec(cfg, i, 0)`), in shards of safetensors, so steps never wait for the
+renderer and the mean-depth baseline can be taken over exactly the data trained on. A run draws its clips from
+the pool by (seed, step, item), so resuming still needs nothing but the step counter. `ClipSource` is what the
+loop asks for clips: the pool when `cfg.pool_size` > 0, else the renderer, a fresh clip per step.
 
     POOL/MANIFEST.json                     what the pool holds (render options, generator version, shard list)
     POOL/shard-00000.safetensors           images uint8, depth, points, cam_from_first, intrinsic, per clip
@@ -19,13 +21,16 @@ from pathlib import Path
 
 import numpy as np
 import torch
+from tqdm import tqdm
 from safetensors import safe_open
 from safetensors.torch import load_file
 
 from ghost_pipe.datasets.synthetic import GENERATOR_VERSION
 from ghost_pipe.io.atomic import commit_file, save_safetensors, tmp_name
 from ghost_pipe.training.config import TrainConfig
-from ghost_pipe.training.data import ClipSpec, TrainingClip, render_training_clip, train_clip_spec
+from ghost_pipe.training.data import (ClipSpec, TrainingClip, calibration_clip_spec, render_training_clip,
+                                      train_clip_spec)
+from ghost_pipe.training.evaluation import mean_depth_map
 
 MANIFEST = "MANIFEST.json"
 SHARD_CLIPS = 32
@@ -129,3 +134,41 @@ class ClipPool:
 
     def draw(self, step: int, item: int, device: str | torch.device) -> TrainingClip:
         return self.clip(self.index_for(step, item), device)
+
+
+class ClipSource:
+    """Where a run's training clips come from: the pre-rendered pool (cfg.pool_size > 0) or the renderer."""
+
+    def __init__(self, cfg: TrainConfig, pool_dir: Path, device: torch.device, progress: bool = True) -> None:
+        self.cfg, self.device, self.pool = cfg, device, None
+        if cfg.pool_size:
+            bar = tqdm(total=cfg.pool_size, desc="clip pool", unit="clip", disable=None if progress else True)
+            try:
+                build_pool(pool_dir, cfg, cfg.pool_size, progress=bar.update)
+            finally:
+                bar.close()
+            self.pool = ClipPool(pool_dir, cfg, cfg.pool_size)
+
+    def train(self, step: int, item: int) -> TrainingClip:
+        if self.pool is not None:
+            return self.pool.draw(step, item, self.device)
+        return render_training_clip(train_clip_spec(self.cfg, step, item), self.cfg, self.device)
+
+    def calibration(self, index: int) -> TrainingClip:
+        if self.pool is not None:
+            return self.pool.clip(index % len(self.pool), self.device)
+        return render_training_clip(calibration_clip_spec(self.cfg, index), self.cfg, self.device)
+
+    def mean_depth(self, baseline_clips: int) -> tuple[torch.Tensor, int]:
+        """The training data's mean depth map and the number of clips it averages (the whole pool if any)."""
+        if self.pool is None:
+            n = max(1, baseline_clips)
+            return mean_depth_map(self.cfg, n, self.device), n
+        total = torch.zeros(self.cfg.height, self.cfg.width, dtype=torch.float64)
+        count = torch.zeros_like(total)
+        for clip in self.pool.clips:
+            depth = clip["depth"].double()
+            valid = torch.isfinite(depth) & (depth > 0)
+            total += torch.where(valid, depth, 0.0).sum(0)
+            count += valid.sum(0)
+        return (total / count.clamp(min=1)).float().to(self.device), len(self.pool)

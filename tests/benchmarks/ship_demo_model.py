@@ -41,7 +41,7 @@ def remeasure(weights: Path, card: dict) -> dict:
     from ghost_pipe.model import load_streamvggt
     from ghost_pipe.training import TrainConfig
     from ghost_pipe.training.evaluation import evaluate_held_out
-    from ghost_pipe.training.loop import ClipSource
+    from ghost_pipe.training.pool import ClipSource
     from ghost_pipe.training.model_card import held_out_summary
     cfg = TrainConfig.from_dict(card["recipe"])
     pool = Path(card["training_data"].get("pool_dir") or "")
@@ -88,7 +88,7 @@ def demo_baselines(out: Path, card: dict) -> dict:
     from ghost_pipe.stages.metrics import depth_metrics
     from ghost_pipe.stages.metrics.pose import relative_rotation_errors
     from ghost_pipe.training import TrainConfig
-    from ghost_pipe.training.loop import ClipSource
+    from ghost_pipe.training.pool import ClipSource
     run = out / "demo"
     metrics = json.loads((run / "metrics.json").read_text())
     cfg = TrainConfig.from_dict(card["recipe"])
