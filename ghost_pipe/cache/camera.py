@@ -20,5 +20,4 @@ def bound_camera_cache(camera_cache: KVCache, newest_frames: int, iterations: in
         return ((f == 0) | (f > frame_index - newest_frames)).nonzero().squeeze(1)
 
     for layer in camera_cache.layers:
-        layer.budget = iterations * (newest_frames + 1)
-        layer.evict = keep_anchor_and_newest
+        layer.bind(iterations * (newest_frames + 1), evict=keep_anchor_and_newest)

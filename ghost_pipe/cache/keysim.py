@@ -36,7 +36,7 @@ class KeySimCache(EvictionPolicy):
             budgets = [max(b, 2 * self.tokens_per_frame) for b in budgets]
         self.budgets = budgets
         for layer, b in zip(state.cache.layers, budgets):
-            layer.budget = b
+            layer.set_budget(b)
 
     def validate_if_known(self) -> None:
         if self.dynamic and self.tokens_per_frame is not None:

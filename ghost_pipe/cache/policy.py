@@ -25,9 +25,7 @@ class EvictionPolicy:
     def attach(self, state) -> None:
         self.state = state
         for layer, budget in zip(state.cache.layers, self.budgets or [None] * len(state.cache.layers)):
-            layer.budget = budget
-            layer.per_head = self.per_head
-            layer.evict = self._hook
+            layer.bind(budget, per_head=self.per_head, evict=self._hook)
         self.validate_if_known()
 
     def set_tokens_per_frame(self, tokens: int) -> None:

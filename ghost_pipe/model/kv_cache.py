@@ -12,7 +12,7 @@ set per head; its index tensors are then [heads, n] instead of [n].
 
 from __future__ import annotations
 
-from typing import Callable, Protocol
+from typing import Protocol
 
 import torch
 
@@ -79,6 +79,18 @@ class LayerKVCache:
         if self._k is None:
             return 0
         return 2 * self.length * self.num_heads * self.head_dim * self._k.element_size()
+
+    def bind(self, budget: int | None, per_head: bool = False, evict: EvictionHook | None = None) -> None:
+        """The one way a policy meets the store: its budget (None = unbounded), whether index sets are per
+        head, and the hook `append` calls when the budget would be exceeded. Re-binding (a dynamic budget
+        that changes per frame) is allowed."""
+        self.budget = budget
+        self.per_head = per_head
+        self.evict = evict
+
+    def set_budget(self, budget: int | None) -> None:
+        """A new budget for the bound policy (keysim's dynamic allocation moves budgets between frames)."""
+        self.budget = budget
 
     # ---- writing -------------------------------------------------------------------------------------
     def append(self, k: torch.Tensor, v: torch.Tensor, frame_index: int) -> None:
@@ -202,10 +214,6 @@ class KVCache:
     def nbytes(self) -> int:
         return sum(layer.nbytes for layer in self.layers)
 
-    def set_eviction(self, hook: Callable | None) -> None:
-        for layer in self.layers:
-            layer.evict = hook
-
     def state_dict(self) -> dict:
         sd: dict = {"num_layers": len(self.layers)}
         for i, layer in enumerate(self.layers):
@@ -222,7 +230,7 @@ class KVCache:
             layer.load_state_dict({k: sd[f"{i}.{k}"] for k in ("k", "v", "frame_index", "token_index", "capacity")},
                                   device)
             budget = int(sd[f"{i}.budget"])
-            layer.budget = None if budget < 0 else budget
+            layer.set_budget(None if budget < 0 else budget)
 
 
 class ClipKVCache:

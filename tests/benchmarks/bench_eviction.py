@@ -37,7 +37,7 @@ def run(model, policy: str, frames: int, budget: int, h: int, w: int, checkpoint
                 kept = inner(layer_, n, t)
                 select_time[0] += time.perf_counter() - t0
                 return kept
-            layer.evict = timed
+            layer.bind(layer.budget, per_head=layer.per_head, evict=timed)
     g = torch.Generator().manual_seed(0)
     step_times, rss_at = [], {}
     total_select = 0.0
