@@ -97,7 +97,7 @@ def profile_layers_cmd(inputs, out_path, preset, checkpoint, total_budget, tau, 
 
     from tqdm import tqdm
 
-    from ghost_pipe.cache.profiling import profile_layers
+    from ghost_pipe.eviction.profiling import profile_layers
     from ghost_pipe.model import CheckpointError, load_streamvggt
     from ghost_pipe.model.preprocess import preprocess_image
 

@@ -10,8 +10,8 @@ import pytest
 import torch
 from safetensors.torch import load_file
 
-from ghost_pipe.cache import new_state
-from ghost_pipe.cache.signals import compute_frame_signals
+from ghost_pipe.eviction import new_state
+from ghost_pipe.eviction.signals import compute_frame_signals
 from ghost_pipe.model import build_model, get_config, load_streamvggt
 from ghost_pipe.model.builtin import builtin_card, builtin_weights
 from ghost_pipe.training import TrainConfig, train

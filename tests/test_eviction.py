@@ -7,8 +7,8 @@ import json
 import pytest
 import torch
 
-from ghost_pipe.cache import BudgetError, new_state
-from ghost_pipe.cache.budgets import layer_budgets
+from ghost_pipe.eviction import BudgetError, new_state
+from ghost_pipe.eviction.budgets import layer_budgets
 from tests.conftest import random_frames
 
 H, W = 56, 70
@@ -116,7 +116,7 @@ def test_bounded_camera_cache(tiny_model, frames):
 
 
 def test_shipped_cosine_profile_reproduces_its_budgets(data_dir):
-    from ghost_pipe.cache.budgets import DEFAULT_PROFILE
+    from ghost_pipe.eviction.budgets import DEFAULT_PROFILE
     profile = json.loads(DEFAULT_PROFILE.read_text())
     assert layer_budgets("cosine", profile["total_budget"], 24) == profile["budgets_per_layer"]
     # The same from the raw formula: softmax((1 - rho)/tau) written out by hand.

@@ -6,9 +6,9 @@ import math
 
 import torch
 
-from ghost_pipe.cache.ghost import GhostWeights, ghost_scores
-from ghost_pipe.cache.policy import top_by_score
-from ghost_pipe.cache.signals import (FrameSignals, SignalTable, depth_gradient_variance, patch_saliency,
+from ghost_pipe.eviction.ghost import GhostWeights, ghost_scores
+from ghost_pipe.eviction.policy import top_by_score
+from ghost_pipe.eviction.signals import (FrameSignals, SignalTable, depth_gradient_variance, patch_saliency,
                                       pooled_confidence, pose_change)
 
 

@@ -1,4 +1,4 @@
-"""Dependencies point down (DESIGN.md): cli -> jobs / training -> report -> stages -> eviction (cache), io,
+"""Dependencies point down (DESIGN.md): cli -> jobs / training -> report -> stages -> eviction, io,
 datasets -> model. Every `ghost_pipe` import in the package's source, read with `ast` (function-level
 imports included), must go to a layer at or below its own."""
 
@@ -8,7 +8,7 @@ import ast
 from pathlib import Path
 
 PACKAGE = Path(__file__).resolve().parents[1] / "ghost_pipe"
-LAYER = {"model": 0, "weights": 0, "cache": 1, "io": 1, "datasets": 1, "stages": 2, "report": 3,
+LAYER = {"model": 0, "weights": 0, "eviction": 1, "io": 1, "datasets": 1, "stages": 2, "report": 3,
          "jobs": 4, "training": 4, "cli": 5}
 
 
@@ -47,5 +47,5 @@ def test_no_import_runs_up_the_layers():
 
 def test_the_walk_sees_function_level_imports(tmp_path):
     probe = tmp_path / "probe.py"
-    probe.write_text("def f():\n    from ghost_pipe.cache import make_policy\n    return make_policy\n")
-    assert imports(probe) == [(2, "ghost_pipe.cache")]
+    probe.write_text("def f():\n    from ghost_pipe.eviction import make_policy\n    return make_policy\n")
+    assert imports(probe) == [(2, "ghost_pipe.eviction")]

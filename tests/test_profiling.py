@@ -6,8 +6,8 @@ import json
 
 import torch
 
-from ghost_pipe.cache import new_state
-from ghost_pipe.cache.profiling import profile_layers
+from ghost_pipe.eviction import new_state
+from ghost_pipe.eviction.profiling import profile_layers
 from ghost_pipe.model import load_streamvggt
 from tests.conftest import random_frames
 

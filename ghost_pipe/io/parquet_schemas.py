@@ -90,7 +90,7 @@ STREAM_SCHEMA = pa.schema([
 ])                                                                  # differs between two identical runs
 
 
-# One row per (global layer, source-frame bin) at the end of a chunk: ghost_pipe.cache.retention.retention_record.
+# One row per (global layer, source-frame bin) at the end of a chunk: ghost_pipe.eviction.retention.retention_record.
 # Bins split frames [0, frames_seen) into at most `num_bins` (file metadata) equal ranges.
 RETENTION_SCHEMA = pa.schema([
     pa.field("frames_seen", pa.int64(), nullable=False),          # the moment: frames streamed so far
@@ -104,7 +104,7 @@ RETENTION_SCHEMA = pa.schema([
     pa.field("budget", pa.int64(), nullable=False),                # the layer's budget; -1 = unbounded
 ])
 
-# GHOST's per-frame signals (ghost_pipe.cache.signals.FrameSignals), one row per frame: what the ghost policy
+# GHOST's per-frame signals (ghost_pipe.eviction.signals.FrameSignals), one row per frame: what the ghost policy
 # stored, or for other policies the same functions applied to the same outputs (file metadata `signals_source`).
 SIGNALS_SCHEMA = pa.schema([
     pa.field("frame_index", pa.int64(), nullable=False),

@@ -245,7 +245,7 @@ def _check_params(method: Method, num_layers: int, origin: str) -> None:
     """Parameter names and values, by the cache's own constructor (the one place that knows them)."""
     if method.policy == "full":
         return
-    from ghost_pipe.cache import make_policy
+    from ghost_pipe.eviction import make_policy
     where = method.where
     try:
         # A huge budget and uniform layers: only the parameters are judged here, the budget per cell later.

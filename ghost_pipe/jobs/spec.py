@@ -47,7 +47,7 @@ def defaults() -> dict[str, dict[str, Any]]:
 
 def known_policies() -> tuple[str, ...]:
     """Eviction policies this build offers: the names the eviction package's registry knows."""
-    from ghost_pipe.cache import POLICIES
+    from ghost_pipe.eviction import POLICIES
     return tuple(sorted(set(POLICIES) | {"full"}))
 
 
@@ -215,7 +215,7 @@ def check_budget(spec: JobSpec, height: int, width: int) -> None:
     from ghost_pipe.model import get_config
     cfg = get_config(spec.data["model"]["preset"])
     per_frame = cfg.tokens_per_frame(height, width)
-    from ghost_pipe.cache import make_policy
+    from ghost_pipe.eviction import make_policy
     try:
         policy = make_policy(s["policy"], s["budget"], cfg.depth, s["allocation"] or None, **dict(s["policy_params"]))
         policy.set_tokens_per_frame(per_frame)

@@ -53,7 +53,7 @@ class StreamVGGT(nn.Module):
         """An empty streaming state, with `policy` (an eviction policy object: `attach(state)`,
         `set_tokens_per_frame(n)`, the hooks the store and `step` call) bound to it; None keeps every position.
 
-        The model is handed a policy, it never builds one (DESIGN.md): `ghost_pipe.cache.new_state(model,
+        The model is handed a policy, it never builds one (DESIGN.md): `ghost_pipe.eviction.new_state(model,
         policy="ghost", budget=..., ...)` builds it by name from the one registry. image_size (H, W) lets the
         policy check its budget now rather than at the first frame.
         """

@@ -13,7 +13,7 @@
 
 Reads a run folder only (works on a running job too: it draws the chunks written so far). The folder is
 built under a temporary name and renamed into place, so `report/` is always a complete report. A package at
-the stages' level: it reads stage outputs (ghost_pipe.stages), signals code (ghost_pipe.cache) and readers
+the stages' level: it reads stage outputs (ghost_pipe.stages), signals code (ghost_pipe.eviction) and readers
 (ghost_pipe.datasets, for GT poses); the CLI and the demo call it.
 """
 

@@ -1,7 +1,7 @@
 """Where the model looked: the GHOST score of each patch beside the frame (the GHOST paper's Figure 3), and the
 frame-level importance over the whole run.
 
-Scores come from `ghost_pipe.cache.ghost.ghost_scores` on the signals the stream stage stored per frame
+Scores come from `ghost_pipe.eviction.ghost.ghost_scores` on the signals the stream stage stored per frame
 (`stream/signals/`). A patch of frame u is scored as at the eviction right after it (t = u + 1) against every
 frame seen up to then, as if none had been evicted: the max-normalisations then run over frames 0..u. (At a
 real eviction they run over the frames the layer still holds, which differ per layer and are recorded only
@@ -15,8 +15,8 @@ from dataclasses import fields
 import numpy as np
 import torch
 
-from ghost_pipe.cache.ghost import GhostWeights, ghost_scores
-from ghost_pipe.cache.signals import SignalTable
+from ghost_pipe.eviction.ghost import GhostWeights, ghost_scores
+from ghost_pipe.eviction.signals import SignalTable
 from ghost_pipe.report.data import RunData
 from ghost_pipe.report.plotting import Plot, Skipped, frame_axis, new_figure, pick_frames, styled
 from ghost_pipe.stages.decode import load_rgb

@@ -1,6 +1,6 @@
 """The retention map: for each global layer (rows) and source-frame bin (columns), the share of the layer's
 retained positions that come from those frames, at several moments of the run (chunk ends: the stream stage's
-`stream/retention/` record, ghost_pipe.cache.retention.retention_record)."""
+`stream/retention/` record, ghost_pipe.eviction.retention.retention_record)."""
 
 from __future__ import annotations
 

@@ -30,9 +30,9 @@ import numpy as np
 import pyarrow.parquet as pq
 import torch
 
-from ghost_pipe.cache.retention import retention_record
-from ghost_pipe.cache import new_state as eviction_state
-from ghost_pipe.cache.signals import SignalTable, compute_frame_signals
+from ghost_pipe.eviction.retention import retention_record
+from ghost_pipe.eviction import new_state as eviction_state
+from ghost_pipe.eviction.signals import SignalTable, compute_frame_signals
 from ghost_pipe.io.atomic import commit_dir
 from ghost_pipe.model.device import resolve_device
 from ghost_pipe.io.npy_rows import NpyRowWriter
@@ -99,7 +99,7 @@ def load_model(m: ModelParams):
 
 
 def state_kwargs(p: StreamParams, image_size: tuple[int, int] | None = None) -> dict:
-    """`ghost_pipe.cache.new_state` keyword arguments for the job's eviction settings (none: the full cache)."""
+    """`ghost_pipe.eviction.new_state` keyword arguments for the job's eviction settings (none: the full cache)."""
     kwargs: dict[str, Any] = {}
     if p.policy != "full":
         kwargs.update(policy=p.policy, budget=p.budget, allocation=p.allocation or None, **p.policy_params)

@@ -16,7 +16,7 @@ import time
 
 import torch
 
-from ghost_pipe.cache import new_state
+from ghost_pipe.eviction import new_state
 from ghost_pipe.model import load_streamvggt
 
 

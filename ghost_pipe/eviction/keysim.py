@@ -11,8 +11,8 @@ from __future__ import annotations
 import torch
 import torch.nn.functional as F
 
-from ghost_pipe.cache.budgets import softmax_budgets
-from ghost_pipe.cache.policy import EvictionPolicy, top_by_score
+from ghost_pipe.eviction.budgets import softmax_budgets
+from ghost_pipe.eviction.policy import EvictionPolicy, top_by_score
 from ghost_pipe.model.kv_cache import LayerKVCache
 
 
@@ -40,7 +40,7 @@ class KeySimCache(EvictionPolicy):
 
     def validate_if_known(self) -> None:
         if self.dynamic and self.tokens_per_frame is not None:
-            from ghost_pipe.cache.budgets import check_budgets
+            from ghost_pipe.eviction.budgets import check_budgets
             check_budgets([self.total // len(self.budgets)] * len(self.budgets), self.tokens_per_frame)
         else:
             super().validate_if_known()

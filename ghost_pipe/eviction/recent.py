@@ -4,7 +4,7 @@ from __future__ import annotations
 
 import torch
 
-from ghost_pipe.cache.policy import EvictionPolicy, anchor_split
+from ghost_pipe.eviction.policy import EvictionPolicy, anchor_split
 from ghost_pipe.model.kv_cache import LayerKVCache
 
 

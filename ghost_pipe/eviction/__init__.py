@@ -2,13 +2,13 @@
 
 from __future__ import annotations
 
-from ghost_pipe.cache.budgets import BudgetError, layer_budgets
-from ghost_pipe.cache.camera import bound_camera_cache
-from ghost_pipe.cache.full import FullCache
-from ghost_pipe.cache.ghost import GhostCache, GhostWeights
-from ghost_pipe.cache.keysim import KeySimCache
-from ghost_pipe.cache.policy import EvictionPolicy
-from ghost_pipe.cache.recent import RecentCache
+from ghost_pipe.eviction.budgets import BudgetError, layer_budgets
+from ghost_pipe.eviction.camera import bound_camera_cache
+from ghost_pipe.eviction.full import FullCache
+from ghost_pipe.eviction.ghost import GhostCache, GhostWeights
+from ghost_pipe.eviction.keysim import KeySimCache
+from ghost_pipe.eviction.policy import EvictionPolicy
+from ghost_pipe.eviction.recent import RecentCache
 
 POLICIES = ("full", "ghost", "keysim", "recent")
 

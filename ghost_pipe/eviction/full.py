@@ -2,7 +2,7 @@
 
 from __future__ import annotations
 
-from ghost_pipe.cache.policy import EvictionPolicy
+from ghost_pipe.eviction.policy import EvictionPolicy
 
 
 class FullCache(EvictionPolicy):

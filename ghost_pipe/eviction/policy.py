@@ -9,7 +9,7 @@ from __future__ import annotations
 
 import torch
 
-from ghost_pipe.cache.budgets import check_budgets
+from ghost_pipe.eviction.budgets import check_budgets
 from ghost_pipe.model.kv_cache import LayerKVCache
 
 

@@ -12,7 +12,7 @@ from typing import Iterable
 import torch
 import torch.nn.functional as F
 
-from ghost_pipe.cache.budgets import softmax_budgets
+from ghost_pipe.eviction.budgets import softmax_budgets
 
 
 def profile_layers(model, sequences: Iterable[Iterable[torch.Tensor]], total_budget: int = 1_200_000,

@@ -14,8 +14,8 @@ from dataclasses import asdict, dataclass
 
 import torch
 
-from ghost_pipe.cache.policy import EvictionPolicy, anchor_split, top_by_score
-from ghost_pipe.cache.signals import SignalTable, compute_frame_signals
+from ghost_pipe.eviction.policy import EvictionPolicy, anchor_split, top_by_score
+from ghost_pipe.eviction.signals import SignalTable, compute_frame_signals
 from ghost_pipe.model.kv_cache import LayerKVCache
 
 EPS = 1e-8
