@@ -34,6 +34,8 @@ VALID_CONF, INVALID_CONF = 2.0, 1.0
 class OraclePredictor:
     """`new_state()` and `step(image, state)` as StreamVGGT's, answering from the input's ground truth."""
 
+    has_kv_cache = False
+
     def __init__(self, run_dir: str | Path, input_path: str | Path, input_kind: str, decode: DecodeParams) -> None:
         try:
             source, kind = open_source(input_path, input_kind)

@@ -112,6 +112,8 @@ def state_kwargs(p: StreamParams, image_size: tuple[int, int] | None = None) -> 
 
 def new_state(model, p: StreamParams, image_size: tuple[int, int] | None = None):
     """A fresh streaming state with the job's eviction settings."""
+    if not getattr(model, "has_kv_cache", True):
+        return model.new_state()          # the oracle: no cache, nothing to bind (its spec requires "full")
     kwargs = state_kwargs(p, image_size)
     try:
         return eviction_state(model, **kwargs)

@@ -194,6 +194,32 @@ def bench_section() -> dict:
     return {"title": "Eviction policies at one budget", "key": "bench", "lines": lines, "table": block}
 
 
+def outlook_section(card: dict) -> dict:
+    """What the model reaches against issue 12's bars and what we expect would reach the rest."""
+    held = card["held_out"]
+    ratio = held["model_over_baseline"]
+    demo = next(s for s in card["sections"] if s["key"] == "demo")["figures"]
+    lines = [
+        f"Held-out, against the baselines: depth AbsRel {ratio['abs_rel']:.2f}x the mean-depth map (bar: 0.5x), "
+        f"rotation error {ratio['rotation_deg_all_pairs']:.2f}x the identity (bar: 0.5x). On the demo's 240 "
+        f"frames: Acc {demo['acc_over_diagonal']:.1%} and Comp {demo['comp_over_diagonal']:.1%} of the scene "
+        f"diagonal (bar: 2 %), rotation error {demo['rre_deg']:.1f} deg against the identity's "
+        f"{demo['baselines']['rre_deg_identity']:.1f}.",
+        "",
+        "Both phases together ran about 2 hours on two CPU cores, about 3,000 optimizer steps of 8 frames. The "
+        "held-out curves were still falling when each phase stopped (see the tables), and the training loss "
+        "had not flattened. Depth is the closer of the two to its bar; the camera head learns slowest, and "
+        "on a long stream its error compounds: the demo's rotation error over all frame pairs is what keeps "
+        "the fused cloud from the 2 % bar (the oracle run shows the stages after the model add no error).",
+        "",
+        "What we expect would reach the bars: the same recipe for 10-20x the steps (a few GPU-hours, or a long "
+        "CPU run resumed across sessions with `--resume`), clips of 16+ frames with strides up to 32 so that "
+        "training sees the camera motion of a 240-frame stream, and the camera loss weighted up "
+        "(`--camera-weight`) once depth has converged.",
+    ]
+    return {"title": "Against the bars, and what would reach them", "key": "outlook", "lines": lines}
+
+
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("train_out", type=Path)
@@ -227,6 +253,7 @@ def main() -> None:
     write_json_atomic(WEIGHTS_DIR / "model_card.json", card)
     if not args.skip_bench:
         card["sections"].append(bench_section())
+    card["sections"].append(outlook_section(card))
     write_json_atomic(WEIGHTS_DIR / "model_card.json", card)
     write_text_atomic(WEIGHTS_DIR / "MODEL_CARD.md", render_markdown(card))
     print(render_markdown(card))
