@@ -13,6 +13,16 @@ def data_dir() -> Path:
     return DATA
 
 
+@pytest.fixture(scope="module")
+def one_torch_thread():
+    """One torch thread for a module of tiny models: a second thread gains little, and on a shared two-core
+    machine OpenMP threads spinning at barriers can make a step 20x slower whenever another process is busy."""
+    before = torch.get_num_threads()
+    torch.set_num_threads(1)
+    yield
+    torch.set_num_threads(before)
+
+
 @pytest.fixture(scope="session")
 def tiny_model():
     from ghost_pipe.model import load_streamvggt

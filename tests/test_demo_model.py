@@ -26,12 +26,7 @@ TINY = TrainConfig(preset="tiny", frames=3, height=56, width=70)
 DEMO = TrainConfig(preset="demo", frames=4, height=98, width=126)
 
 
-@pytest.fixture(autouse=True, scope="module")
-def one_thread():
-    before = torch.get_num_threads()
-    torch.set_num_threads(1)
-    yield
-    torch.set_num_threads(before)
+pytestmark = pytest.mark.usefixtures("one_torch_thread")
 
 
 @pytest.fixture(scope="module")

@@ -32,14 +32,7 @@ from ghost_pipe.training.losses import gt_pose_encoding, scene_scale
 TINY = TrainConfig(preset="tiny", frames=3, height=56, width=70)
 
 
-@pytest.fixture(autouse=True, scope="module")
-def one_thread():
-    # These models are tiny: a second thread gains little, and on a shared two-core machine OpenMP threads
-    # spinning at barriers can make a step 20x slower whenever another process is busy.
-    before = torch.get_num_threads()
-    torch.set_num_threads(1)
-    yield
-    torch.set_num_threads(before)
+pytestmark = pytest.mark.usefixtures("one_torch_thread")
 
 
 @pytest.fixture(scope="module")
