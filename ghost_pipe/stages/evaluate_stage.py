@@ -122,15 +122,17 @@ def _pose_metrics(run_dir: Path, source, max_frames: int) -> dict | None:
 
 
 def _pred_points(run_dir: Path, rows: list[dict], source: str) -> np.ndarray:
-    """World point maps [n, H, W, 3] of the rows: the point head's, or the depth map unprojected with the
-    predicted camera (fuse.unproject_depth, the same points the fuse stage uses with source = "depth")."""
-    if source == "points":
-        return _pred(run_dir, rows, "points")
-    from ghost_pipe.stages.fuse import unproject_depth
-    depth = _pred(run_dir, rows, "depth")
-    poses, intrinsics = _pred(run_dir, rows, "cam_from_world"), _pred(run_dir, rows, "intrinsic")
-    return np.stack([unproject_depth(d, T, K).reshape(*d.shape, 3).astype(np.float32)
-                     for d, T, K in zip(depth, poses, intrinsics)])
+    """World point maps [n, H, W, 3] (float32) of the rows, by `source` as the fuse stage chooses them."""
+    from ghost_pipe.stages.fuse import frame_points
+    cache: dict[int, dict] = {}
+    maps = []
+    for r in rows:
+        if r["chunk_index"] not in cache:
+            cache[r["chunk_index"]] = open_chunk(run_dir, r["chunk_index"])
+        arrays = cache[r["chunk_index"]]
+        h, w = arrays["depth"].shape[1:]
+        maps.append(frame_points(arrays, r["row_in_chunk"], source)[0].reshape(h, w, 3).astype(np.float32))
+    return np.stack(maps)
 
 
 def _pred(run_dir: Path, rows: list[dict], name: str) -> np.ndarray:
@@ -213,6 +215,7 @@ def run_evaluate(ctx: StageContext, input_path: str | Path, kind: str, decode: D
 
 
 def _long3d(ctx, source, rows, p, align_long3d, reconstruction_metrics, chamfer_long3d) -> dict:
+    from ghost_pipe.stages.fuse import frame_points
     gt = source.gt_points()
     if gt is None or len(gt) == 0:
         raise StageError("Long3D input has no GT cloud")
@@ -223,12 +226,7 @@ def _long3d(ctx, source, rows, p, align_long3d, reconstruction_metrics, chamfer_
     for r in rows:
         if r["chunk_index"] not in cache:
             cache = {r["chunk_index"]: open_chunk(ctx.run_dir, r["chunk_index"])}
-        arrays, i = cache[r["chunk_index"]], r["row_in_chunk"]
-        if p.source == "depth":
-            from ghost_pipe.stages.fuse import unproject_depth
-            pts = unproject_depth(arrays["depth"][i], arrays["cam_from_world"][i], arrays["intrinsic"][i])
-        else:
-            pts = np.asarray(arrays["points"][i], np.float64).reshape(-1, 3)
+        pts = frame_points(cache[r["chunk_index"]], r["row_in_chunk"], p.source)[0]
         pts = pts[np.isfinite(pts).all(axis=1)]
         if len(pts) > per_frame:   # bounded memory: a per-frame share of the evaluator's 1.2 M sample
             pts = pts[np.sort(rng.choice(len(pts), per_frame, replace=False))]

@@ -118,6 +118,17 @@ def unproject_depth(depth: np.ndarray, cam_from_world: np.ndarray, intrinsic: np
     return (cam - translation) @ rotation
 
 
+def frame_points(arrays: dict[str, np.ndarray], i: int, source: str) -> tuple[np.ndarray, np.ndarray]:
+    """World points [H*W, 3] and their confidence [H*W] (float64) of row `i` of a chunk's arrays: the point
+    head's (source "points"), or the depth map unprojected with the predicted camera ("depth"). The one place
+    that choice is made, for fuse and evaluate alike."""
+    if source == "depth":
+        points = unproject_depth(arrays["depth"][i], arrays["cam_from_world"][i], arrays["intrinsic"][i])
+        return points, np.asarray(arrays["depth_conf"][i], dtype=np.float64).reshape(-1)
+    return (np.asarray(arrays["points"][i], dtype=np.float64).reshape(-1, 3),
+            np.asarray(arrays["points_conf"][i], dtype=np.float64).reshape(-1))
+
+
 def image_paths(run_dir) -> dict[int, str]:
     """frame_index -> decoded PNG (relative to the run folder)."""
     rows = pq.read_table(Path(run_dir) / FRAMES_TABLE, columns=["frame_index", "image_path"]).to_pylist()
@@ -161,12 +172,7 @@ def run_fuse(ctx: StageContext, p: FuseParams) -> dict:
             for r in chunk_rows:
                 ctx.check_stop()
                 i = r["row_in_chunk"]
-                if p.source == "depth":
-                    points = unproject_depth(arrays["depth"][i], arrays["cam_from_world"][i], arrays["intrinsic"][i])
-                    conf = np.asarray(arrays["depth_conf"][i], dtype=np.float64).reshape(-1)
-                else:
-                    points = np.asarray(arrays["points"][i], dtype=np.float64).reshape(-1, 3)
-                    conf = np.asarray(arrays["points_conf"][i], dtype=np.float64).reshape(-1)
+                points, conf = frame_points(arrays, i, p.source)
                 rgb = load_rgb(ctx.path(images[r["frame_index"]])).reshape(-1, 3).astype(np.float64)
                 mask, threshold = frame_mask(conf, p)
                 mask &= np.all(np.isfinite(points), axis=1)
