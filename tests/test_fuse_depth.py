@@ -5,7 +5,8 @@ from __future__ import annotations
 import numpy as np
 
 from ghost_pipe.datasets.synthetic import SyntheticScene
-from ghost_pipe.stages.fuse import FuseParams, unproject_depth
+from ghost_pipe.stages.fuse import FuseParams
+from ghost_pipe.stages.stream_outputs import unproject_depth
 
 
 def test_unprojected_depth_is_the_rendered_surface():

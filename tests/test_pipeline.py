@@ -177,3 +177,48 @@ def test_video_input_with_stride_and_timestamps(scene, tmp_path):
                           DecodeParams(width=126, max_frames=4, reduce="linspace"))
     assert linspace["frames"] == 4
     assert pq.read_table(tmp_path / "b/frames/frames.parquet").column("source_frame_index").to_pylist() == [0, 3, 6, 9]
+
+
+def test_iter_frames_reads_every_frame_from_its_chunk_in_order(run):
+    """The shared reader against the files read directly: frame i is row i % 4 of chunk i // 4 (chunk_size 4)."""
+    from ghost_pipe.stages.stream_outputs import ARRAYS, iter_frames
+    run_dir, _ = run
+    frames = list(iter_frames(run_dir, columns=["image_path"]))
+    assert [f.frame_index for f in frames] == list(range(FRAMES))
+    image_paths = pq.read_table(run_dir / "frames" / "frames.parquet").column("image_path").to_pylist()
+    for f in frames:
+        chunk, row = divmod(f.frame_index, 4)
+        assert (f.row["chunk_index"], f.row["row_in_chunk"]) == (chunk, row)
+        assert f.row["image_path"] == image_paths[f.frame_index]
+        for name in ARRAYS:
+            direct = np.load(run_dir / "stream" / f"chunk-{chunk:05d}" / f"{name}.npy")[row]
+            assert np.array_equal(f.arrays[name], direct), (f.frame_index, name)
+    subset = list(iter_frames(run_dir, ("depth",), frames=[9, 2, 5]))
+    assert [f.frame_index for f in subset] == [2, 5, 9] and set(subset[0].arrays) == {"depth"}
+    # world points by source, against the point head's map and an independent unprojection of the depth
+    f = frames[5]
+    pts, conf = f.world_points("points")
+    assert np.array_equal(pts, f.arrays["points"].reshape(-1, 3).astype(np.float64))
+    depth_pts, _ = f.world_points("depth")
+    K, T = f.arrays["intrinsic"], f.arrays["cam_from_world"]
+    v, u = 7, 11
+    ray = np.linalg.inv(K) @ np.array([u, v, 1.0]) * f.arrays["depth"][v, u]
+    expected = T[:3, :3].T @ (ray - T[:3, 3])
+    assert np.allclose(depth_pts[v * f.arrays["depth"].shape[1] + u], expected, atol=1e-9)
+
+
+def test_manifests_record_each_stage_registry_sections_and_outputs(run):
+    """Each manifest holds the job.toml values of exactly the sections the stage registry names, and lists
+    files that exist under the stage's declared outputs."""
+    import tomllib
+    from ghost_pipe.stages.registry import REGISTRY
+    run_dir, _ = run
+    job = tomllib.loads((run_dir / "job.toml").read_text())
+    for stage in REGISTRY:
+        manifest = json.loads((run_dir / "manifests" / f"{stage.name}.json").read_text())
+        assert manifest["version"] == stage.version
+        assert manifest["params"] == {section: job[section] for section in stage.sections}, stage.name
+        assert manifest["outputs"], stage.name
+        for rel in manifest["outputs"]:
+            assert (run_dir / rel).is_file()
+            assert any(rel == out or rel.startswith(out + "/") for out in stage.checked_outputs), rel

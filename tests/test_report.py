@@ -120,7 +120,8 @@ def test_retention_record_and_signals_equal_a_direct_run(ghost_run):
     """Stream the same frames with the same model and policy outside the pipeline; at every chunk end the
     recorded shares are the layers' frame_index counts, and every frame's stored signals are the state's."""
     from ghost_pipe.stages.decode import load_frame
-    from ghost_pipe.stages.stream import ModelParams, StreamParams, load_model, new_state, read_stream_table
+    from ghost_pipe.stages.stream import ModelParams, StreamParams, load_model, new_state
+    from ghost_pipe.stages.stream_outputs import read_stream_table
 
     retention = ds.dataset(ghost_run / "stream" / "retention").to_table().to_pylist()
     signals = ds.dataset(ghost_run / "stream" / "signals").to_table().sort_by("frame_index").to_pylist()

@@ -48,15 +48,16 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
-from ghost_pipe.jobs.spec import (JobSpec, JobSpecError, check_budget, known_policies, parse,
+from ghost_pipe.io.run_folder import METRICS_JSON, NAME_PATTERN
+from ghost_pipe.jobs.spec import (PARAMS, JobSpec, JobSpecError, check_budget, known_policies, parse,
                                  read_toml_with_includes)
 
 BENCH_KEYS = ("name", "description", "dataset", "root", "sequences", "budgets", "policies")
 METHOD_KEYS = ("policy", "label", "allocation", "budgets", "camera_frames", "params", "sweep")
-JOB_SECTIONS = ("decode", "model", "stream", "fuse", "mesh", "evaluate")
-NAME = re.compile(r"^[A-Za-z0-9][A-Za-z0-9._-]*$")
+JOB_SECTIONS = tuple(PARAMS)          # the job-file sections a matrix may set (the stage registry's)
+NAME = NAME_PATTERN
 ENV = re.compile(r"\$\{([A-Za-z_][A-Za-z0-9_]*)(?::-([^}]*))?\}")
-MAX_CELL_NAME = 100                  # the job-name limit (spec.NAME)
+MAX_CELL_NAME = 100                  # the job-name limit (run_folder.NAME_PATTERN)
 RESULTS_MD = "results.md"
 RESULTS_PARQUET = "results.parquet"
 BENCH_JSON = "bench.json"
@@ -510,9 +511,9 @@ def run_bench(matrix: Matrix, out: str | Path | None = None, *, show_progress: b
 
 def cell_numbers(run_dir: Path) -> dict[str, Any]:
     """A finished cell's numbers, from its own files: metrics.json and the stream table."""
-    from ghost_pipe.stages.stream import read_stream_table
+    from ghost_pipe.stages.stream_outputs import read_stream_table
     out: dict[str, Any] = {}
-    metrics_path = run_dir / "metrics.json"
+    metrics_path = run_dir / METRICS_JSON
     metrics = json.loads(metrics_path.read_text()) if metrics_path.is_file() else {}
     recon = metrics.get("reconstruction") or {}
     depth = metrics.get("depth") or {}

@@ -15,6 +15,7 @@ from pathlib import Path
 from typing import Any, Callable
 
 from ghost_pipe.io.atomic import write_json_atomic
+from ghost_pipe.io.run_folder import JOB_FILE, METRICS_JSON
 from ghost_pipe.io.toml_writer import dumps
 from ghost_pipe.jobs.queue import run_job
 from ghost_pipe.jobs.spec import load_job
@@ -122,9 +123,9 @@ def full_cache_bytes(kv_bytes_per_token_layer: int, tokens_per_frame: int, layer
 
 def summarise(run_dir: Path, summaries: dict, wall: float, checkpoint: Path | None, scene_dir: Path | None) -> dict:
     from ghost_pipe.model import get_config
-    from ghost_pipe.stages.stream import read_stream_table
+    from ghost_pipe.stages.stream_outputs import read_stream_table
 
-    spec = load_job(run_dir / "job.toml").data
+    spec = load_job(run_dir / JOB_FILE).data
     table = read_stream_table(run_dir)
     frames = table.num_rows
     kv = table.column("kv_bytes").to_pylist()
@@ -139,8 +140,8 @@ def summarise(run_dir: Path, summaries: dict, wall: float, checkpoint: Path | No
     camera_bytes = kv[-1] - tokens[-1] * bytes_per_token_layer if tokens[-1] else 0
     full = full_cache_bytes(bytes_per_token_layer, per_frame, cfg.depth, frames) + camera_bytes if per_frame else None
     metrics = {}
-    if (run_dir / "metrics.json").is_file():
-        metrics = json.loads((run_dir / "metrics.json").read_text())
+    if (run_dir / METRICS_JSON).is_file():
+        metrics = json.loads((run_dir / METRICS_JSON).read_text())
     step_s = sum(table.column("step_ms").to_pylist()) / 1000.0
     from ghost_pipe.model.builtin import builtin_weights
     builtin = None if checkpoint else builtin_weights(preset)

@@ -16,10 +16,10 @@ from typing import Any
 
 import numpy as np
 
+from ghost_pipe.io.run_folder import FRAMES_TABLE, JOB_FILE, METRICS_JSON, PARTS_DIR, manifest_file
 from ghost_pipe.jobs.spec import JobSpec, JobSpecError, load_job
 
-JOB_FILE = "job.toml"
-STREAM_MANIFEST = "manifests/stream.json"
+STREAM_MANIFEST = manifest_file("stream")
 # Mean |difference| (on [0, 1] colour) above which a decoded frame is not the sequence's frame. The same
 # source under the same preprocessing gives 0; a re-encoded video of it a few grey levels; another scene ~0.2.
 FRAME_MISMATCH = 0.05
@@ -32,17 +32,13 @@ class EvalInputError(JobSpecError):
 
 def evaluation_extra(spec: JobSpec) -> dict[str, Any]:
     """The job fields metrics.json carries besides the metrics (as the pipeline's evaluate stage writes them)."""
-    d = spec.data
-    from ghost_pipe.model.builtin import describe_weights
-    return {"weights": describe_weights(d["model"]["preset"], d["model"]["checkpoint"])[0],
-            "model_preset": d["model"]["preset"],
-            "policy": d["stream"]["policy"], "budget": d["stream"]["budget"]}
+    from ghost_pipe.stages.evaluate_stage import job_fields
+    return job_fields(spec.params("model"), spec.params("stream"))
 
 
 def _frames_meta(run_dir: Path) -> dict[str, str]:
     import pyarrow.parquet as pq
 
-    from ghost_pipe.stages.decode import FRAMES_TABLE
     meta = pq.read_schema(run_dir / FRAMES_TABLE).metadata or {}
     return {k.decode(): v.decode() for k, v in meta.items()}
 
@@ -90,7 +86,7 @@ def check_same_frames(run_dir: Path, spec: JobSpec, source, gt_path: Path) -> No
     middle and last decoded frames against the sequence's frames under the run's preprocessing."""
     import pyarrow.parquet as pq
 
-    from ghost_pipe.stages.decode import FRAMES_TABLE, load_frame, preprocess
+    from ghost_pipe.stages.decode import load_frame, preprocess
     rows = pq.read_table(run_dir / FRAMES_TABLE, columns=["source_frame_index", "image_path"]).to_pylist()
     if not rows:
         raise EvalInputError(f"{run_dir}: the run has no decoded frames")
@@ -123,9 +119,8 @@ def evaluate_run(run_dir: str | Path, dataset: str | None = None, root: str | Pa
     from ghost_pipe.jobs.events import EventLog
     from ghost_pipe.jobs.lock import JobLock
     from ghost_pipe.stages.context import StageContext
-    from ghost_pipe.stages.decode import FRAMES_TABLE, open_source
+    from ghost_pipe.stages.decode import open_source
     from ghost_pipe.stages.evaluate_stage import run_evaluate
-    from ghost_pipe.stages.stream import PARTS_DIR
 
     run_dir = Path(run_dir)
     if not (run_dir / JOB_FILE).is_file():
@@ -151,7 +146,7 @@ def evaluate_run(run_dir: str | Path, dataset: str | None = None, root: str | Pa
         ctx = StageContext(run_dir, emit=events.emit, show_progress=show_progress)
         events.emit("eval_start", ground_truth=str(gt_path), kind=kind)
         metrics = run_evaluate(ctx, gt_path, kind, spec.params("decode"), params, extra, source_kind=kind)
-        events.emit("eval_done", metrics=str(run_dir / "metrics.json"))
+        events.emit("eval_done", metrics=str(run_dir / METRICS_JSON))
     return metrics
 
 

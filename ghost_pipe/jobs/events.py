@@ -18,7 +18,7 @@ import time
 from pathlib import Path
 from typing import Any
 
-EVENTS_FILE = "events.jsonl"
+from ghost_pipe.io.run_folder import EVENTS_FILE
 
 
 class EventLog:

@@ -6,7 +6,7 @@ picklable description (run folder, resolved spec, stage, stage key). Backends:
 
 - `local` (`ghost_pipe.jobs.backends.local`): the stage runs in this process; today's behaviour, the default.
 - `ray` (`ghost_pipe.jobs.backends.ray_backend`, extra `ghost-pipe[ray]`): the stage is a Ray task with its
-  resources declared (`STAGE_RESOURCES`); the run folder must be on storage every node sees.
+  resources declared (`stage_resources`); the run folder must be on storage every node sees.
 
 Either way the stage function is `execute_stage`, so a stage's outputs do not depend on the backend.
 """
@@ -47,9 +47,10 @@ class StageCall:
 def stage_resources(spec: JobSpec, stage: str) -> dict[str, float]:
     """What a stage asks of a cluster node. The stream stage holds one GPU for its whole run (its KV cache is
     sequential state); every stage takes as many CPUs as the job's torch threads (at least one)."""
+    from ghost_pipe.stages.registry import get_stage
     threads = int(spec.data["model"].get("threads") or 0)
     resources: dict[str, float] = {"num_cpus": float(max(1, threads))}
-    if stage == "stream":
+    if get_stage(stage).uses_gpu:
         resources["num_gpus"] = 1.0
     return resources
 
@@ -65,31 +66,11 @@ def describe_resources(resources: dict[str, float]) -> str:
 
 def execute_stage(call: StageCall, ctx: StageContext) -> dict[str, Any]:
     """Run one stage of a job in this process: the same function for every backend."""
-    from ghost_pipe.stages.decode import run_decode
-    from ghost_pipe.stages.evaluate_stage import run_evaluate
-    from ghost_pipe.stages.fuse import run_fuse
-    from ghost_pipe.stages.mesh import run_mesh
-    from ghost_pipe.stages.stream import run_stream
-    s, stage = call.spec, call.stage
-    if stage == "decode":
-        return run_decode(ctx, s.input_path, s.input_kind, s.params("decode"))
-    if stage == "stream":
-        meta = {"job": s.name, "checkpoint_sha256": (
-            "none (oracle: ground truth)" if s.data["model"]["predictor"] == "oracle"
-            else call.checkpoint_sha256 or "none (fixed random weights)")}
-        return run_stream(ctx, s.params("model"), s.params("stream"), call.key, table_meta=meta,
-                          oracle_input=(s.input_path, s.input_kind, s.params("decode")))
-    if stage == "fuse":
-        return run_fuse(ctx, s.params("fuse"))
-    if stage == "mesh":
-        return run_mesh(ctx, s.params("mesh"))
-    if stage == "evaluate":
-        from ghost_pipe.model.builtin import describe_weights
-        extra = {"weights": describe_weights(s.data["model"]["preset"], s.data["model"]["checkpoint"])[0],
-                 "model_preset": s.data["model"]["preset"],
-                 "policy": s.data["stream"]["policy"], "budget": s.data["stream"]["budget"]}
-        return run_evaluate(ctx, s.input_path, s.input_kind, s.params("decode"), s.params("evaluate"), extra)
-    raise ValueError(f"unknown stage {stage!r}")
+    from ghost_pipe.stages.registry import SECTIONS, StageJob, get_stage
+    s = call.spec
+    job = StageJob(s.name, s.input_path, s.input_kind, {section: s.params(section) for section in SECTIONS},
+                   call.key, call.checkpoint_sha256)
+    return get_stage(call.stage).run(ctx, job)
 
 
 class Executor:

@@ -20,9 +20,8 @@ from pathlib import Path
 from typing import Any
 
 from ghost_pipe.io.atomic import write_json_atomic
+from ghost_pipe.io.run_folder import HOLDER_FILE, LOCK_FILE
 
-LOCK_FILE = "lock"
-HOLDER_FILE = "lock.json"
 HEARTBEAT_S = 2.0
 STALE_AFTER_S = 30.0
 

@@ -19,9 +19,10 @@ from typing import Any
 
 from ghost_pipe.jobs.lock import STALE_AFTER_S, JobLock, JobLockedError, heartbeat_age, read_holder
 from ghost_pipe.jobs.executor import Executor
-from ghost_pipe.jobs.runner import JOB_FILE, STAGES, JobCancelled, JobFailed, Runner
+from ghost_pipe.io.run_folder import CANCEL_FILE, JOB_FILE
+from ghost_pipe.jobs.runner import JobCancelled, JobFailed, Runner
 from ghost_pipe.jobs.spec import JobSpec, JobSpecError, load_job
-from ghost_pipe.jobs.state import CANCEL_FILE, read_state, write_state
+from ghost_pipe.jobs.state import read_state, write_state
 from ghost_pipe.io.atomic import write_text_atomic
 
 DEFAULT_ROOT = "outputs"
@@ -263,5 +264,5 @@ def run_worker(root: Path, *, watch: bool = False, poll_s: float = 10.0, log: Ca
             raise
 
 
-__all__ = ["DEFAULT_ROOT", "STAGES", "cancel", "check_run_dir", "default_root", "job_status", "list_jobs",
+__all__ = ["DEFAULT_ROOT", "cancel", "check_run_dir", "default_root", "job_status", "list_jobs",
            "resume_job", "run_dir_of", "run_job", "run_worker", "submit"]

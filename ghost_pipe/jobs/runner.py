@@ -29,19 +29,12 @@ from ghost_pipe.jobs.events import EventLog
 from ghost_pipe.jobs.executor import Executor, StageCall
 from ghost_pipe.jobs.lock import JobLock
 from ghost_pipe.jobs.spec import JobSpec, JobSpecError, check_budget
-from ghost_pipe.jobs.state import CANCEL_FILE, cancel_requested, write_state
+from ghost_pipe.io.run_folder import (CANCEL_FILE, CHECKPOINT_RECORD, JOB_FILE, MANIFEST_DIR, TEMP_FOLDERS,
+                                      is_temporary, manifest_file)
+from ghost_pipe.jobs.state import cancel_requested, write_state
 from ghost_pipe.stages.context import StageContext, StageError, StopRequested
+from ghost_pipe.stages.registry import STAGE_NAMES, STAGES
 
-STAGES = ("decode", "stream", "fuse", "mesh", "evaluate")
-# Bump a stage's version when its outputs change meaning: old run folders then re-run it.
-# Bumped when a stage's outputs change for the same parameters (decode 2 / stream 2: source-resolution
-# intrinsics; evaluate 2: rotation error), so older run folders re-run that stage and those after it.
-STAGE_VERSION = {"decode": 2, "stream": 2, "fuse": 1, "mesh": 1, "evaluate": 2}
-OUTPUTS = {"decode": ("frames",), "stream": ("stream", "snapshots"), "fuse": ("fused.ply",),
-           "mesh": ("mesh.ply",), "evaluate": ("metrics.json",)}
-CHECKED_OUTPUTS = {"stream": ("stream",)}    # snapshots are pruned as they go; not part of "done"
-MANIFEST_DIR = "manifests"
-JOB_FILE = "job.toml"
 HASH_LIMIT = 16 << 20   # outputs up to this size get a SHA-256 in the manifest (bigger: size only)
 
 
@@ -103,13 +96,14 @@ def disk_error_message(exc: OSError, run_dir: Path) -> str:
 
 def remove_leftovers(run_dir: Path) -> list[str]:
     """Temporary files and folders (`.NAME.tmp-PID`) that killed writers left in the run folder and in its
-    stream/ and snapshots/ folders. Called with the job's lock held, so none of them belongs to a live writer."""
+    folders below it (run_folder.TEMP_FOLDERS). Called with the job's lock held, so none of them belongs to a
+    live writer."""
     removed = []
-    for folder in (run_dir, run_dir / "stream", run_dir / "snapshots", run_dir / "stream" / "parts"):
+    for folder in (run_dir / name for name in TEMP_FOLDERS):
         if not folder.is_dir():
             continue
         for child in folder.iterdir():
-            if child.name.startswith(".") and ".tmp-" in child.name:
+            if is_temporary(child.name):
                 shutil.rmtree(child) if child.is_dir() and not child.is_symlink() else child.unlink()
                 removed.append(str(child.relative_to(run_dir)))
     return sorted(removed)
@@ -126,9 +120,9 @@ class Runner:
         self.show_progress = show_progress
         self.log = log or (lambda message: None)
         self.force = set(force)
-        unknown = self.force - set(STAGES)
-        if unknown or (until and until not in STAGES):
-            raise JobSpecError(f"unknown stage {sorted(unknown) or until}; stages: {', '.join(STAGES)}")
+        unknown = self.force - set(STAGE_NAMES)
+        if unknown or (until and until not in STAGE_NAMES):
+            raise JobSpecError(f"unknown stage {sorted(unknown) or until}; stages: {', '.join(STAGE_NAMES)}")
         self.until = until
         self.on_event = on_event
         if executor is None:
@@ -178,10 +172,10 @@ class Runner:
         import json
         checkpoint = Path(self.spec.data["model"]["checkpoint"])
         try:
-            cached = json.loads((self.run_dir / MANIFEST_DIR / "checkpoint.json").read_text())
+            cached = json.loads((self.run_dir / CHECKPOINT_RECORD).read_text())
             st = checkpoint.stat()
             return (cached.get("path"), cached.get("size"), cached.get("mtime_ns")) == \
-                (str(checkpoint), st.st_size, st.st_mtime_ns) and (self.run_dir / MANIFEST_DIR / "stream.json").is_file()
+                (str(checkpoint), st.st_size, st.st_mtime_ns) and (self.run_dir / manifest_file("stream")).is_file()
         except (OSError, ValueError):
             return False
 
@@ -195,7 +189,7 @@ class Runner:
             return None
         path = Path(checkpoint)
         st = path.stat()
-        cache_file = self.run_dir / MANIFEST_DIR / "checkpoint.json"
+        cache_file = self.run_dir / CHECKPOINT_RECORD
         ident = {"path": str(path), "size": st.st_size, "mtime_ns": st.st_mtime_ns}
         try:
             import json
@@ -212,7 +206,7 @@ class Runner:
     def stage_keys(self) -> dict[str, str]:
         d = self.spec.data
         keys: dict[str, str] = {}
-        keys["decode"] = sha256_json({"stage": "decode", "v": STAGE_VERSION["decode"], "params": d["decode"],
+        keys["decode"] = sha256_json({"stage": "decode", "v": STAGES["decode"].version, "params": d["decode"],
                                       "input": {"path": d["input"]["path"], "kind": d["input"]["kind"],
                                                 "fingerprint": input_fingerprint(self.spec.input_path)}})
         model = {"preset": d["model"]["preset"], "predictor": d["model"]["predictor"],
@@ -220,17 +214,19 @@ class Runner:
                  "checkpoint_sha256": self._checkpoint_sha256(),
                  # Numerics differ between devices: a resume on another device starts the stream over.
                  "device": self.executor.stream_device(self.spec)}
-        keys["stream"] = sha256_json({"stage": "stream", "v": STAGE_VERSION["stream"], "up": keys["decode"],
+        keys["stream"] = sha256_json({"stage": "stream", "v": STAGES["stream"].version, "up": keys["decode"],
                                       "model": model, "params": d["stream"]})
         previous = keys["stream"]
-        for stage in ("fuse", "mesh", "evaluate"):
-            keys[stage] = sha256_json({"stage": stage, "v": STAGE_VERSION[stage], "up": previous, "params": d[stage]})
+        # Every later stage: its own parameters and the key before it (a change re-runs it and what follows).
+        for stage in STAGE_NAMES[2:]:
+            (section,) = STAGES[stage].sections
+            keys[stage] = sha256_json({"stage": stage, "v": STAGES[stage].version, "up": previous, "params": d[section]})
             previous = keys[stage]
         return keys
 
     # ---- manifests ---------------------------------------------------------------------------------------
     def _manifest_path(self, stage: str) -> Path:
-        return self.run_dir / MANIFEST_DIR / f"{stage}.json"
+        return self.run_dir / manifest_file(stage)
 
     def read_manifest(self, stage: str) -> dict[str, Any] | None:
         import json
@@ -308,8 +304,8 @@ class Runner:
             keys = self.stage_keys()
             self._emit("job_start", input=str(self.spec.input_path), keys={k: v[:12] for k, v in keys.items()})
             ctx = self._context()
-            last = STAGES.index(self.until) if self.until else len(STAGES) - 1
-            for i, stage in enumerate(STAGES[: last + 1]):
+            last = STAGE_NAMES.index(self.until) if self.until else len(STAGE_NAMES) - 1
+            for stage in STAGE_NAMES[: last + 1]:
                 done, reason = self.is_done(stage, keys[stage])
                 if done and stage not in self.force:
                     self._emit("stage_skip", stage=stage, reason=reason)
@@ -324,10 +320,10 @@ class Runner:
                 t0 = time.time()
                 summary = self._run_stage(stage, ctx, keys[stage])
                 seconds = time.time() - t0
-                manifest = {"stage": stage, "key": keys[stage], "version": STAGE_VERSION[stage],
+                manifest = {"stage": stage, "key": keys[stage], "version": STAGES[stage].version,
                             "params": self._stage_params(stage),
                             "summary": summary, "seconds": round(seconds, 3), "finished": time.time(),
-                            "outputs": _list_outputs(self.run_dir, CHECKED_OUTPUTS.get(stage, OUTPUTS[stage]))}
+                            "outputs": _list_outputs(self.run_dir, STAGES[stage].checked_outputs)}
                 (self.run_dir / MANIFEST_DIR).mkdir(exist_ok=True)
                 write_json_atomic(self._manifest_path(stage), manifest)
                 summaries[stage] = summary
@@ -370,26 +366,22 @@ class Runner:
             self._emit("job_failed", stage=stage, error=error, traceback=traceback.format_exc())
             raise
         seconds = time.time() - start
-        final = "done" if not self.until or self.until == STAGES[-1] else "stopped"
+        final = "done" if not self.until or self.until == STAGE_NAMES[-1] else "stopped"
         write_state(self.run_dir, state=final, stage=None if final == "done" else self.until, error=None,
                     finished=time.time(), seconds=round(seconds, 3))
         self._emit("job_done" if final == "done" else "job_stopped", seconds=round(seconds, 3), until=self.until)
         return summaries
 
     def _stage_params(self, stage: str) -> dict[str, Any]:
-        d = self.spec.data
-        if stage == "decode":
-            return {"input": d["input"], "decode": d["decode"]}
-        if stage == "stream":
-            return {"model": d["model"], "stream": d["stream"]}
-        return {stage: d[stage]}
+        """The job-file sections that are `stage`'s parameters, as the manifest records them."""
+        return {section: self.spec.data[section] for section in STAGES[stage].sections}
 
     def _invalidate_from(self, stage: str, include_self: bool = False) -> None:
         """Remove the manifests of `stage` and later, and the outputs of the later stages (and of `stage`
         itself, except an unforced stream stage, which resumes from what it left)."""
-        index = STAGES.index(stage)
-        for later in STAGES[index:]:
+        index = STAGE_NAMES.index(stage)
+        for later in STAGE_NAMES[index:]:
             self._manifest_path(later).unlink(missing_ok=True)
             if later != stage or stage != "stream" or include_self:
-                for name in OUTPUTS[later]:
+                for name in STAGES[later].outputs:
                     remove(self.run_dir / name)

@@ -13,24 +13,17 @@ file and the key. The resolved spec is written to the run folder as `job.toml`.
 
 from __future__ import annotations
 
-import re
 import tomllib
 from dataclasses import asdict, dataclass, fields
 from pathlib import Path
 from typing import Any
 
+from ghost_pipe.io.run_folder import NAME_PATTERN, NAME_RULE
 from ghost_pipe.io.toml_writer import dumps
-from ghost_pipe.stages.decode import INPUT_KINDS, DecodeParams
-from ghost_pipe.stages.evaluate_stage import EvaluateParams
-from ghost_pipe.stages.fuse import FuseParams
-from ghost_pipe.stages.mesh import MeshParams
-from ghost_pipe.stages.stream import ModelParams, StreamParams
+from ghost_pipe.stages.decode import INPUT_KINDS
+from ghost_pipe.stages.registry import SECTIONS as PARAMS
 
 SPEC_VERSION = 1
-NAME = re.compile(r"^[A-Za-z0-9][A-Za-z0-9._-]{0,99}$")
-
-PARAMS = {"decode": DecodeParams, "model": ModelParams, "stream": StreamParams, "fuse": FuseParams,
-          "mesh": MeshParams, "evaluate": EvaluateParams}
 
 
 class JobSpecError(ValueError):
@@ -47,8 +40,8 @@ def defaults() -> dict[str, dict[str, Any]]:
 
 def known_policies() -> tuple[str, ...]:
     """Eviction policies this build offers: the names the eviction package's registry knows."""
-    from ghost_pipe.eviction import POLICIES
-    return tuple(sorted(set(POLICIES) | {"full"}))
+    from ghost_pipe.eviction import policy_names
+    return policy_names()
 
 
 def merge_tables(base: dict, top: dict) -> dict:
@@ -156,8 +149,8 @@ def parse(data: dict, origin: str, base_dir: Path, default_name: str = "") -> Jo
     job, inp, model, stream = data["job"], data["input"], data["model"], data["stream"]
     job["name"] = job["name"] or default_name
     job["spec_version"] = SPEC_VERSION
-    if not NAME.match(job["name"]):
-        raise JobSpecError(f"{origin}: [job] name {job['name']!r} must be 1-100 letters, digits, '.', '_' or '-'")
+    if not NAME_PATTERN.match(job["name"]):
+        raise JobSpecError(f"{origin}: [job] name {job['name']!r} must be {NAME_RULE}")
     if not inp["path"]:
         raise JobSpecError(f"{origin}: [input] path is required")
     inp["path"] = str((base_dir / inp["path"]).resolve())
@@ -167,36 +160,15 @@ def parse(data: dict, origin: str, base_dir: Path, default_name: str = "") -> Jo
         raise JobSpecError(f"{origin}: [input] kind {inp['kind']!r} is unknown; known: {', '.join(INPUT_KINDS)}")
     if model["checkpoint"]:
         model["checkpoint"] = str((base_dir / model["checkpoint"]).resolve())
-    from ghost_pipe.model import get_config
-    try:
-        get_config(model["preset"])
-    except ValueError as exc:
-        raise JobSpecError(f"{origin}: [model] {exc}") from None
-    if model["predictor"] not in ("model", "oracle"):
-        raise JobSpecError(f"{origin}: [model] predictor must be \"model\" or \"oracle\", got {model['predictor']!r}")
+    spec = JobSpec(data, origin)
+    for section in PARAMS:                 # each section's own checks (its params class's validate())
+        try:
+            spec.params(section).validate()
+        except ValueError as exc:
+            raise JobSpecError(f"{origin}: {exc}") from None
+    # Checks across sections.
     if model["predictor"] == "oracle" and stream["policy"] != "full":
         raise JobSpecError(f"{origin}: [model] predictor = \"oracle\" has no KV cache: set [stream] policy = \"full\"")
-    policies = known_policies()
-    if stream["policy"] not in policies:
-        raise JobSpecError(f"{origin}: [stream] policy {stream['policy']!r} is unknown; known: {', '.join(policies)}")
-    if stream["policy"] == "full" and stream["policy_params"]:
-        raise JobSpecError(f"{origin}: [stream.policy_params] given, but policy \"full\" takes no parameters")
-    if stream["camera_frames"] < 0:
-        raise JobSpecError(f"{origin}: [stream] camera_frames must be >= 0 (0 keeps every frame)")
-    if stream["policy"] != "full" and stream["budget"] <= 0:
-        raise JobSpecError(f"{origin}: [stream] policy {stream['policy']!r} needs a budget > 0 (KV positions)")
-    if stream["chunk_size"] < 1 or stream["keep_snapshots"] < 1:
-        raise JobSpecError(f"{origin}: [stream] chunk_size and keep_snapshots must be >= 1")
-    if stream["array_dtype"] not in ("float32", "float16"):
-        raise JobSpecError(f"{origin}: [stream] array_dtype must be float32 or float16")
-    spec = JobSpec(data, origin)
-    for section in PARAMS:
-        params = spec.params(section)
-        if hasattr(params, "validate"):
-            try:
-                params.validate()
-            except ValueError as exc:
-                raise JobSpecError(f"{origin}: {exc}") from None
     return spec
 
 

@@ -15,9 +15,8 @@ from pathlib import Path
 from typing import Any
 
 from ghost_pipe.io.atomic import write_json_atomic
+from ghost_pipe.io.run_folder import CANCEL_FILE, STATE_FILE
 
-STATE_FILE = "state.json"
-CANCEL_FILE = "cancel.request"
 STATES = ("queued", "running", "done", "stopped", "failed", "cancelled", "interrupted")
 
 

@@ -19,12 +19,13 @@ import pyarrow.dataset as ds
 import pyarrow.parquet as pq
 
 from ghost_pipe.io.parquet_schemas import read_metadata
+from ghost_pipe.io.run_folder import (FRAMES_TABLE, JOB_FILE, METRICS_JSON, PARTS_DIR, RETENTION_DIR,
+                                      SIGNALS_DIR, STATE_FILE, manifest_file)
 from ghost_pipe.model.builtin import describe_weights
 from ghost_pipe.stages.context import StageError
-from ghost_pipe.stages.decode import FRAMES_TABLE
-from ghost_pipe.stages.stream import PARTS_DIR, RETENTION_DIR, SIGNALS_DIR, read_stream_table
+from ghost_pipe.stages.registry import STAGE_NAMES
+from ghost_pipe.stages.stream_outputs import read_stream_table
 
-MANIFEST_STAGES = ("decode", "stream", "fuse", "mesh", "evaluate")
 GT_POSE_KINDS = ("7scenes", "nrgbd", "bonn")   # inputs whose readers give a GT camera per frame
 MAX_GT_FRAMES = 400                           # GT poses read for the trajectory (each read decodes a frame)
 
@@ -90,7 +91,7 @@ def load_run(run_dir: str | Path) -> RunData:
     parts = sorted((run_dir / PARTS_DIR).glob("part-*.parquet")) if (run_dir / PARTS_DIR).is_dir() else []
     if not parts:
         raise ReportError(f"{run_dir}: no stream outputs ({PARTS_DIR}/part-*.parquet); run the stream stage first")
-    job_text = (run_dir / "job.toml").read_text() if (run_dir / "job.toml").is_file() else ""
+    job_text = (run_dir / JOB_FILE).read_text() if (run_dir / JOB_FILE).is_file() else ""
     try:
         job = tomllib.loads(job_text) if job_text else {}
     except tomllib.TOMLDecodeError as exc:
@@ -110,13 +111,13 @@ def load_run(run_dir: str | Path) -> RunData:
             [("frames_seen", "ascending"), ("layer", "ascending"), ("bin", "ascending")])
         retention = {n: rt.column(n).to_numpy() for n in rt.column_names}
     signal_parts = sorted((run_dir / SIGNALS_DIR).glob("part-*.parquet")) if (run_dir / SIGNALS_DIR).is_dir() else []
-    manifests = {s: m for s in MANIFEST_STAGES if (m := _read_json(run_dir / "manifests" / f"{s}.json")) is not None}
+    manifests = {s: m for s in STAGE_NAMES if (m := _read_json(run_dir / manifest_file(s))) is not None}
     return RunData(
         run_dir=run_dir, job=job, job_text=job_text, frames=frames, frames_meta=read_metadata(run_dir / FRAMES_TABLE),
         stream=stream, stream_meta=read_metadata(parts[0]), retention=retention,
         signals_meta=read_metadata(signal_parts[0]) if signal_parts else {},
-        metrics=_read_json(run_dir / "metrics.json"), manifests=manifests,
-        state=_read_json(run_dir / "state.json") or {},
+        metrics=_read_json(run_dir / METRICS_JSON), manifests=manifests,
+        state=_read_json(run_dir / STATE_FILE) or {},
     )
 
 

@@ -11,7 +11,7 @@ from matplotlib.colors import Normalize
 from ghost_pipe.report.data import RunData, gt_camera_centres
 from ghost_pipe.report.plotting import Plot, new_figure, pick_frames, styled
 from ghost_pipe.stages.decode import load_rgb
-from ghost_pipe.stages.stream import open_chunk
+from ghost_pipe.stages.stream_outputs import iter_frames
 
 FRAMES_SHOWN = 4
 # World = the first frame's camera, OpenCV axes (x right, y down, z forward): top-down looks along +y (down),
@@ -85,15 +85,10 @@ def trajectory(run: RunData) -> Plot:
 @styled
 def depth_previews(run: RunData) -> Plot:
     shown = pick_frames(run.num_frames, FRAMES_SHOWN)
-    chunks: dict[int, dict] = {}
-    maps = []
-    for u in shown:
-        c, r = int(run.stream["chunk_index"][u]), int(run.stream["row_in_chunk"][u])
-        if c not in chunks:
-            chunks[c] = open_chunk(run.run_dir, c)
-        a = chunks[c]
-        maps.append((np.asarray(a["depth"][r], np.float32), np.asarray(a["depth_conf"][r], np.float32),
-                     np.asarray(a["points_conf"][r], np.float32)))
+    wanted = [int(run.stream["frame_index"][u]) for u in shown]
+    maps = [(np.asarray(f.arrays["depth"], np.float32), np.asarray(f.arrays["depth_conf"], np.float32),
+             np.asarray(f.arrays["points_conf"], np.float32))
+            for f in iter_frames(run.run_dir, ("depth", "depth_conf", "points_conf"), frames=wanted)]
     depths = np.concatenate([m[0][np.isfinite(m[0])].ravel() for m in maps])
     d_lo, d_hi = np.percentile(depths, [2, 98]) if depths.size else (0.0, 1.0)
     fig = new_figure(9.0, 1.8 * len(shown) + 0.9)

@@ -24,14 +24,13 @@ import torch
 
 from ghost_pipe.datasets.frame import DatasetError, Frame, FrameSource, IndexedFrameSource
 from ghost_pipe.io.atomic import commit_dir
+from ghost_pipe.io.run_folder import FRAMES_DIR, FRAMES_TABLE
 from ghost_pipe.io.parquet_schemas import FRAMES_SCHEMA, SOURCE_MAP_COLUMNS, make_table, write_table_atomic
 from ghost_pipe.model.preprocess import preprocess_image, target_size
 from ghost_pipe.stages.context import StageContext, StageError
 
 INPUT_KINDS = ("auto", "video", "images", "7scenes", "nrgbd", "bonn", "long3d")   # as ghost_pipe.datasets.registry
 GT_KINDS = ("7scenes", "nrgbd", "bonn", "long3d")   # inputs that carry ground truth
-FRAMES_DIR = "frames"
-FRAMES_TABLE = "frames/frames.parquet"
 
 
 @dataclass(frozen=True)
@@ -293,6 +292,6 @@ def run_decode(ctx: StageContext, input_path: str | Path, kind: str, p: DecodePa
     meta = {"source_path": str(Path(input_path).resolve()), "source_kind": kind,
             "source_frames": len(source), "fps": getattr(source, "fps", None),
             "preprocess_mode": p.mode, "target_width": p.width}
-    write_table_atomic(make_table(columns, FRAMES_SCHEMA, meta), tmp / "frames.parquet")
+    write_table_atomic(make_table(columns, FRAMES_SCHEMA, meta), tmp / Path(FRAMES_TABLE).name)
     commit_dir(tmp, final)
     return {"frames": n, "height": size[0], "width": size[1], "kind": kind, "source_frames": len(source)}

@@ -27,10 +27,9 @@ from ghost_pipe.datasets.frame import DatasetError, Frame, IndexedFrameSource
 from ghost_pipe.io.atomic import write_json_atomic
 from ghost_pipe.model.preprocess import target_size
 from ghost_pipe.stages.context import StageContext, StageError
-from ghost_pipe.stages.decode import FRAMES_TABLE, GT_KINDS, DecodeParams, open_source
-from ghost_pipe.stages.stream import open_chunk, read_stream_table
-
-METRICS_JSON = "metrics.json"
+from ghost_pipe.io.run_folder import FRAMES_TABLE, METRICS_JSON
+from ghost_pipe.stages.decode import GT_KINDS, DecodeParams, open_source
+from ghost_pipe.stages.stream_outputs import ROW_COLUMNS, arrays_for, iter_frames, read_stream_table
 RECONSTRUCTION_KINDS = ("7scenes", "nrgbd")
 
 
@@ -49,6 +48,14 @@ class EvaluateParams:
             raise ValueError(f"[evaluate] source must be 'points' or 'depth', got {self.source!r}")
         if self.max_frames < 0 or self.long3d_max_points < 1 or self.pose_max_frames < 0:
             raise ValueError("[evaluate] max_frames and pose_max_frames must be >= 0, long3d_max_points >= 1")
+
+
+def job_fields(model, stream) -> dict:
+    """The job fields metrics.json carries beside the metrics (ModelParams, StreamParams): which weights,
+    which preset, which policy and budget, so a metrics file says what produced it."""
+    from ghost_pipe.model.builtin import describe_weights
+    return {"weights": describe_weights(model.preset, model.checkpoint)[0], "model_preset": model.preset,
+            "policy": stream.policy, "budget": stream.budget}
 
 
 def wants_evaluation(p: EvaluateParams, kind: str) -> bool:
@@ -94,8 +101,7 @@ def gt_at_model_resolution(frame: Frame, p: DecodeParams, height: int, width: in
 
 
 def _evaluated_rows(run_dir: Path, p: EvaluateParams) -> list[dict]:
-    rows = read_stream_table(run_dir).select(
-        ["frame_index", "source_frame_index", "chunk_index", "row_in_chunk"]).to_pylist()
+    rows = read_stream_table(run_dir, ROW_COLUMNS).select(list(ROW_COLUMNS)).to_pylist()
     if p.max_frames and len(rows) > p.max_frames:
         rows = [rows[i] for i in np.linspace(0, len(rows) - 1, p.max_frames, dtype=int)]
     return rows
@@ -105,7 +111,7 @@ def _pose_metrics(run_dir: Path, source, max_frames: int) -> dict | None:
     """Relative rotation error of the predicted cameras against the GT poses, over up to `max_frames` frames
     spread evenly over the run (those with a GT pose); None when fewer than two have one."""
     from ghost_pipe.stages.metrics.pose import relative_rotation_errors
-    rows = read_stream_table(run_dir).select(["source_frame_index", "chunk_index", "row_in_chunk"]).to_pylist()
+    rows = read_stream_table(run_dir, ROW_COLUMNS).select(list(ROW_COLUMNS)).to_pylist()
     if len(rows) > max_frames:
         rows = [rows[i] for i in np.linspace(0, len(rows) - 1, max_frames, dtype=int)]
     gt, kept = [], []
@@ -121,28 +127,21 @@ def _pose_metrics(run_dir: Path, source, max_frames: int) -> dict | None:
     return {"rre_deg": errors["all_pairs"], "rre_consecutive_deg": errors["consecutive"], "frames": len(kept)}
 
 
+def _frames_of(run_dir: Path, rows: list[dict], arrays: tuple[str, ...]):
+    return iter_frames(run_dir, arrays, frames=[r["frame_index"] for r in rows])
+
+
 def _pred_points(run_dir: Path, rows: list[dict], source: str) -> np.ndarray:
     """World point maps [n, H, W, 3] (float32) of the rows, by `source` as the fuse stage chooses them."""
-    from ghost_pipe.stages.fuse import frame_points
-    cache: dict[int, dict] = {}
     maps = []
-    for r in rows:
-        if r["chunk_index"] not in cache:
-            cache[r["chunk_index"]] = open_chunk(run_dir, r["chunk_index"])
-        arrays = cache[r["chunk_index"]]
-        h, w = arrays["depth"].shape[1:]
-        maps.append(frame_points(arrays, r["row_in_chunk"], source)[0].reshape(h, w, 3).astype(np.float32))
+    for frame in _frames_of(run_dir, rows, arrays_for(source)):
+        h, w = frame.arrays["points_conf" if source == "points" else "depth"].shape
+        maps.append(frame.world_points(source)[0].reshape(h, w, 3).astype(np.float32))
     return np.stack(maps)
 
 
 def _pred(run_dir: Path, rows: list[dict], name: str) -> np.ndarray:
-    cache: dict[int, dict] = {}
-    out = []
-    for r in rows:
-        if r["chunk_index"] not in cache:
-            cache[r["chunk_index"]] = open_chunk(run_dir, r["chunk_index"])
-        out.append(np.asarray(cache[r["chunk_index"]][name][r["row_in_chunk"]], dtype=np.float32))
-    return np.stack(out)
+    return np.stack([np.asarray(f.arrays[name], dtype=np.float32) for f in _frames_of(run_dir, rows, (name,))])
 
 
 def run_evaluate(ctx: StageContext, input_path: str | Path, kind: str, decode: DecodeParams,
@@ -215,18 +214,14 @@ def run_evaluate(ctx: StageContext, input_path: str | Path, kind: str, decode: D
 
 
 def _long3d(ctx, source, rows, p, align_long3d, reconstruction_metrics, chamfer_long3d) -> dict:
-    from ghost_pipe.stages.fuse import frame_points
     gt = source.gt_points()
     if gt is None or len(gt) == 0:
         raise StageError("Long3D input has no GT cloud")
     per_frame = max(1, math.ceil(p.long3d_max_points / max(len(rows), 1)))
     rng = np.random.default_rng(42)
     chunks = []
-    cache: dict[int, dict] = {}
-    for r in rows:
-        if r["chunk_index"] not in cache:
-            cache = {r["chunk_index"]: open_chunk(ctx.run_dir, r["chunk_index"])}
-        pts = frame_points(cache[r["chunk_index"]], r["row_in_chunk"], p.source)[0]
+    for frame in _frames_of(ctx.run_dir, rows, arrays_for(p.source)):
+        pts = frame.world_points(p.source)[0]
         pts = pts[np.isfinite(pts).all(axis=1)]
         if len(pts) > per_frame:   # bounded memory: a per-frame share of the evaluator's 1.2 M sample
             pts = pts[np.sort(rng.choice(len(pts), per_frame, replace=False))]

@@ -21,9 +21,8 @@ from ghost_pipe.io.colmap import write_colmap_binary, write_colmap_cameras_text,
 from ghost_pipe.io.nerfstudio import write_transforms
 from ghost_pipe.io.ply import write_point_cloud
 from ghost_pipe.stages.context import StageError
-from ghost_pipe.stages.fuse import FUSED_PLY
-from ghost_pipe.stages.mesh import MESH_PLY
-from ghost_pipe.stages.stream import PARTS_DIR, read_stream_table
+from ghost_pipe.io.run_folder import EXPORT_DIR, FUSED_PLY, MESH_PLY, PARTS_DIR, manifest_file
+from ghost_pipe.stages.stream_outputs import read_stream_table
 
 FORMATS = ("ply", "colmap", "nerfstudio", "tum", "glb")
 MAX_POINTS = 200_000      # COLMAP points3D: a cloud size that COLMAP's GUI and text readers handle quickly
@@ -80,13 +79,13 @@ def run_export(run_dir: str | Path, fmt: str, out_dir: str | Path | None = None,
     run_dir = Path(run_dir)
     if fmt not in FORMATS:
         raise StageError(f"unknown export format {fmt!r}; known: {', '.join(FORMATS)}")
-    if not (run_dir / PARTS_DIR).is_dir() or not (run_dir / "manifests" / "stream.json").is_file():
+    if not (run_dir / PARTS_DIR).is_dir() or not (run_dir / manifest_file("stream")).is_file():
         raise StageError(f"{run_dir}: the stream stage has not finished; nothing to export yet")
     needs = {"ply": (FUSED_PLY, "fuse"), "glb": (MESH_PLY, "mesh")}.get(fmt)
     if needs and not (run_dir / needs[0]).is_file():
         raise StageError(f"{run_dir}: no {needs[0]} to export as {fmt}: run the {needs[1]} stage first "
                          f"(ghost-pipe run JOB_FILE, or resume the job)")
-    out = Path(out_dir) if out_dir else run_dir / "export" / fmt
+    out = Path(out_dir) if out_dir else run_dir / EXPORT_DIR / fmt
     out.mkdir(parents=True, exist_ok=True)
     table = read_stream_table(run_dir)
     import pyarrow.parquet as pq

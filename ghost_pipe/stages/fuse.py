@@ -9,17 +9,13 @@ in a fixed order, so two runs over the same stream write byte-identical files.
 from __future__ import annotations
 
 from dataclasses import dataclass
-from pathlib import Path
-
 import numpy as np
-import pyarrow.parquet as pq
 
 from ghost_pipe.io.ply import write_point_cloud
 from ghost_pipe.stages.context import StageContext, StageError
-from ghost_pipe.stages.decode import FRAMES_TABLE, load_rgb
-from ghost_pipe.stages.stream import chunk_indices, open_chunk, read_stream_table
-
-FUSED_PLY = "fused.ply"
+from ghost_pipe.io.run_folder import FUSED_PLY
+from ghost_pipe.stages.decode import load_rgb
+from ghost_pipe.stages.stream_outputs import arrays_for, iter_frames, read_stream_table, scene_scale
 _BITS = 21                 # per axis in the packed voxel key: +-2^20 voxels
 _OFFSET = 1 << (_BITS - 1)
 
@@ -97,44 +93,6 @@ class VoxelAccumulator:
         return mean[:, :3].astype(np.float32), rgb, mean[:, 6].astype(np.float32)
 
 
-def scene_scale(table) -> float:
-    """The median of the frames' median depths: the scene scale in model units (scale is normalised)."""
-    return float(np.median(table.column("depth_median").to_numpy()))
-
-
-def unproject_depth(depth: np.ndarray, cam_from_world: np.ndarray, intrinsic: np.ndarray) -> np.ndarray:
-    """World points [H*W, 3] of a z-depth map: X_cam = d K^-1 [u, v, 1] with integer pixel coordinates u, v
-    (VGGT's unprojection, and the synthetic renderer's rays, with the principal point at W/2, H/2), then
-    X = R^T (X_cam - t) for the camera-from-world [R | t]."""
-    depth = np.asarray(depth, dtype=np.float64)
-    h, w = depth.shape
-    k = np.asarray(intrinsic, dtype=np.float64)
-    u, v = np.meshgrid(np.arange(w, dtype=np.float64), np.arange(h, dtype=np.float64))
-    x = (u - k[0, 2]) / k[0, 0] * depth
-    y = (v - k[1, 2]) / k[1, 1] * depth
-    cam = np.stack([x, y, depth], axis=-1).reshape(-1, 3)
-    pose = np.asarray(cam_from_world, dtype=np.float64)
-    rotation, translation = pose[:3, :3], pose[:3, 3]
-    return (cam - translation) @ rotation
-
-
-def frame_points(arrays: dict[str, np.ndarray], i: int, source: str) -> tuple[np.ndarray, np.ndarray]:
-    """World points [H*W, 3] and their confidence [H*W] (float64) of row `i` of a chunk's arrays: the point
-    head's (source "points"), or the depth map unprojected with the predicted camera ("depth"). The one place
-    that choice is made, for fuse and evaluate alike."""
-    if source == "depth":
-        points = unproject_depth(arrays["depth"][i], arrays["cam_from_world"][i], arrays["intrinsic"][i])
-        return points, np.asarray(arrays["depth_conf"][i], dtype=np.float64).reshape(-1)
-    return (np.asarray(arrays["points"][i], dtype=np.float64).reshape(-1, 3),
-            np.asarray(arrays["points_conf"][i], dtype=np.float64).reshape(-1))
-
-
-def image_paths(run_dir) -> dict[int, str]:
-    """frame_index -> decoded PNG (relative to the run folder)."""
-    rows = pq.read_table(Path(run_dir) / FRAMES_TABLE, columns=["frame_index", "image_path"]).to_pylist()
-    return {row["frame_index"]: row["image_path"] for row in rows}
-
-
 def run_fuse(ctx: StageContext, p: FuseParams) -> dict:
     p.validate()
     table = read_stream_table(ctx.run_dir)
@@ -142,7 +100,6 @@ def run_fuse(ctx: StageContext, p: FuseParams) -> dict:
     voxel = p.voxel_size or p.voxel_fraction * scale
     if not np.isfinite(voxel) or voxel <= 0:
         raise StageError(f"[fuse] voxel size {voxel} is not positive (median depth {scale}); set [fuse] voxel_size")
-    images = image_paths(ctx.run_dir)
     acc = VoxelAccumulator()
     pending: list[tuple[np.ndarray, np.ndarray]] = []
     pending_n = 0
@@ -161,34 +118,29 @@ def run_fuse(ctx: StageContext, p: FuseParams) -> dict:
         acc.add(uniq, sums, np.bincount(inverse, minlength=len(uniq)).astype(np.int64))
         pending, pending_n = [], 0
 
-    frame_rows = {r["frame_index"]: r for r in table.select(["frame_index", "chunk_index", "row_in_chunk"]).to_pylist()}
-    n = len(frame_rows)
+    n = len(table)
     bar = ctx.progress(total=n, desc="fuse")
     done = 0
     try:
-        for c in chunk_indices(ctx.run_dir):
-            arrays = open_chunk(ctx.run_dir, c)
-            chunk_rows = sorted((r for r in frame_rows.values() if r["chunk_index"] == c), key=lambda r: r["row_in_chunk"])
-            for r in chunk_rows:
-                ctx.check_stop()
-                i = r["row_in_chunk"]
-                points, conf = frame_points(arrays, i, p.source)
-                rgb = load_rgb(ctx.path(images[r["frame_index"]])).reshape(-1, 3).astype(np.float64)
-                mask, threshold = frame_mask(conf, p)
-                mask &= np.all(np.isfinite(points), axis=1)
-                thresholds.append(threshold)
-                seen += mask.size
-                keys, inside = voxel_keys(points[mask], voxel)
-                outside += int((~inside).sum())
-                values = np.concatenate([points[mask][inside], rgb[mask][inside], conf[mask][inside, None]], axis=1)
-                kept += len(keys)
-                pending.append((keys, values))
-                pending_n += len(keys)
-                if pending_n >= p.merge_points:
-                    flush()
-                done += 1
-                bar.update(1)
-                ctx.on_progress("fuse", done, n)
+        for frame in iter_frames(ctx.run_dir, arrays_for(p.source), columns=["image_path"], table=table):
+            ctx.check_stop()
+            points, conf = frame.world_points(p.source)
+            rgb = load_rgb(ctx.path(frame.row["image_path"])).reshape(-1, 3).astype(np.float64)
+            mask, threshold = frame_mask(conf, p)
+            mask &= np.all(np.isfinite(points), axis=1)
+            thresholds.append(threshold)
+            seen += mask.size
+            keys, inside = voxel_keys(points[mask], voxel)
+            outside += int((~inside).sum())
+            values = np.concatenate([points[mask][inside], rgb[mask][inside], conf[mask][inside, None]], axis=1)
+            kept += len(keys)
+            pending.append((keys, values))
+            pending_n += len(keys)
+            if pending_n >= p.merge_points:
+                flush()
+            done += 1
+            bar.update(1)
+            ctx.on_progress("fuse", done, n)
         flush()
     finally:
         bar.close()

@@ -20,10 +20,9 @@ import numpy as np
 from ghost_pipe.io.ply import write_mesh
 from ghost_pipe.stages.context import StageContext, StageError
 from ghost_pipe.stages.decode import load_rgb
-from ghost_pipe.stages.fuse import FUSED_PLY, FuseParams, frame_mask, image_paths, scene_scale
-from ghost_pipe.stages.stream import chunk_indices, open_chunk, read_stream_table
-
-MESH_PLY = "mesh.ply"
+from ghost_pipe.io.run_folder import FUSED_PLY, MESH_PLY
+from ghost_pipe.stages.fuse import FuseParams, frame_mask
+from ghost_pipe.stages.stream_outputs import iter_frames, read_stream_table, scene_scale
 
 
 @dataclass(frozen=True)
@@ -155,30 +154,28 @@ def _tsdf(ctx: StageContext, p: MeshParams, scale: float) -> tuple[np.ndarray, n
     voxel = p.voxel_size or p.voxel_fraction * scale
     depth_max = p.depth_max or p.depth_max_factor * scale
     table = read_stream_table(ctx.run_dir)
-    images = image_paths(ctx.run_dir)
-    rows = table.select(["frame_index", "chunk_index", "row_in_chunk"]).to_pylist()
+    n = len(table)
     conf_filter = FuseParams(conf_filter="percentile", conf_percentile=p.conf_percentile)
-    bar = ctx.progress(total=len(rows), desc="mesh")
+    bar = ctx.progress(total=n, desc="mesh")
 
     def depths():
-        for c in chunk_indices(ctx.run_dir):
-            arrays = open_chunk(ctx.run_dir, c)
-            for r in sorted((r for r in rows if r["chunk_index"] == c), key=lambda r: r["row_in_chunk"]):
-                ctx.check_stop()
-                i = r["row_in_chunk"]
-                depth = np.array(arrays["depth"][i], dtype=np.float32)
-                mask, _ = frame_mask(np.asarray(arrays["depth_conf"][i], dtype=np.float64), conf_filter)
-                depth[~mask | ~np.isfinite(depth)] = 0.0
-                yield r, depth, arrays["intrinsic"][i], arrays["cam_from_world"][i]
+        for frame in iter_frames(ctx.run_dir, ("depth", "depth_conf", "intrinsic", "cam_from_world"),
+                                 columns=["image_path"], table=table):
+            ctx.check_stop()
+            a = frame.arrays
+            depth = np.array(a["depth"], dtype=np.float32)
+            mask, _ = frame_mask(np.asarray(a["depth_conf"], dtype=np.float64), conf_filter)
+            depth[~mask | ~np.isfinite(depth)] = 0.0
+            yield frame.row, depth, a["intrinsic"], a["cam_from_world"]
 
     def views():
         done = 0
-        for r, depth, K, pose in depths():
-            color = load_rgb(ctx.path(images[r["frame_index"]])).astype(np.float32) / 255.0
+        for row, depth, K, pose in depths():
+            color = load_rgb(ctx.path(row["image_path"])).astype(np.float32) / 255.0
             yield depth, color, K, pose
             done += 1
             bar.update(1)
-            ctx.on_progress("mesh", done, len(rows))
+            ctx.on_progress("mesh", done, n)
 
     # Memory first: count the blocks at this voxel size; double the voxel until they fit the limit.
     limit = p.max_memory_gb * 2**30
@@ -217,7 +214,7 @@ def _poisson(ctx: StageContext, p: MeshParams) -> tuple[np.ndarray, np.ndarray, 
     cloud = o3d.io.read_point_cloud(str(ctx.path(FUSED_PLY)))
     if len(cloud.points) < 4:
         raise StageError(f"{ctx.path(FUSED_PLY)}: {len(cloud.points)} points, too few for Poisson meshing")
-    table = read_stream_table(ctx.run_dir)
+    table = read_stream_table(ctx.run_dir, ["world_from_cam"])
     centres = np.asarray(table.column("world_from_cam").to_pylist()).reshape(-1, 4, 4)[:, :3, 3]
     extent = np.linalg.norm(np.asarray(cloud.get_max_bound()) - np.asarray(cloud.get_min_bound()))
     cloud.estimate_normals(o3d.geometry.KDTreeSearchParamHybrid(radius=0.05 * extent, max_nn=30))
@@ -240,7 +237,7 @@ def run_mesh(ctx: StageContext, p: MeshParams) -> dict:
     if p.method == "none":
         ctx.path(MESH_PLY).unlink(missing_ok=True)
         return {"method": "none"}
-    scale = scene_scale(read_stream_table(ctx.run_dir))
+    scale = scene_scale(read_stream_table(ctx.run_dir, ["depth_median"]))
     if p.method == "tsdf":
         vertices, colors, faces, normals, info = _tsdf(ctx, p, scale)
     else:

@@ -25,7 +25,8 @@ from ghost_pipe.model import StepOutput, StreamState
 from ghost_pipe.model.kv_cache import KVCache
 from ghost_pipe.model.pose_encoding import rotation_to_quat
 from ghost_pipe.stages.context import StageError
-from ghost_pipe.stages.decode import FRAMES_TABLE, DecodeParams, open_source
+from ghost_pipe.io.run_folder import FRAMES_TABLE
+from ghost_pipe.stages.decode import DecodeParams, open_source
 from ghost_pipe.stages.evaluate_stage import gt_at_model_resolution
 
 VALID_CONF, INVALID_CONF = 2.0, 1.0

@@ -41,17 +41,12 @@ from ghost_pipe.io.parquet_schemas import (RETENTION_SCHEMA, SIGNALS_SCHEMA, STR
 from ghost_pipe.io.snapshot import latest_valid_snapshot, prune_snapshots, write_snapshot
 from ghost_pipe.model.pose_encoding import rotation_to_quat
 from ghost_pipe.stages.context import StageContext, StageError
-from ghost_pipe.stages.decode import FRAMES_TABLE, load_frame
+from ghost_pipe.io.run_folder import (FRAMES_TABLE, PART_DIRS, SNAPSHOT_DIR, STREAM_DIR, chunk_dir, chunk_name,
+                                      is_temporary, part_name)
+from ghost_pipe.stages.decode import load_frame
+from ghost_pipe.stages.stream_outputs import FRAME_ARRAYS, POSE_ARRAYS, nonfinite_camera_frames
 
-STREAM_DIR = "stream"
-PARTS_DIR = "stream/parts"
-RETENTION_DIR = "stream/retention"
-SIGNALS_DIR = "stream/signals"
-PART_DIRS = ("parts", "retention", "signals")   # under stream/: one Parquet part per chunk in each
 RETENTION_BINS = 64
-SNAPSHOT_DIR = "snapshots"
-FRAME_ARRAYS = ("depth", "depth_conf", "points", "points_conf")
-POSE_ARRAYS = ("cam_from_world", "intrinsic")
 
 
 @dataclass(frozen=True)
@@ -64,6 +59,17 @@ class ModelParams:
     seed: int = 0                 # random-weight seed (only without a checkpoint)
     threads: int = 0              # CPU threads for torch; 0 = torch's default. Not part of the stage key:
                                   # bit-identical resume on a CPU also needs the same thread count
+
+    def validate(self) -> None:
+        from ghost_pipe.model import get_config
+        try:
+            get_config(self.preset)
+        except ValueError as exc:
+            raise ValueError(f"[model] {exc}") from None
+        if self.predictor not in ("model", "oracle"):
+            raise ValueError(f"[model] predictor must be \"model\" or \"oracle\", got {self.predictor!r}")
+        if self.threads < 0:
+            raise ValueError(f"[model] threads must be >= 0 (0: torch's default), got {self.threads}")
 
 
 @dataclass(frozen=True)
@@ -78,13 +84,20 @@ class StreamParams:
     array_dtype: str = "float32"  # float32 (exact) or float16 (half the disk) for the per-frame maps
     keep_snapshots: int = 2
 
-
-def chunk_name(index: int) -> str:
-    return f"chunk-{index:05d}"
-
-
-def part_name(index: int) -> str:
-    return f"part-{index:05d}.parquet"
+    def validate(self) -> None:
+        from ghost_pipe.eviction import policy_names
+        if self.policy not in policy_names():
+            raise ValueError(f"[stream] policy {self.policy!r} is unknown; known: {', '.join(policy_names())}")
+        if self.policy == "full" and self.policy_params:
+            raise ValueError("[stream.policy_params] given, but policy \"full\" takes no parameters")
+        if self.camera_frames < 0:
+            raise ValueError("[stream] camera_frames must be >= 0 (0 keeps every frame)")
+        if self.policy != "full" and self.budget <= 0:
+            raise ValueError(f"[stream] policy {self.policy!r} needs a budget > 0 (KV positions)")
+        if self.chunk_size < 1 or self.keep_snapshots < 1:
+            raise ValueError("[stream] chunk_size and keep_snapshots must be >= 1")
+        if self.array_dtype not in ("float32", "float16"):
+            raise ValueError("[stream] array_dtype must be float32 or float16")
 
 
 def load_model(m: ModelParams):
@@ -142,7 +155,7 @@ def _clear_after(stream_dir: Path, last_kept: int) -> None:
     if not stream_dir.is_dir():
         return
     for child in list(stream_dir.iterdir()):
-        if child.name.startswith(".") and ".tmp-" in child.name:
+        if is_temporary(child.name):
             shutil.rmtree(child, ignore_errors=True) if child.is_dir() else child.unlink()
         elif child.name.startswith("chunk-") and int(child.name[6:]) > last_kept:
             shutil.rmtree(child)
@@ -202,7 +215,7 @@ def _frame_row(out, frame: dict, chunk: int, row: int, step_ms: float, kv_bytes:
     return {
         "frame_index": frame["frame_index"], "source_frame_index": frame["source_frame_index"],
         "timestamp_s": frame["timestamp_s"], "chunk_index": chunk, "row_in_chunk": row,
-        "arrays_dir": f"{STREAM_DIR}/{chunk_name(chunk)}",
+        "arrays_dir": chunk_dir(chunk),
         "cam_from_world_qw": qw, "cam_from_world_qx": qx, "cam_from_world_qy": qy, "cam_from_world_qz": qz,
         "cam_from_world_tx": float(trans[0]), "cam_from_world_ty": float(trans[1]), "cam_from_world_tz": float(trans[2]),
         "cam_from_world": cam_from_world.reshape(16).tolist(), "world_from_cam": world_from_cam.reshape(16).tolist(),
@@ -228,195 +241,198 @@ def run_stream(ctx: StageContext, m: ModelParams, p: StreamParams, stage_key: st
     if dtype is None:
         raise StageError(f"[stream] array_dtype must be float32 or float16, got {p.array_dtype!r}")
     frames = pq.read_table(ctx.path(FRAMES_TABLE)).to_pylist()
-    stream_dir, snap_dir = ctx.path(STREAM_DIR), ctx.path(SNAPSHOT_DIR)
     threads = torch.get_num_threads()
     if m.threads:
         torch.set_num_threads(m.threads)
     try:
-        return _stream(ctx, m, p, stage_key, table_meta, frames, dtype, stream_dir, snap_dir, oracle_input)
+        return _StreamRun(ctx, m, p, stage_key, frames, dtype, oracle_input).run(table_meta or {})
     finally:
         torch.set_num_threads(threads)
 
 
-def _stream(ctx: StageContext, m: ModelParams, p: StreamParams, stage_key: str, table_meta: dict[str, Any] | None,
-            frames: list[dict], dtype, stream_dir: Path, snap_dir: Path, oracle_input: tuple | None) -> dict:
-    n = len(frames)
-    n_chunks = math.ceil(n / p.chunk_size)
-    height, width = frames[0]["height_px"], frames[0]["width_px"]
+def _predictor(ctx: StageContext, m: ModelParams, oracle_input: tuple | None):
     if m.predictor == "oracle":
         from ghost_pipe.stages.oracle import OraclePredictor
         if oracle_input is None:
             raise StageError("[model] predictor = \"oracle\" needs the job's input (its ground truth)")
-        model = OraclePredictor(ctx.run_dir, *oracle_input)
-    else:
-        model = load_model(m)
-    state = new_state(model, p, (height, width))
-    device = str(model.device)
+        return OraclePredictor(ctx.run_dir, *oracle_input)
+    return load_model(m)
 
-    def accept(meta: dict) -> str | None:
-        if meta.get("stage_key") != stage_key:
+
+class _StreamRun:
+    """One session of the stream stage: resume (`_resume`), then per chunk the frames through the model
+    into the chunk's arrays (`_stream_chunk`), its Parquet parts (`_write_parts`) and its snapshot."""
+
+    def __init__(self, ctx: StageContext, m: ModelParams, p: StreamParams, stage_key: str, frames: list[dict],
+                 dtype, oracle_input: tuple | None) -> None:
+        self.ctx, self.m, self.p, self.stage_key, self.frames, self.dtype = ctx, m, p, stage_key, frames, dtype
+        self.n = len(frames)
+        self.n_chunks = math.ceil(self.n / p.chunk_size)
+        self.size = (frames[0]["height_px"], frames[0]["width_px"])
+        self.stream_dir, self.snap_dir = ctx.path(STREAM_DIR), ctx.path(SNAPSHOT_DIR)
+        self.model = _predictor(ctx, m, oracle_input)
+        self.state = new_state(self.model, p, self.size)
+        self.prev_pose_enc: torch.Tensor | None = None
+        self.step_total = 0.0
+
+    # ---- resume ------------------------------------------------------------------------------------------
+    def _accept(self, meta: dict) -> str | None:
+        if meta.get("stage_key") != self.stage_key:
             return "made with other inputs or parameters"
         c = meta.get("chunk_index", -1)
-        if meta.get("frames_done") != min((c + 1) * p.chunk_size, n):
+        if meta.get("frames_done") != min((c + 1) * self.p.chunk_size, self.n):
             return "frame count does not match the chunking"
-        if not all(_chunk_complete(stream_dir, i) for i in range(c + 1)):
+        if not all(_chunk_complete(self.stream_dir, i) for i in range(c + 1)):
             return "outputs of its chunks are missing"
         return None
 
-    def warn(path: Path, reason: str) -> None:
-        ctx.warn(f"snapshot {path.name} not used: {reason}")
-        ctx.emit("snapshot_skipped", snapshot=path.name, reason=reason)
+    def _skip_snapshot(self, path: Path, reason: str) -> None:
+        self.ctx.warn(f"snapshot {path.name} not used: {reason}")
+        self.ctx.emit("snapshot_skipped", snapshot=path.name, reason=reason)
 
-    found = latest_valid_snapshot(snap_dir, accept=accept, warn=warn)
-    start_chunk = 0
-    if found is not None:
-        index, sd, meta = found
-        try:
-            state.load_state_dict(sd)
-        except Exception as exc:  # noqa: BLE001 - a state from another model/preset: start over
-            warn(snap_dir / f"snap-{index:05d}", f"does not load into this model ({exc})")
-            found = None
-            state = new_state(model, p, (height, width))
-        else:
-            start_chunk = index + 1
-            ctx.emit("resume", from_snapshot=f"snap-{index:05d}", frames_done=meta["frames_done"])
-    if found is None:
-        shutil.rmtree(stream_dir, ignore_errors=True)
-        shutil.rmtree(snap_dir, ignore_errors=True)
-    _clear_after(stream_dir, start_chunk - 1)
-    prune_snapshots(snap_dir, keep=p.keep_snapshots, above=start_chunk - 1)
-    for sub in PART_DIRS:
-        (stream_dir / sub).mkdir(parents=True, exist_ok=True)
-    prev_pose_enc = _last_pose_enc(stream_dir, start_chunk - 1, model.device) if start_chunk else None
-
-    meta_common = {"model_preset": m.preset, "policy": p.policy, "budget": p.budget,
-                   "allocation": p.allocation or "default", "camera_frames": p.camera_frames,
-                   "device": device, "array_dtype": p.array_dtype, "cpu_threads": torch.get_num_threads(),
-                   "compute_dtype": "bf16/fp16 autocast (heads fp32)" if device.startswith("cuda") else "float32",
-                   **(table_meta or {})}
-    done = start_chunk * p.chunk_size
-    session_frames, session_start = 0, time.perf_counter()
-    step_total = 0.0
-    bar = ctx.progress(total=n, desc="stream", initial=done)
-    try:
-        for c in range(start_chunk, n_chunks):
-            chunk_frames = frames[c * p.chunk_size: (c + 1) * p.chunk_size]
-            k = len(chunk_frames)
-            tmp = stream_dir / f".{chunk_name(c)}.tmp-{os.getpid()}"
-            if tmp.exists():
-                shutil.rmtree(tmp)
-            tmp.mkdir()
-            shapes = {"depth": (height, width), "depth_conf": (height, width),
-                      "points": (height, width, 3), "points_conf": (height, width)}
-            # Rows appended with plain writes: a chunk never needs to fit in RAM, and a full disk is an
-            # OSError (ENOSPC) the runner reports, not the SIGBUS a memory-mapped store would raise.
-            arrays = {name: NpyRowWriter(tmp / f"{name}.npy", dtype, k, shape) for name, shape in shapes.items()}
-            poses = np.zeros((k, 4, 4)), np.zeros((k, 3, 3))
-            rows, signal_rows = [], []
-            t_chunk = time.perf_counter()
+    def _resume(self) -> int:
+        """Load the newest usable snapshot into the state; clear what came after it. Returns the first chunk
+        to compute (0: a fresh start, every earlier output removed)."""
+        found = latest_valid_snapshot(self.snap_dir, accept=self._accept, warn=self._skip_snapshot)
+        start_chunk = 0
+        if found is not None:
+            index, sd, meta = found
             try:
-                for r, frame in enumerate(chunk_frames):
-                    ctx.check_stop()
-                    image = load_frame(ctx.path(frame["image_path"]))
-                    if tuple(image.shape[1:]) != (height, width):
-                        raise StageError(f"{frame['image_path']}: size {tuple(image.shape[1:])} != {(height, width)}")
-                    t0 = time.perf_counter()
-                    out = model.step(image, state)
-                    if out.depth.is_cuda:
-                        torch.cuda.synchronize()
-                    step_ms = (time.perf_counter() - t0) * 1000.0
-                    step_total += step_ms / 1000.0
-                    arrays["depth"].write(out.depth.detach().float().cpu().numpy())
-                    arrays["depth_conf"].write(out.depth_conf.detach().float().cpu().numpy())
-                    arrays["points"].write(out.points.detach().float().cpu().numpy())
-                    arrays["points_conf"].write(out.points_conf.detach().float().cpu().numpy())
-                    row = _frame_row(out, frame, c, r, step_ms, state.kv_bytes(), _kv_tokens(state))
-                    row["camera_kv_bytes"] = state.camera_cache.nbytes
-                    row["kv_layer_tokens"] = [layer.length for layer in state.cache.layers]
-                    signal_rows.append(_frame_signals(state, out, prev_pose_enc))
-                    prev_pose_enc = out.pose_enc.detach().float().clone()
-                    poses[0][r] = np.asarray(row["cam_from_world"]).reshape(4, 4)
-                    poses[1][r] = out.intrinsic.detach().double().cpu().numpy()
-                    rows.append(row)
-                    done += 1
-                    session_frames += 1
-                    bar.update(1)
-                    ctx.on_progress("stream", done, n)
+                self.state.load_state_dict(sd)
+            except Exception as exc:  # noqa: BLE001 - a state from another model/preset: start over
+                self._skip_snapshot(self.snap_dir / f"snap-{index:05d}", f"does not load into this model ({exc})")
+                found = None
+                self.state = new_state(self.model, self.p, self.size)
+            else:
+                start_chunk = index + 1
+                self.ctx.emit("resume", from_snapshot=f"snap-{index:05d}", frames_done=meta["frames_done"])
+        if found is None:
+            shutil.rmtree(self.stream_dir, ignore_errors=True)
+            shutil.rmtree(self.snap_dir, ignore_errors=True)
+        _clear_after(self.stream_dir, start_chunk - 1)
+        prune_snapshots(self.snap_dir, keep=self.p.keep_snapshots, above=start_chunk - 1)
+        for sub in PART_DIRS:
+            (self.stream_dir / sub).mkdir(parents=True, exist_ok=True)
+        if start_chunk:
+            self.prev_pose_enc = _last_pose_enc(self.stream_dir, start_chunk - 1, self.model.device)
+        return start_chunk
+
+    # ---- one chunk -----------------------------------------------------------------------------------------
+    def _stream_chunk(self, c: int, bar, done: int) -> tuple[list[dict], list[dict]]:
+        """Frames of chunk `c` through the model; their arrays committed as stream/chunk-c/. Returns the
+        chunk's stream rows and signal rows."""
+        ctx, state, model = self.ctx, self.state, self.model
+        height, width = self.size
+        chunk_frames = self.frames[c * self.p.chunk_size: (c + 1) * self.p.chunk_size]
+        k = len(chunk_frames)
+        tmp = self.stream_dir / f".{chunk_name(c)}.tmp-{os.getpid()}"
+        if tmp.exists():
+            shutil.rmtree(tmp)
+        tmp.mkdir()
+        shapes = {"depth": (height, width), "depth_conf": (height, width),
+                  "points": (height, width, 3), "points_conf": (height, width)}
+        # Rows appended with plain writes: a chunk never needs to fit in RAM, and a full disk is an
+        # OSError (ENOSPC) the runner reports, not the SIGBUS a memory-mapped store would raise.
+        arrays = {name: NpyRowWriter(tmp / f"{name}.npy", self.dtype, k, shape) for name, shape in shapes.items()}
+        poses = np.zeros((k, 4, 4)), np.zeros((k, 3, 3))
+        rows, signal_rows = [], []
+        try:
+            for r, frame in enumerate(chunk_frames):
+                ctx.check_stop()
+                image = load_frame(ctx.path(frame["image_path"]))
+                if tuple(image.shape[1:]) != (height, width):
+                    raise StageError(f"{frame['image_path']}: size {tuple(image.shape[1:])} != {(height, width)}")
+                t0 = time.perf_counter()
+                out = model.step(image, state)
+                if out.depth.is_cuda:
+                    torch.cuda.synchronize()
+                step_ms = (time.perf_counter() - t0) * 1000.0
+                self.step_total += step_ms / 1000.0
                 for name in FRAME_ARRAYS:
-                    arrays[name].close()
-                arrays.clear()
-                np.save(tmp / "cam_from_world.npy", poses[0])
-                np.save(tmp / "intrinsic.npy", poses[1])
-                commit_dir(tmp, stream_dir / chunk_name(c))
-            except BaseException:
-                for writer in arrays.values():
-                    writer.abort()
-                arrays.clear()
-                shutil.rmtree(tmp, ignore_errors=True)
-                raise
-            columns = {name: [row[name] for row in rows] for name in STREAM_SCHEMA.names}
-            write_table_atomic(make_table(columns, STREAM_SCHEMA, {**meta_common, "chunk_index": c}),
-                               stream_dir / "parts" / part_name(c))
-            # A pure function of the state after the chunk: a resumed run writes the same bytes.
-            write_table_atomic(make_table(retention_record(state, RETENTION_BINS), RETENTION_SCHEMA,
-                                          {**meta_common, "chunk_index": c, "num_bins": RETENTION_BINS}),
-                               stream_dir / "retention" / part_name(c))
-            columns = {name: [row[name] for row in signal_rows] for name in SIGNALS_SCHEMA.names}
-            source = "policy" if isinstance(state.signals, SignalTable) else "computed (not used by this policy)"
-            write_table_atomic(make_table(columns, SIGNALS_SCHEMA, {**meta_common, "chunk_index": c,
-                                                                     "signals_source": source}),
-                               stream_dir / "signals" / part_name(c))
-            chunk_s = time.perf_counter() - t_chunk
-            ctx.emit("chunk_done", chunk=c, frames_done=done, frames_total=n, seconds=round(chunk_s, 4))
-            t_snap = time.perf_counter()
-            snap = write_snapshot(snap_dir, c, state.state_dict(),
-                                  {"stage_key": stage_key, "chunk_index": c, "frames_done": done})
-            snap_s = time.perf_counter() - t_snap
-            prune_snapshots(snap_dir, keep=p.keep_snapshots)
-            snap_bytes = sum(f.stat().st_size for f in snap.iterdir())
-            ctx.emit("snapshot", snapshot=snap.name, chunk=c, frames_done=done, bytes=snap_bytes,
-                     write_s=round(snap_s, 4), chunk_s=round(chunk_s, 4), kv_bytes=state.kv_bytes())
-    finally:
-        bar.close()
-    elapsed = time.perf_counter() - session_start
-    bad = nonfinite_camera_frames(ctx.run_dir)
-    if bad:
-        # Said where it first appears; fuse drops such points, and exports that carry cameras refuse them.
-        ctx.warn(f"{len(bad)} of {n} frames have a non-finite predicted camera (first: frame {bad[0]}); "
-                 "exports with cameras will refuse this run (wrong checkpoint, or untrained weights?)")
-        ctx.emit("nonfinite_cameras", frames=len(bad), first_frames=bad[:10])
-    return {"frames": n, "chunks": n_chunks, "resumed_from_chunk": start_chunk if start_chunk else None,
-            "nonfinite_camera_frames": len(bad),
-            "frames_this_session": session_frames,
-            "session_fps": round(session_frames / elapsed, 3) if elapsed > 0 and session_frames else None,
-            "model_fps": round(session_frames / step_total, 3) if step_total > 0 else None,
-            "kv_bytes_final": state.kv_bytes(), "device": device, "height": height, "width": width}
+                    arrays[name].write(getattr(out, name).detach().float().cpu().numpy())
+                row = _frame_row(out, frame, c, r, step_ms, state.kv_bytes(), _kv_tokens(state))
+                row["camera_kv_bytes"] = state.camera_cache.nbytes
+                row["kv_layer_tokens"] = [layer.length for layer in state.cache.layers]
+                signal_rows.append(_frame_signals(state, out, self.prev_pose_enc))
+                self.prev_pose_enc = out.pose_enc.detach().float().clone()
+                poses[0][r] = np.asarray(row["cam_from_world"]).reshape(4, 4)
+                poses[1][r] = out.intrinsic.detach().double().cpu().numpy()
+                rows.append(row)
+                bar.update(1)
+                ctx.on_progress("stream", done + r + 1, self.n)
+            for name in FRAME_ARRAYS:
+                arrays[name].close()
+            arrays.clear()
+            np.save(tmp / "cam_from_world.npy", poses[0])
+            np.save(tmp / "intrinsic.npy", poses[1])
+            commit_dir(tmp, self.stream_dir / chunk_name(c))
+        except BaseException:
+            for writer in arrays.values():
+                writer.abort()
+            shutil.rmtree(tmp, ignore_errors=True)
+            raise
+        return rows, signal_rows
 
+    def _write_parts(self, c: int, rows: list[dict], signal_rows: list[dict], meta: dict[str, Any]) -> None:
+        """The chunk's three Parquet parts: stream rows, retention, signals."""
+        columns = {name: [row[name] for row in rows] for name in STREAM_SCHEMA.names}
+        write_table_atomic(make_table(columns, STREAM_SCHEMA, {**meta, "chunk_index": c}),
+                           self.stream_dir / "parts" / part_name(c))
+        # A pure function of the state after the chunk: a resumed run writes the same bytes.
+        write_table_atomic(make_table(retention_record(self.state, RETENTION_BINS), RETENTION_SCHEMA,
+                                      {**meta, "chunk_index": c, "num_bins": RETENTION_BINS}),
+                           self.stream_dir / "retention" / part_name(c))
+        columns = {name: [row[name] for row in signal_rows] for name in SIGNALS_SCHEMA.names}
+        source = "policy" if isinstance(self.state.signals, SignalTable) else "computed (not used by this policy)"
+        write_table_atomic(make_table(columns, SIGNALS_SCHEMA, {**meta, "chunk_index": c, "signals_source": source}),
+                           self.stream_dir / "signals" / part_name(c))
 
-def nonfinite_camera_frames(run_dir: str | Path) -> list[int]:
-    """Frame indices whose predicted pose or intrinsics hold a NaN or an infinity, in order."""
-    table = read_stream_table(run_dir).select(["frame_index", "cam_from_world", "fx_px", "fy_px", "cx_px", "cy_px"])
-    poses = np.asarray(table.column("cam_from_world").to_pylist(), dtype=np.float64).reshape(len(table), -1)
-    K = np.stack([table.column(c).to_numpy() for c in ("fx_px", "fy_px", "cx_px", "cy_px")], axis=1)
-    ok = np.isfinite(poses).all(axis=1) & np.isfinite(K).all(axis=1)
-    frames = table.column("frame_index").to_numpy()
-    return [int(f) for f in frames[~ok]]
+    def _snapshot(self, c: int, done: int, chunk_s: float) -> None:
+        t_snap = time.perf_counter()
+        snap = write_snapshot(self.snap_dir, c, self.state.state_dict(),
+                              {"stage_key": self.stage_key, "chunk_index": c, "frames_done": done})
+        snap_s = time.perf_counter() - t_snap
+        prune_snapshots(self.snap_dir, keep=self.p.keep_snapshots)
+        snap_bytes = sum(f.stat().st_size for f in snap.iterdir())
+        self.ctx.emit("snapshot", snapshot=snap.name, chunk=c, frames_done=done, bytes=snap_bytes,
+                      write_s=round(snap_s, 4), chunk_s=round(chunk_s, 4), kv_bytes=self.state.kv_bytes())
 
-
-def read_stream_table(run_dir: str | Path):
-    """All Parquet parts of a run's stream stage as one pyarrow Table, ordered by frame."""
-    import pyarrow.dataset as ds
-    table = ds.dataset(Path(run_dir) / PARTS_DIR, format="parquet").to_table()
-    return table.sort_by("frame_index")
-
-
-def open_chunk(run_dir: str | Path, chunk: int, mmap: bool = True) -> dict[str, np.ndarray]:
-    """The arrays of one chunk, memory-mapped (read-only) by default."""
-    cdir = Path(run_dir) / STREAM_DIR / chunk_name(chunk)
-    return {name: np.load(cdir / f"{name}.npy", mmap_mode="r" if mmap else None)
-            for name in FRAME_ARRAYS + POSE_ARRAYS}
-
-
-def chunk_indices(run_dir: str | Path) -> list[int]:
-    sdir = Path(run_dir) / STREAM_DIR
-    return sorted(int(c.name[6:]) for c in sdir.iterdir() if c.is_dir() and c.name.startswith("chunk-"))
+    # ---- the session -----------------------------------------------------------------------------------------
+    def run(self, table_meta: dict[str, Any]) -> dict:
+        m, p, n, ctx = self.m, self.p, self.n, self.ctx
+        start_chunk = self._resume()
+        device = str(self.model.device)
+        meta = {"model_preset": m.preset, "policy": p.policy, "budget": p.budget,
+                "allocation": p.allocation or "default", "camera_frames": p.camera_frames,
+                "device": device, "array_dtype": p.array_dtype, "cpu_threads": torch.get_num_threads(),
+                "compute_dtype": "bf16/fp16 autocast (heads fp32)" if device.startswith("cuda") else "float32",
+                **table_meta}
+        done = start_chunk * p.chunk_size
+        session_start = time.perf_counter()
+        bar = ctx.progress(total=n, desc="stream", initial=done)
+        try:
+            for c in range(start_chunk, self.n_chunks):
+                t_chunk = time.perf_counter()
+                rows, signal_rows = self._stream_chunk(c, bar, done)
+                done += len(rows)
+                self._write_parts(c, rows, signal_rows, meta)
+                chunk_s = time.perf_counter() - t_chunk
+                ctx.emit("chunk_done", chunk=c, frames_done=done, frames_total=n, seconds=round(chunk_s, 4))
+                self._snapshot(c, done, chunk_s)
+        finally:
+            bar.close()
+        session_frames = done - start_chunk * p.chunk_size
+        elapsed = time.perf_counter() - session_start
+        bad = nonfinite_camera_frames(ctx.run_dir)
+        if bad:
+            # Said where it first appears; fuse drops such points, and exports that carry cameras refuse them.
+            ctx.warn(f"{len(bad)} of {n} frames have a non-finite predicted camera (first: frame {bad[0]}); "
+                     "exports with cameras will refuse this run (wrong checkpoint, or untrained weights?)")
+            ctx.emit("nonfinite_cameras", frames=len(bad), first_frames=bad[:10])
+        return {"frames": n, "chunks": self.n_chunks, "resumed_from_chunk": start_chunk if start_chunk else None,
+                "nonfinite_camera_frames": len(bad),
+                "frames_this_session": session_frames,
+                "session_fps": round(session_frames / elapsed, 3) if elapsed > 0 and session_frames else None,
+                "model_fps": round(session_frames / self.step_total, 3) if self.step_total > 0 else None,
+                "kv_bytes_final": self.state.kv_bytes(), "device": device,
+                "height": self.size[0], "width": self.size[1]}

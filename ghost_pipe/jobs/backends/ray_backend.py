@@ -151,7 +151,7 @@ def run_stage_task(call: StageCall, attempt: int, fault: str, token: str = "") -
     os.environ.setdefault("OMP_WAIT_POLICY", "PASSIVE")     # before torch is first imported in this worker
     from ghost_pipe.datasets.frame import DatasetError
     from ghost_pipe.jobs.events import EventLog
-    from ghost_pipe.jobs.runner import JOB_FILE
+    from ghost_pipe.io.run_folder import JOB_FILE
     from ghost_pipe.jobs.state import cancel_requested, write_state
 
     run_dir = Path(call.run_dir)

@@ -1,0 +1,89 @@
+"""The policy registry: name -> how to build the policy. The only list of policy names: the job spec, the
+CLI's choices, the bench grammar, `new_state` and the README's policy table (checked by a test) read it.
+
+A builder takes (budget, num_layers, allocation, params) and returns an `EvictionPolicy`; it raises
+BudgetError for parameters the policy does not take, so a typo in a job file is one clear line.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Callable
+from dataclasses import dataclass
+
+from ghost_pipe.eviction.budgets import BudgetError, layer_budgets
+from ghost_pipe.eviction.full import FullCache
+from ghost_pipe.eviction.ghost import GhostCache, GhostWeights
+from ghost_pipe.eviction.keysim import KeySimCache
+from ghost_pipe.eviction.policy import EvictionPolicy
+from ghost_pipe.eviction.recent import RecentCache
+
+Builder = Callable[[int, int, "str | None", dict], EvictionPolicy]
+
+
+@dataclass(frozen=True)
+class PolicyEntry:
+    name: str
+    build: Builder | None          # None: the full cache (no budget, no parameters)
+    summary: str                   # one line: the rule (the README table's)
+
+    @property
+    def needs_budget(self) -> bool:
+        return self.build is not None
+
+
+def _no_params(name: str, params: dict) -> None:
+    if params:
+        raise BudgetError(f"policy {name!r} takes no parameters (got {', '.join(params)})")
+
+
+def _ghost(budget: int, num_layers: int, allocation, params: dict) -> EvictionPolicy:
+    params = dict(params)
+    tau = params.pop("tau", None)
+    unknown = set(params) - set(GhostWeights.__dataclass_fields__)
+    if unknown:
+        raise BudgetError(f"unknown ghost parameter(s) {', '.join(sorted(unknown))}; "
+                          f"known: {', '.join(GhostWeights.__dataclass_fields__)}, tau")
+    return GhostCache(layer_budgets(allocation, budget, num_layers, tau),
+                      GhostWeights(**{k: float(v) for k, v in params.items()}))
+
+
+def _keysim(budget: int, num_layers: int, allocation, params: dict) -> EvictionPolicy:
+    params = dict(params)
+    dynamic = allocation in (None, "dynamic")
+    budgets = layer_budgets("uniform" if dynamic else allocation, budget, num_layers)
+    return KeySimCache(budgets, total=budget, dynamic=dynamic, tau=float(params.pop("tau", 0.5)), **params)
+
+
+def _recent(budget: int, num_layers: int, allocation, params: dict) -> EvictionPolicy:
+    _no_params("recent", params)
+    return RecentCache(layer_budgets(allocation, budget, num_layers))
+
+
+REGISTRY: dict[str, PolicyEntry] = {entry.name: entry for entry in (
+    PolicyEntry("full", None, "no eviction (StreamVGGT); memory grows with every frame"),
+    PolicyEntry("ghost", _ghost,
+                "frame-level (pose change, depth-gradient variance, recency) + token-level (DINOv2 saliency, "
+                "depth and point confidence) importance, special-token boost, anchor frame 0, TopK per layer, "
+                "one index set for all heads (`../shared/spec/GHOST.md`)"),
+    PolicyEntry("keysim", _keysim,
+                "InfiniteVGGT: per head, keep the keys least similar to the mean key; dynamic layer budget"),
+    PolicyEntry("recent", _recent, "anchor frame + newest positions"),
+)}
+
+
+def policy_names() -> tuple[str, ...]:
+    return tuple(REGISTRY)
+
+
+def make_policy(name: str, budget: int | None, num_layers: int, allocation=None, **params) -> EvictionPolicy:
+    """The policy object of `name` for `model.new_state(policy)`; BudgetError for an unknown name, a missing
+    budget or parameters the policy does not take."""
+    entry = REGISTRY.get(name)
+    if entry is None:
+        raise BudgetError(f"unknown eviction policy {name!r}; known: {', '.join(REGISTRY)}")
+    if entry.build is None:
+        _no_params(name, params)
+        return FullCache()
+    if budget is None or int(budget) <= 0:
+        raise BudgetError(f"policy {name!r} needs a positive total KV budget (tokens over all layers)")
+    return entry.build(int(budget), num_layers, allocation, params)

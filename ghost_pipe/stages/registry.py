@@ -1,0 +1,113 @@
+"""The stage registry: one record per stage, the only list of stages and of job-file parameter sections.
+
+The runner (order, versions, outputs, skip-if-done), the executor backends (how to run a stage, what it
+asks of a node), the job spec (sections and their parameter classes, validation) and `plan` read it; adding
+a stage is adding a record here.
+
+    decode   -> frames/                 (input, decode)
+    stream   -> stream/, snapshots/     (model, stream)    holds the model: the GPU stage
+    fuse     -> fused.ply               (fuse)
+    mesh     -> mesh.ply                (mesh)
+    evaluate -> metrics.json            (evaluate)
+"""
+
+from __future__ import annotations
+
+from collections.abc import Callable, Mapping
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+from ghost_pipe.io.run_folder import FRAMES_DIR, FUSED_PLY, MESH_PLY, METRICS_JSON, SNAPSHOT_DIR, STREAM_DIR
+from ghost_pipe.stages.context import StageContext
+from ghost_pipe.stages.decode import DecodeParams
+from ghost_pipe.stages.evaluate_stage import EvaluateParams
+from ghost_pipe.stages.fuse import FuseParams
+from ghost_pipe.stages.mesh import MeshParams
+from ghost_pipe.stages.stream import ModelParams, StreamParams
+
+# Job-file sections with a parameter class (its defaults are the spec's defaults, its validate() the checks).
+SECTIONS: dict[str, type] = {"decode": DecodeParams, "model": ModelParams, "stream": StreamParams,
+                             "fuse": FuseParams, "mesh": MeshParams, "evaluate": EvaluateParams}
+
+
+@dataclass(frozen=True)
+class StageJob:
+    """What a stage's run function is given: the job's name and input, every section's parameters, the
+    stage's key and the SHA-256 of the weights the stream stage loads (None: none)."""
+
+    name: str
+    input_path: Path
+    input_kind: str
+    params: Mapping[str, Any]
+    key: str
+    checkpoint_sha256: str | None = None
+
+
+@dataclass(frozen=True)
+class Stage:
+    name: str
+    version: int                          # bump when the outputs change for the same parameters
+    sections: tuple[str, ...]             # the job-file sections that are this stage's parameters
+    outputs: tuple[str, ...]              # run-folder paths it writes, removed before it re-runs
+    run: Callable[[StageContext, StageJob], dict]
+    checked: tuple[str, ...] = ()         # outputs that must be there, unchanged, for "done" (default: all)
+    uses_gpu: bool = False                # holds the model (a cluster backend gives it a GPU)
+    doc: str = field(default="", compare=False)
+
+    @property
+    def checked_outputs(self) -> tuple[str, ...]:
+        return self.checked or self.outputs
+
+
+def _decode(ctx: StageContext, job: StageJob) -> dict:
+    from ghost_pipe.stages.decode import run_decode
+    return run_decode(ctx, job.input_path, job.input_kind, job.params["decode"])
+
+
+def _stream(ctx: StageContext, job: StageJob) -> dict:
+    from ghost_pipe.stages.stream import run_stream
+    model = job.params["model"]
+    meta = {"job": job.name, "checkpoint_sha256": (
+        "none (oracle: ground truth)" if model.predictor == "oracle"
+        else job.checkpoint_sha256 or "none (fixed random weights)")}
+    return run_stream(ctx, model, job.params["stream"], job.key, table_meta=meta,
+                      oracle_input=(job.input_path, job.input_kind, job.params["decode"]))
+
+
+def _fuse(ctx: StageContext, job: StageJob) -> dict:
+    from ghost_pipe.stages.fuse import run_fuse
+    return run_fuse(ctx, job.params["fuse"])
+
+
+def _mesh(ctx: StageContext, job: StageJob) -> dict:
+    from ghost_pipe.stages.mesh import run_mesh
+    return run_mesh(ctx, job.params["mesh"])
+
+
+def _evaluate(ctx: StageContext, job: StageJob) -> dict:
+    from ghost_pipe.stages.evaluate_stage import job_fields, run_evaluate
+    return run_evaluate(ctx, job.input_path, job.input_kind, job.params["decode"], job.params["evaluate"],
+                        job_fields(job.params["model"], job.params["stream"]))
+
+
+# Bumped versions so far: decode 2 / stream 2 (source-resolution intrinsics), evaluate 2 (rotation error).
+REGISTRY: tuple[Stage, ...] = (
+    Stage("decode", 2, ("input", "decode"), (FRAMES_DIR,), _decode,
+          doc="video, image folder or benchmark sequence -> frames at model resolution (PNG + Parquet)"),
+    Stage("stream", 2, ("model", "stream"), (STREAM_DIR, SNAPSHOT_DIR), _stream, checked=(STREAM_DIR,),
+          uses_gpu=True, doc="frames through StreamVGGT with the eviction policy, in chunks with snapshots"),
+    Stage("fuse", 1, ("fuse",), (FUSED_PLY,), _fuse, doc="confidence-filtered point maps -> one voxel cloud"),
+    Stage("mesh", 1, ("mesh",), (MESH_PLY,), _mesh, doc="TSDF (or Poisson) mesh"),
+    Stage("evaluate", 2, ("evaluate",), (METRICS_JSON,), _evaluate,
+          doc="metrics against the input's ground truth (EVALUATION.md)"),
+)
+STAGES: dict[str, Stage] = {stage.name: stage for stage in REGISTRY}
+STAGE_NAMES: tuple[str, ...] = tuple(STAGES)
+
+
+def get_stage(name: str) -> Stage:
+    try:
+        return STAGES[name]
+    except KeyError:
+        raise ValueError(f"unknown stage {name!r}; stages: {', '.join(STAGE_NAMES)}") from None

@@ -1,0 +1,68 @@
+"""The policy and stage registries are the only lists: the job spec, the README and make_policy follow them."""
+
+from __future__ import annotations
+
+import re
+from pathlib import Path
+
+import pytest
+
+from ghost_pipe.eviction import EvictionPolicy, FullCache, make_policy
+from ghost_pipe.eviction.budgets import BudgetError
+from ghost_pipe.eviction.registry import REGISTRY
+from ghost_pipe.jobs.spec import JobSpecError, defaults, parse
+from ghost_pipe.stages.registry import SECTIONS, STAGE_NAMES, STAGES
+
+README = Path(__file__).resolve().parents[1] / "README.md"
+
+
+def readme_policy_table() -> dict[str, str]:
+    """`| `name` | rule |` rows of the README's policy table."""
+    text = README.read_text()
+    start = text.index("| policy | rule |")
+    rows = {}
+    for line in text[start:].splitlines()[2:]:
+        m = re.match(r"^\| `([a-z-]+)` \| (.*) \|$", line)
+        if not m:
+            break
+        rows[m.group(1)] = m.group(2)
+    return rows
+
+
+def test_readme_policy_table_is_the_registry():
+    assert readme_policy_table() == {name: entry.summary for name, entry in REGISTRY.items()}
+
+
+@pytest.mark.parametrize("name", list(REGISTRY))
+def test_every_registered_policy_builds(name):
+    policy = make_policy(name, None if name == "full" else 4096, 4)
+    assert isinstance(policy, EvictionPolicy)
+    assert isinstance(policy, FullCache) == (name == "full")
+
+
+def test_policy_errors_name_the_registry():
+    with pytest.raises(BudgetError, match="known: " + ", ".join(REGISTRY)):
+        make_policy("lru", 4096, 4)
+    with pytest.raises(BudgetError, match="needs a positive total KV budget"):
+        make_policy("ghost", None, 4)
+    with pytest.raises(BudgetError, match="takes no parameters"):
+        make_policy("recent", 4096, 4, w_cam=1.0)
+
+
+def test_spec_sections_are_the_stage_registry_sections():
+    assert set(defaults()) == {"job", "input"} | set(SECTIONS)
+    assert {s for stage in STAGES.values() for s in stage.sections} <= set(defaults())
+    assert STAGE_NAMES == ("decode", "stream", "fuse", "mesh", "evaluate")
+
+
+def test_spec_validation_is_each_sections_own(tmp_path):
+    base = {"input": {"path": str(tmp_path)}, "job": {"name": "j"}}
+    with pytest.raises(JobSpecError, match=r"\[stream\] policy 'lru' is unknown; known: " + ", ".join(REGISTRY)):
+        parse({**base, "stream": {"policy": "lru", "budget": 10}}, "job.toml", tmp_path)
+    with pytest.raises(JobSpecError, match=r"job.toml: \[model\] threads must be >= 0"):
+        parse({**base, "model": {"threads": -1}}, "job.toml", tmp_path)
+    with pytest.raises(JobSpecError, match=r"\[model\] .*preset"):
+        parse({**base, "model": {"preset": "nope"}}, "job.toml", tmp_path)
+    with pytest.raises(JobSpecError, match="oracle"):
+        parse({**base, "model": {"predictor": "oracle"}, "stream": {"policy": "ghost", "budget": 10}}, "job.toml",
+              tmp_path)
