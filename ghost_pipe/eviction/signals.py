@@ -11,6 +11,8 @@ from dataclasses import dataclass
 import torch
 import torch.nn.functional as F
 
+from ghost_pipe.model.device import as_float64
+
 
 @dataclass
 class FrameSignals:
@@ -32,15 +34,15 @@ def pose_change(pose_enc: torch.Tensor, prev_pose_enc: torch.Tensor | None) -> f
     """s_cam(t) = ||T_t - T_{t-1}||_2 + 1 - |q_t . q_{t-1}| with unit quaternions; s_cam(0) = 0."""
     if prev_pose_enc is None:
         return 0.0
-    t1, t0 = pose_enc[:3].double(), prev_pose_enc[:3].double()
-    q1 = F.normalize(pose_enc[3:7].double(), dim=0)
-    q0 = F.normalize(prev_pose_enc[3:7].double(), dim=0)
+    t1, t0 = as_float64(pose_enc[:3]), as_float64(prev_pose_enc[:3])
+    q1 = F.normalize(as_float64(pose_enc[3:7]), dim=0)
+    q0 = F.normalize(as_float64(prev_pose_enc[3:7]), dim=0)
     return float(torch.linalg.vector_norm(t1 - t0) + 1.0 - torch.abs(torch.dot(q1, q0)))
 
 
 def depth_gradient_variance(depth: torch.Tensor) -> float:
     """s_geo(t) = Var(||grad d_t||): forward differences, replicate-padded, population variance over pixels."""
-    d = depth.double()
+    d = as_float64(depth)
     mag = torch.sqrt(_forward_diff(d, 1) ** 2 + _forward_diff(d, 0) ** 2)
     return float(mag.var(unbiased=False))
 

@@ -4,6 +4,8 @@ from __future__ import annotations
 
 import torch
 
+from ghost_pipe.model.device import as_float64
+
 
 def quat_to_rotation(q: torch.Tensor) -> torch.Tensor:
     """Scalar-last quaternion [..., 4] (x, y, z, w), not necessarily unit -> rotation [..., 3, 3].
@@ -38,13 +40,13 @@ def pose_encoding_to_extri_intri(pose_enc: torch.Tensor, height: int, width: int
 
 def rotation_to_quat(R: torch.Tensor) -> torch.Tensor:
     """Rotation [..., 3, 3] -> unit quaternion [..., 4] scalar-last (x, y, z, w), w >= 0."""
-    m = R.reshape(-1, 3, 3).double()
+    m = as_float64(R.reshape(-1, 3, 3))
     tr = m[:, 0, 0] + m[:, 1, 1] + m[:, 2, 2]
     # The four candidate magnitudes; pick the largest for numerical stability (Shepperd's method).
     cand = torch.stack([1 + tr, 1 + m[:, 0, 0] - m[:, 1, 1] - m[:, 2, 2],
                         1 - m[:, 0, 0] + m[:, 1, 1] - m[:, 2, 2], 1 - m[:, 0, 0] - m[:, 1, 1] + m[:, 2, 2]], -1)
     best = cand.argmax(-1)
-    out = torch.empty(m.shape[0], 4, dtype=torch.float64, device=R.device)
+    out = torch.empty(m.shape[0], 4, dtype=torch.float64, device=m.device)
     for b in range(4):
         sel = best == b
         if not sel.any():
@@ -66,4 +68,4 @@ def rotation_to_quat(R: torch.Tensor) -> torch.Tensor:
         out[sel] = q
     out = out / out.norm(dim=-1, keepdim=True)
     out = torch.where(out[:, 3:4] < 0, -out, out)
-    return out.to(R.dtype).reshape(R.shape[:-2] + (4,))
+    return out.to(R.device, R.dtype).reshape(R.shape[:-2] + (4,))

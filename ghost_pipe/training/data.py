@@ -19,6 +19,7 @@ import numpy as np
 import torch
 
 from ghost_pipe.datasets.synthetic import SyntheticScene
+from ghost_pipe.model.device import as_float64
 from ghost_pipe.training.config import TrainConfig
 
 TRAIN_SEED_LOW = 1_000_000
@@ -89,19 +90,20 @@ def render_training_clip(spec: ClipSpec, cfg: TrainConfig, device: str | torch.d
     scene = SyntheticScene(spec.scene_seed, width=cfg.width, height=cfg.height, focal=focal, device=device)
     view = scene.render_clip(spec.start, cfg.frames, stride=spec.stride)
     # The renderer runs under inference mode; clones are ordinary tensors that autograd may save.
-    cam_from_world = view.cam_from_world.clone().double()                     # [S, 4, 4]
+    # Re-based in float64 (on the CPU where the device has none: MPS), then back to the device in float32.
+    cam_from_world = as_float64(view.cam_from_world.clone())                  # [S, 4, 4]
     first_from_world = cam_from_world[0]
     world_from_first = torch.linalg.inv(first_from_world)
     cam_from_first = cam_from_world @ world_from_first                          # world' = cam0_from_world
     rotation, translation = first_from_world[:3, :3], first_from_world[:3, 3]
-    points = (view.points.clone().double() @ rotation.T + translation).float()  # [S, H, W, 3]
+    points = (as_float64(view.points.clone()) @ rotation.T + translation).to(device, torch.float32)  # [S, H, W, 3]
     depth = view.depth.clone()
     return TrainingClip(
         images=view.rgb.clone().permute(0, 3, 1, 2).contiguous(),
         depth=depth,
         points=points,
         valid=torch.isfinite(depth) & (depth > 0),
-        cam_from_first=cam_from_first.float(),
+        cam_from_first=cam_from_first.to(device, torch.float32),
         intrinsic=view.intrinsic.clone(),
         spec=spec,
     )

@@ -6,12 +6,12 @@ import contextlib
 
 import torch
 
-from ghost_pipe.model.device import resolve_device as _auto_device
+from ghost_pipe.model.device import resolve_device
 from ghost_pipe.training.config import TrainConfigError
 
 
-def resolve_device(name: str | None) -> torch.device:
-    """`name`, or the first of cuda, mps, cpu that this machine has."""
+def training_device(name: str | None) -> torch.device:
+    """`name` checked (a clear error where it is unusable), or the one `resolve_device("auto")` picks."""
     if name:
         try:
             device = torch.device(name)
@@ -20,7 +20,7 @@ def resolve_device(name: str | None) -> torch.device:
         if device.type == "cuda" and not torch.cuda.is_available():
             raise TrainConfigError(f"--device {name}: CUDA is not available on this machine")
         return device
-    return torch.device(_auto_device("auto"))
+    return torch.device(resolve_device("auto"))
 
 
 def autocast_dtype(device: torch.device) -> torch.dtype | None:

@@ -12,6 +12,7 @@ from __future__ import annotations
 import torch
 
 from ghost_pipe.model import StreamVGGT
+from ghost_pipe.model.device import as_float64, float64_device
 from ghost_pipe.model.pose_encoding import pose_encoding_to_extri_intri
 from ghost_pipe.stages.metrics.pose import relative_rotation_errors
 from ghost_pipe.training.config import TrainConfig
@@ -21,7 +22,7 @@ from ghost_pipe.training.device import autocast
 
 def median_scaled_depth_errors(pred: torch.Tensor, gt: torch.Tensor, valid: torch.Tensor) -> dict[str, float]:
     """AbsRel and delta < 1.25 of `pred` scaled by median(gt) / median(pred) over the clip's valid pixels."""
-    p, g = pred[valid].double(), gt[valid].double()
+    p, g = as_float64(pred[valid]), as_float64(gt[valid])
     p = p * (g.median() / p.median())
     ratio = torch.maximum(p / g, g / p)
     return {"abs_rel": float(((p - g).abs() / g).mean()), "delta1": float((ratio < 1.25).double().mean())}
@@ -29,12 +30,12 @@ def median_scaled_depth_errors(pred: torch.Tensor, gt: torch.Tensor, valid: torc
 
 def mean_depth_map(cfg: TrainConfig, num_clips: int, device: torch.device) -> torch.Tensor:
     """The training set's mean depth map [H, W] (metres), estimated from the first `num_clips` training clips."""
-    total = torch.zeros(cfg.height, cfg.width, dtype=torch.float64, device=device)
+    total = torch.zeros(cfg.height, cfg.width, dtype=torch.float64, device=float64_device(device))
     count = torch.zeros_like(total)
     for step in range(num_clips):
         clip = render_training_clip(train_clip_spec(cfg, step, 0), cfg, device)
-        total += torch.where(clip.valid, clip.depth, 0.0).sum(0)
-        count += clip.valid.sum(0)
+        total += torch.where(clip.valid, clip.depth, 0.0).sum(0).to(total.device)
+        count += clip.valid.sum(0).to(total.device)
     return (total / count.clamp(min=1)).float()
 
 

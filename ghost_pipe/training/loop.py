@@ -45,7 +45,7 @@ from ghost_pipe.training.data import (
     calibration_clip_spec,
     render_training_clip,
 )
-from ghost_pipe.training.device import autocast, autocast_dtype, resolve_device
+from ghost_pipe.training.device import autocast, autocast_dtype, training_device
 from ghost_pipe.training.evaluation import evaluate_held_out
 from ghost_pipe.training.init import init_for_training
 from ghost_pipe.training.losses import FOV_WEIGHT, LossWeights, clip_loss
@@ -178,7 +178,7 @@ def train(
     session_start = time.perf_counter()
     out_dir = Path(out_dir)
     out_dir.mkdir(parents=True, exist_ok=True)
-    dev = resolve_device(device)
+    dev = training_device(device)
     if dev.type == "cuda":
         torch.backends.cudnn.benchmark = False       # benchmark picks kernels by timing: not reproducible
         torch.backends.cudnn.deterministic = True

@@ -6,9 +6,13 @@ import torch
 import torch.nn.functional as F
 from torch import nn
 
+from ghost_pipe.model.device import float64_device
+
 
 def _uv_embedding(channels: int, h: int, w: int, aspect: float, device: torch.device) -> torch.Tensor:
-    """Sinusoidal embedding of a normalised UV grid -> [channels, h, w] fp32 (computed in float64)."""
+    """Sinusoidal embedding of a normalised UV grid -> [channels, h, w] fp32 (computed in float64, on the CPU
+    for a device without float64, then moved to `device`)."""
+    target, device = device, float64_device(device)
     diag = (aspect ** 2 + 1.0) ** 0.5
     span_x, span_y = aspect / diag, 1.0 / diag
     xs = torch.linspace(-span_x * (w - 1) / w, span_x * (w - 1) / w, w, dtype=torch.float32, device=device)
@@ -22,7 +26,7 @@ def _uv_embedding(channels: int, h: int, w: int, aspect: float, device: torch.de
         return torch.cat([ang.sin(), ang.cos()], dim=1).float()
 
     emb = torch.cat([sincos(uu, channels // 2), sincos(vv, channels // 2)], dim=-1)
-    return emb.view(h, w, channels).permute(2, 0, 1)
+    return emb.view(h, w, channels).permute(2, 0, 1).to(target)
 
 
 def _add_pos(x: torch.Tensor, aspect: float) -> torch.Tensor:
