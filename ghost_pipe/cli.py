@@ -28,7 +28,7 @@ IMAGE_SUFFIXES = (".jpg", ".jpeg", ".png", ".bmp", ".tif", ".tiff", ".webp")
 
 @main.command("stream")
 @click.argument("images", type=click.Path(exists=True, file_okay=False, path_type=str))
-@click.option("--preset", default="small", show_default=True, help="Model size: vggt-1b, small, tiny.")
+@click.option("--preset", default="small", show_default=True, help="Model size: vggt-1b, demo, small, tiny.")
 @click.option("--checkpoint", type=click.Path(exists=True, dir_okay=False), default=None,
               help="Official checkpoints.pth / model.pt / .safetensors; omitted: fixed random weights.")
 @click.option("--device", default=None, help="cuda, mps or cpu (default: the best available).")
@@ -431,8 +431,8 @@ def export_cmd(job: str, fmt: str, max_points: int, max_faces: int, out_dir: str
 @click.option("--minutes", type=click.FloatRange(min=0, min_open=True), default=None,
               help="Time budget of this session; when spent, training stops after a checkpoint (--resume goes on).")
 @click.option("--frames", type=click.IntRange(min=2), default=8, show_default=True, help="Frames per training clip.")
-@click.option("--height", type=click.IntRange(min=1), default=98, show_default=True, help="Clip height (multiple of 14).")
-@click.option("--width", type=click.IntRange(min=1), default=126, show_default=True, help="Clip width (multiple of 14).")
+@click.option("--height", type=click.IntRange(min=1), default=98, show_default=True, help="Clip height (multiple of the preset's patch size).")
+@click.option("--width", type=click.IntRange(min=1), default=126, show_default=True, help="Clip width (multiple of the preset's patch size).")
 @click.option("--batch", type=click.IntRange(min=1), default=1, show_default=True, help="Clips per optimizer step.")
 @click.option("--lr", type=click.FloatRange(min=0, min_open=True), default=3e-4, show_default=True,
               help="Peak learning rate (AdamW, warmup then cosine).")
@@ -460,15 +460,16 @@ def export_cmd(job: str, fmt: str, max_points: int, max_faces: int, out_dir: str
               help="Minutes between checkpoints (0: after every step); one is always written at the end.")
 @click.option("--eval-clips", type=click.IntRange(min=0), default=8, show_default=True,
               help="Held-out synthetic clips measured at the end (0: none).")
-@click.option("--device", default=None, help="cuda or cpu (default: cuda when available).")
+@click.option("--device", default=None, help="cuda, mps or cpu (default: the first of them this machine has).")
 @click.pass_context
 def train_demo_model_cmd(ctx: click.Context, out_dir: str, preset: str, steps: int | None, minutes: float | None,
                          frames: int, height: int, width: int, batch: int, lr: float, seed: int, pool_size: int,
                          pool_dir: str | None, layer_scale: float, ramp_steps: int, init_weights: str,
                          stride_max: int, camera_weight: float, eval_every: int, resume: bool, export_only: bool,
                          checkpoint_minutes: float, eval_clips: int, device: str | None) -> None:
-    """Train the small demo model from scratch on synthetic clips made on the fly; write its weights and a
-    model card with held-out metrics against the trivial baselines."""
+    """Train a small model (the demo preset by default) on synthetic clips, rendered on the fly or from a
+    pre-rendered pool, from scratch or from --init-weights; write its weights and a model card with held-out
+    metrics against the trivial baselines."""
     from click.core import ParameterSource
 
     from ghost_pipe.training import TrainConfig, TrainConfigError, TrainingError, train

@@ -1,7 +1,7 @@
 """Bounding the camera head's trunk cache: the anchor frame plus the newest N frames.
 
 The official head keeps every refinement iteration of every frame (4 entries per frame per trunk block,
-~256 KiB per frame at full size, 2.4 GiB at 9,545 frames); `full` reproduces that and is the default.
+~256 KiB per frame at full size, 2.3 GiB at 9,545 frames); `full` reproduces that and is the default.
 """
 
 from __future__ import annotations

@@ -2,8 +2,9 @@
 
 Per head: score each non-anchor key by the dot product of its unit-normalised key with the mean of all
 candidates' unit-normalised keys; keep the least similar. Per-head index sets. Its dynamic layer budget:
-B_l = floor(softmax((1 - mean_score_l) / 0.5) * B_total), mean_score_l the mean score at the layer's last
-eviction (0 before).
+B_l = floor(softmax((1 - mean_score_l) / tau) * B_total) (tau 0.5 by default), mean_score_l the mean score
+at the layer's last eviction (0 before), the remainder to the top layer, and every B_l at least 2P (anchor +
+one frame), so the layers may hold a little more than B_total in all.
 """
 
 from __future__ import annotations

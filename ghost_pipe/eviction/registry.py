@@ -1,5 +1,5 @@
 """The policy registry: name -> how to build the policy. The only list of policy names: the job spec, the
-CLI's choices, the bench grammar, `new_state` and the README's policy table (checked by a test) read it.
+bench grammar, `new_state` and the README's policy table (checked by a test) read it.
 
 A builder takes (budget, num_layers, allocation, params) and returns an `EvictionPolicy`; it raises
 BudgetError for parameters the policy does not take, so a typo in a job file is one clear line.
@@ -51,7 +51,10 @@ def _keysim(budget: int, num_layers: int, allocation, params: dict) -> EvictionP
     params = dict(params)
     dynamic = allocation in (None, "dynamic")
     budgets = layer_budgets("uniform" if dynamic else allocation, budget, num_layers)
-    return KeySimCache(budgets, total=budget, dynamic=dynamic, tau=float(params.pop("tau", 0.5)), **params)
+    tau = float(params.pop("tau", 0.5))
+    if params:
+        raise BudgetError(f"unknown keysim parameter(s) {', '.join(sorted(params))}; known: tau")
+    return KeySimCache(budgets, total=budget, dynamic=dynamic, tau=tau)
 
 
 def _recent(budget: int, num_layers: int, allocation, params: dict) -> EvictionPolicy:

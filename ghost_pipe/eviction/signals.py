@@ -48,7 +48,7 @@ def depth_gradient_variance(depth: torch.Tensor) -> float:
 
 
 def patch_saliency(patch_tokens: torch.Tensor, grid_h: int, grid_w: int) -> torch.Tensor:
-    """s_sal(t, p) = sqrt(||dx F||^2 + ||dy F||^2) on the patch grid of the DINOv2 normalised tokens. -> [N_p]."""
+    """s_sal(t, p) = sqrt(||dx F||^2 + ||dy F||^2) on the patch grid of the patch encoder's normalised tokens (DINOv2, or the demo preset's conv encoder). -> [N_p]."""
     f = patch_tokens.float().reshape(grid_h, grid_w, -1)
     dx = _forward_diff(f, 1).pow(2).sum(-1)
     dy = _forward_diff(f, 0).pow(2).sum(-1)

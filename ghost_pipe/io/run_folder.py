@@ -10,6 +10,8 @@
                  stream/parts|retention|signals/part-00000.parquet
                  snapshots/snap-00000/  the streaming state after chunk 0
                  fused.ply  mesh.ply  metrics.json  report/  export/<format>/
+                 demo_summary.json      `ghost-pipe demo`'s figures
+                 progress.json, task.json  a stage running as a Ray task: its progress, the driver's token
 
 Names of jobs and bench matrices share one pattern: letters, digits, '.', '_' and '-', starting with a
 letter or digit, at most 100 characters (a folder name on every file system).
@@ -44,9 +46,12 @@ MESH_PLY = "mesh.ply"
 METRICS_JSON = "metrics.json"
 REPORT_DIR = "report"
 EXPORT_DIR = "export"
+DEMO_SUMMARY = "demo_summary.json"
+PROGRESS_FILE = "progress.json"
+TASK_FILE = "task.json"
 
 # Folders where a killed writer can leave `.NAME.tmp-PID` behind (removed under the job's lock).
-TEMP_FOLDERS = ("", STREAM_DIR, SNAPSHOT_DIR, PARTS_DIR, RETENTION_DIR, SIGNALS_DIR, FRAMES_DIR)
+TEMP_FOLDERS = ("", MANIFEST_DIR, STREAM_DIR, SNAPSHOT_DIR, PARTS_DIR, RETENTION_DIR, SIGNALS_DIR, FRAMES_DIR)
 
 
 def manifest_file(stage: str) -> str:

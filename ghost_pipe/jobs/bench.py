@@ -20,7 +20,7 @@ A matrix file is a job file without [job] and [input], plus [bench] and [methods
     [decode] [model] [stream] [fuse] [mesh] [evaluate]   # as in job files, for every cell
 
 `${VAR}` and `${VAR:-default}` are expanded in every string; relative paths are taken relative to the
-matrix file (as in job files). A method's policy, budget, allocation and params replace the [stream] ones.
+matrix file (as in job files). A method's policy, budget, allocation, camera_frames and params replace the [stream] ones.
 
 Cells are ordinary jobs run with the normal runner in `<bench folder>/<cell>/`, so `ghost-pipe status --root
 <bench folder>` lists them, and re-running the bench skips every stage that is done (the runner's rule).

@@ -15,7 +15,7 @@ from pathlib import Path
 from typing import Any, Callable
 
 from ghost_pipe.io.atomic import write_json_atomic
-from ghost_pipe.io.run_folder import JOB_FILE, METRICS_JSON
+from ghost_pipe.io.run_folder import DEMO_SUMMARY, JOB_FILE, METRICS_JSON
 from ghost_pipe.io.toml_writer import dumps
 from ghost_pipe.jobs.queue import run_job
 from ghost_pipe.jobs.spec import load_job
@@ -23,7 +23,6 @@ from ghost_pipe.jobs.spec import load_job
 DEMO_FRAMES = 240
 SCENE_SIZE = (378, 294)         # rendered frames: 3x the 126 x 98 model input, so decode only scales
 CPU_WIDTH = 126                 # 126 x 98, the demo model's training size: 18 x 14 patches of 7 px, 257 tokens
-DEMO_SUMMARY = "demo_summary.json"   # the summary's numbers, in the run folder
 BUDGET_FRAMES_PER_LAYER = 12    # GHOST keeps ~12 frames' tokens per layer: eviction from frame 12 on
 
 

@@ -4,7 +4,8 @@ The runner keeps everything that is about the job (its lock and heartbeat, skip-
 the job-level events) and hands each stage that must run to an executor as a `StageCall`: a plain,
 picklable description (run folder, resolved spec, stage, stage key). Backends:
 
-- `local` (`ghost_pipe.jobs.backends.local`): the stage runs in this process; today's behaviour, the default.
+- `local` (`ghost_pipe.jobs.backends.local`, the default): the stage runs on this machine in a supervised
+  child process (`ghost_pipe.jobs.stage_process`, the job's `[limits]`), or with `isolate = false` in this one.
 - `ray` (`ghost_pipe.jobs.backends.ray_backend`, extra `ghost-pipe[ray]`): the stage is a Ray task with its
   resources declared (`stage_resources`); the run folder must be on storage every node sees.
 
@@ -65,7 +66,8 @@ def describe_resources(resources: dict[str, float]) -> str:
 
 
 def execute_stage(call: StageCall, ctx: StageContext) -> dict[str, Any]:
-    """Run one stage of a job in this process: the same function for every backend."""
+    """Run one stage of a job in the calling process (the runner's, a stage process, a Ray task): the same
+    function for every backend."""
     from ghost_pipe.stages.registry import SECTIONS, StageJob, get_stage
     s = call.spec
     job = StageJob(s.name, s.input_path, s.input_kind, {section: s.params(section) for section in SECTIONS},

@@ -1,6 +1,6 @@
 """The job queue is the run root itself: every `<root>/<job>/` with a `job.toml` is a job, its `state.json`
 says where it stands. `submit` writes the folder in state `queued`; a worker takes queued and interrupted
-jobs, oldest submission first, one at a time; `status` lists them all.
+jobs (and once more a job whose stage's process crashed: state.py), oldest submission first, one at a time; `status` lists them all.
 
 Backends (`ghost_pipe.jobs.executor`): a job is queued for one (`state.json` `backend`, `local` when absent)
 and a worker takes only the jobs of its own backend, so a cluster's jobs are not run by someone's laptop
@@ -22,7 +22,7 @@ from ghost_pipe.jobs.executor import Executor
 from ghost_pipe.io.run_folder import CANCEL_FILE, JOB_FILE
 from ghost_pipe.jobs.runner import JobCancelled, JobFailed, Runner
 from ghost_pipe.jobs.spec import JobSpec, JobSpecError, load_job
-from ghost_pipe.jobs.state import read_state, write_state
+from ghost_pipe.jobs.state import read_state, retry_allowed, write_state
 from ghost_pipe.io.atomic import write_text_atomic
 
 DEFAULT_ROOT = "outputs"
@@ -139,7 +139,8 @@ def job_status(run_dir: Path) -> dict[str, Any]:
                            "frames_done": state.get("frames_done"), "frames_total": state.get("frames_total"),
                            "rate_fps": None, "eta_s": None, "error": state.get("error"),
                            "updated": state.get("updated"), "submitted": state.get("submitted"), "path": str(run_dir),
-                           "backend": state.get("backend") or "local", "retries": state.get("retries") or 0}
+                           "backend": state.get("backend") or "local", "retries": state.get("retries") or 0,
+                           "retry": retry_allowed(state) if status == "failed" else None}
     if is_live and holder:
         row.update({k: holder.get(k) for k in ("stage", "frames_done", "frames_total", "rate_fps", "eta_s")
                     if holder.get(k) is not None})
@@ -174,7 +175,8 @@ def run_worker(root: Path, *, watch: bool = False, poll_s: float = 10.0, log: Ca
                parallel: int = 1) -> dict[str, int]:
     """Run queued (and interrupted) jobs one after another until none is left (`watch`: keep polling).
 
-    Overnight mode: a job that fails is marked failed with its error and the worker goes on to the next.
+    Overnight mode: a job that fails is marked failed with its error and the worker goes on to the next; a
+    job whose stage's process crashed or hit a limit is taken once more, not after failing that way twice.
     `executor`: where the stages run (local when None); the worker takes only jobs queued for its backend.
     `parallel` > 1 runs that many jobs at once, each driven from its own thread (for executors whose stages
     run elsewhere, such as Ray's).
@@ -185,7 +187,8 @@ def run_worker(root: Path, *, watch: bool = False, poll_s: float = 10.0, log: Ca
     active: set[str] = set()
 
     def candidates() -> list[dict[str, Any]]:
-        rows = [row for row in list_jobs(root) if row["state"] in ("queued", "interrupted")
+        # Queued and interrupted jobs, and a job whose stage's process died once (retried once: state.py).
+        rows = [row for row in list_jobs(root) if (row["state"] in ("queued", "interrupted") or row["retry"])
                 and row["backend"] == backend and row["job"] not in tried_locked and row["job"] not in active]
         rows.sort(key=lambda r: (r.get("submitted") or 0, r["job"]))
         return rows

@@ -7,8 +7,8 @@ Before a stage runs, its manifest and the outputs of the later stages are remove
 output that looks complete but belongs to other parameters. The stream stage resumes inside itself from
 its snapshots; the others are short and re-run whole.
 
-Where a stage runs is the executor's business (`ghost_pipe.jobs.executor`): in this process (`local`, the
-default) or as a Ray task (`ray`). The runner itself, with the job's lock, heartbeat, manifests, state and
+Where a stage runs is the executor's business (`ghost_pipe.jobs.executor`): on this machine in a supervised
+child process (`local`, the default) or as a Ray task (`ray`). The runner itself, with the job's lock, heartbeat, manifests, state and
 job-level events, always runs in the process that called `run()` (the worker, the driver of a Ray job).
 """
 
@@ -31,7 +31,8 @@ from ghost_pipe.jobs.lock import JobLock
 from ghost_pipe.jobs.spec import JobSpec, JobSpecError, check_budget
 from ghost_pipe.io.run_folder import (CANCEL_FILE, CHECKPOINT_RECORD, JOB_FILE, MANIFEST_DIR, TEMP_FOLDERS,
                                       is_temporary, manifest_file)
-from ghost_pipe.jobs.state import cancel_requested, write_state
+from ghost_pipe.jobs.stage_process import StageCrashed, StageRaised
+from ghost_pipe.jobs.state import cancel_requested, record_process_failure, write_state
 from ghost_pipe.stages.context import StageContext, StageError, StopRequested
 from ghost_pipe.stages.registry import STAGE_NAMES, STAGES
 
@@ -297,7 +298,7 @@ class Runner:
         summaries: dict[str, Any] = {}
         stage = "validate"
         write_state(self.run_dir, state="running", stage=stage, started=start, error=None, pid=os.getpid(),
-                    backend=self.executor.name)
+                    backend=self.executor.name, retry=None)
         try:
             self.validate()
             self.executor.check(self.spec)
@@ -355,6 +356,19 @@ class Runner:
             except OSError:
                 pass              # the run folder itself cannot be written: the message says so
             raise JobFailed(f"job {self.spec.name} failed in {stage}: {error}") from None
+        except StageCrashed as exc:
+            # The stage's process died or was stopped at a limit; this process is fine and says so. Its
+            # temporary files are removed (the lock is held and the process is gone: they are all ours).
+            remove_leftovers(self.run_dir)
+            state = record_process_failure(self.run_dir, stage, exc.kind, str(exc))
+            self._emit("job_failed", stage=stage, error=str(exc), kind=exc.kind, retry=state["retry"])
+            raise JobFailed(f"job {self.spec.name} failed in {stage}: {state['error']}") from None
+        except StageRaised as exc:
+            write_state(self.run_dir, state="failed", stage=stage, error=str(exc))
+            self._emit("job_failed", stage=stage, error=str(exc), traceback=exc.child_traceback)
+            self.log(exc.child_traceback.rstrip())
+            raise JobFailed(f"job {self.spec.name} failed in {stage}: {exc} (a bug: the traceback above is also "
+                            "in events.jsonl)") from None
         except (StageError, DatasetError) as exc:
             message = f"job {self.spec.name} failed in {stage}: {exc}"
             write_state(self.run_dir, state="failed", stage=stage, error=str(exc))
@@ -368,7 +382,7 @@ class Runner:
         seconds = time.time() - start
         final = "done" if not self.until or self.until == STAGE_NAMES[-1] else "stopped"
         write_state(self.run_dir, state=final, stage=None if final == "done" else self.until, error=None,
-                    finished=time.time(), seconds=round(seconds, 3))
+                    finished=time.time(), seconds=round(seconds, 3), failures=[], retry=None)
         self._emit("job_done" if final == "done" else "job_stopped", seconds=round(seconds, 3), until=self.until)
         return summaries
 

@@ -1,12 +1,13 @@
 """Job specs: a TOML file -> a validated, fully resolved job (every parameter explicit, paths absolute).
 
-    include = ["../configs/tiny-cpu.toml"]   # optional: partial specs merged first, in order
+    include = ["../configs/cpu-tiny.toml"]   # optional: partial specs merged first, in order
     [job]      name, description, root (the run root, e.g. storage every Ray node sees; relative to the job
                file; `--root` overrides it; "" = $GHOST_PIPE_ROOT or ./outputs)
     [input]    path (relative to the job file), kind (auto | video | images | 7scenes | nrgbd | bonn | long3d)
-    [decode]   [model]   [stream] (+ [stream.policy_params])   [fuse]   [mesh]   [evaluate]
+    [decode]   [model]   [stream] (+ [stream.policy_params])   [fuse]   [mesh]   [evaluate]   (the stages')
+    [limits]   how each stage's process is supervised: time, stall and memory limits (jobs/limits.py)
 
-Defaults come from the stage parameter dataclasses, so a spec can be as short as `[input] path = ...`.
+Defaults come from the parameter dataclasses (the stage registry's and LimitsParams), so a spec can be as short as `[input] path = ...`.
 Unknown sections or keys, wrong types and impossible values are `JobSpecError`s with one line naming the
 file and the key. The resolved spec is written to the run folder as `job.toml`.
 """
@@ -21,9 +22,12 @@ from typing import Any
 from ghost_pipe.io.run_folder import NAME_PATTERN, NAME_RULE
 from ghost_pipe.io.toml_writer import dumps
 from ghost_pipe.stages.decode import INPUT_KINDS
+from ghost_pipe.jobs.limits import LimitsParams
 from ghost_pipe.stages.registry import SECTIONS as PARAMS
 
 SPEC_VERSION = 1
+# Every table with a parameter class: the stages' sections, and [limits] (how the runner supervises them).
+TABLES = {**PARAMS, "limits": LimitsParams}
 
 
 class JobSpecError(ValueError):
@@ -33,7 +37,7 @@ class JobSpecError(ValueError):
 def defaults() -> dict[str, dict[str, Any]]:
     out: dict[str, dict[str, Any]] = {"job": {"name": "", "description": "", "root": "", "spec_version": SPEC_VERSION},
                                       "input": {"path": "", "kind": "auto"}}
-    for section, cls in PARAMS.items():
+    for section, cls in TABLES.items():
         out[section] = asdict(cls())
     return out
 
@@ -130,7 +134,7 @@ class JobSpec:
         return self.data["input"]["kind"]
 
     def params(self, section: str):
-        cls = PARAMS[section]
+        cls = TABLES[section]
         return cls(**{f.name: self.data[section][f.name] for f in fields(cls)})
 
     def identity(self) -> dict[str, str]:
@@ -161,7 +165,7 @@ def parse(data: dict, origin: str, base_dir: Path, default_name: str = "") -> Jo
     if model["checkpoint"]:
         model["checkpoint"] = str((base_dir / model["checkpoint"]).resolve())
     spec = JobSpec(data, origin)
-    for section in PARAMS:                 # each section's own checks (its params class's validate())
+    for section in TABLES:                 # each section's own checks (its params class's validate())
         try:
             spec.params(section).validate()
         except ValueError as exc:

@@ -38,3 +38,27 @@ def write_state(run_dir: str | Path, **changes: Any) -> dict[str, Any]:
 
 def cancel_requested(run_dir: str | Path) -> bool:
     return (Path(run_dir) / CANCEL_FILE).exists()
+
+
+# ---- process failures and the retry rule ---------------------------------------------------------------------
+# A stage whose process died (a signal, an exit status, a time, stall or memory limit) may have met a passing
+# condition (another job's memory, a flaky driver): a worker retries such a job once. Failed the same way
+# twice (same stage, same kind) it is not retried automatically; `status` shows why.
+MAX_SAME_FAILURES = 2
+
+
+def record_process_failure(run_dir: str | Path, stage: str, kind: str, error: str) -> dict[str, Any]:
+    """Mark the job failed by a death of its stage's process; returns the new state (with `retry`)."""
+    history = list(read_state(run_dir).get("failures") or [])
+    history.append({"stage": stage, "kind": kind, "time": round(time.time(), 3)})
+    same = sum(1 for f in history if (f["stage"], f["kind"]) == (stage, kind))
+    retry = same < MAX_SAME_FAILURES
+    if not retry:
+        error = (f"{error} [failed this way {same} times: not retried automatically; fix the cause, "
+                 "then `ghost-pipe resume`]")
+    return write_state(run_dir, state="failed", stage=stage, error=error, failures=history[-20:], retry=retry)
+
+
+def retry_allowed(state: dict[str, Any]) -> bool:
+    """Whether a worker may take this failed job again on its own (see MAX_SAME_FAILURES)."""
+    return state.get("state") == "failed" and bool(state.get("retry"))

@@ -65,7 +65,7 @@ class Aggregator(nn.Module):
         return outputs, patch_tokens
 
     def _embed(self, images: torch.Tensor, slots: list[int]):
-        """images [S, 3, H, W] -> tokens [S, P, d] ([camera, registers, patches]), DINO patch tokens [S, N, d],
+        """images [S, 3, H, W] -> tokens [S, P, d] ([camera, registers, patches]), patch-encoder tokens [S, N, d] (DINOv2 or conv),
         the RoPE tables of one frame, and the per-token positions [P, 2]."""
         cfg = self.cfg
         _, _, H, W = images.shape

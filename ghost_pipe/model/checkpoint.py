@@ -148,7 +148,7 @@ def load_streamvggt(
 ) -> StreamVGGT:
     """The model with weights from `path` (official `checkpoints.pth`, VGGT-1B `model.pt`, or safetensors), or,
     with `path=None`, a fixed random initialisation (rule "parity init v1" with `seed`). Weights are fp32 unless
-    `dtype` is given; on CUDA the step runs under bf16 autocast regardless."""
+    `dtype` is given; on CUDA the step runs under autocast regardless (bf16, fp16 where the GPU has no bf16)."""
     model = build_model(preset, device="cpu")
     if path is None:
         parity_init(model, seed)

@@ -54,7 +54,7 @@ class ModelConfig:
 
 PRESETS: dict[str, ModelConfig] = {
     "vggt-1b": ModelConfig(),
-    # Demo model: a few million parameters, trainable from scratch on synthetic clips.
+    # A few million parameters with the official layout (14-px DINOv2 patches); the built-in demo model is "demo".
     "small": ModelConfig(
         embed_dim=192, depth=8, num_heads=4, dino_depth=4, dino_heads=4,
         camera_trunk_depth=2, camera_heads=4, dpt_features=64, dpt_out_channels=(48, 96, 192, 192),

@@ -2,7 +2,7 @@
 
 Keys are stored after k-norm and RoPE, once, when they are made (the official code re-normalises, re-rotates
 and re-concatenates the whole cache every step; MODEL.md s.2 shows the two are equal). Buffers are
-preallocated (at the budget plus one frame when there is a budget) and grow geometrically otherwise, so an
+preallocated (at the budget when there is one) and grow geometrically otherwise, so an
 append copies only the new positions; `keep` compacts in place, which is all an eviction policy needs.
 
 Each retained position carries (frame index, token index within the frame), so a policy can reason in frames

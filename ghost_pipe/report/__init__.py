@@ -27,10 +27,10 @@ from dataclasses import dataclass
 from pathlib import Path
 
 from ghost_pipe.report import geometry, importance, memory, retention
+from ghost_pipe.io.run_folder import REPORT_DIR
 from ghost_pipe.report.data import ReportError, RunData, load_run
 from ghost_pipe.report.html import FigureEntry, render
 
-REPORT_DIR = "report"
 INDEX = "index.html"
 
 

@@ -22,7 +22,7 @@ from ghost_pipe.io.nerfstudio import write_transforms
 from ghost_pipe.io.ply import write_point_cloud
 from ghost_pipe.stages.context import StageError
 from ghost_pipe.io.run_folder import EXPORT_DIR, FUSED_PLY, MESH_PLY, PARTS_DIR, manifest_file
-from ghost_pipe.stages.stream_outputs import read_stream_table
+from ghost_pipe.stages.stream_outputs import image_paths, read_stream_table
 
 FORMATS = ("ply", "colmap", "nerfstudio", "tum", "glb")
 MAX_POINTS = 200_000      # COLMAP points3D: a cloud size that COLMAP's GUI and text readers handle quickly
@@ -88,9 +88,7 @@ def run_export(run_dir: str | Path, fmt: str, out_dir: str | Path | None = None,
     out = Path(out_dir) if out_dir else run_dir / EXPORT_DIR / fmt
     out.mkdir(parents=True, exist_ok=True)
     table = read_stream_table(run_dir)
-    import pyarrow.parquet as pq
-    frames = {r["frame_index"]: r["image_path"] for r in
-              pq.read_table(run_dir / "frames" / "frames.parquet", columns=["frame_index", "image_path"]).to_pylist()}
+    frames = image_paths(run_dir)
     idx = table.column("frame_index").to_pylist()
     world_from_cam = np.asarray(table.column("world_from_cam").to_pylist()).reshape(-1, 4, 4)
     K = np.zeros((len(idx), 3, 3))

@@ -1,6 +1,6 @@
 """The oracle predictor: ground truth in place of the model's outputs, through the same stream stage.
 
-`[model] predictor = "oracle"` on an input with ground truth (the synthetic scenes, 7-Scenes, NRGBD) streams
+`[model] predictor = "oracle"` on an input with ground truth (the synthetic scenes, 7-Scenes, NRGBD, Bonn) streams
 each decoded frame's GT depth, the GT points and cameras expressed in the first decoded frame's camera (the
 model's world frame), and the GT intrinsics on the model's pixel grid, in the model's output types. Chunks,
 snapshots, Parquet, fuse, mesh, evaluate and export then run on geometry whose right answer is known: a check

@@ -1,8 +1,8 @@
 """The stage registry: one record per stage, the only list of stages and of job-file parameter sections.
 
 The runner (order, versions, outputs, skip-if-done), the executor backends (how to run a stage, what it
-asks of a node), the job spec (sections and their parameter classes, validation) and `plan` read it; adding
-a stage is adding a record here.
+asks of a node), the job spec (sections and their parameter classes, validation) and the report read it;
+adding a stage is adding a record here.
 
     decode   -> frames/                 (input, decode)
     stream   -> stream/, snapshots/     (model, stream)    holds the model: the GPU stage
@@ -51,7 +51,7 @@ class Stage:
     sections: tuple[str, ...]             # the job-file sections that are this stage's parameters
     outputs: tuple[str, ...]              # run-folder paths it writes, removed before it re-runs
     run: Callable[[StageContext, StageJob], dict]
-    checked: tuple[str, ...] = ()         # outputs that must be there, unchanged, for "done" (default: all)
+    checked: tuple[str, ...] = ()         # outputs that must be there with their recorded sizes for "done" (all)
     uses_gpu: bool = False                # holds the model (a cluster backend gives it a GPU)
     doc: str = field(default="", compare=False)
 

@@ -41,8 +41,8 @@ from ghost_pipe.io.parquet_schemas import (RETENTION_SCHEMA, SIGNALS_SCHEMA, STR
 from ghost_pipe.io.snapshot import latest_valid_snapshot, prune_snapshots, write_snapshot
 from ghost_pipe.model.pose_encoding import rotation_to_quat
 from ghost_pipe.stages.context import StageContext, StageError
-from ghost_pipe.io.run_folder import (FRAMES_TABLE, PART_DIRS, SNAPSHOT_DIR, STREAM_DIR, chunk_dir, chunk_name,
-                                      is_temporary, part_name)
+from ghost_pipe.io.run_folder import (FRAMES_TABLE, PART_DIRS, PARTS_DIR, RETENTION_DIR, SIGNALS_DIR, SNAPSHOT_DIR,
+                                      STREAM_DIR, chunk_dir, chunk_name, is_temporary, part_name)
 from ghost_pipe.stages.decode import load_frame
 from ghost_pipe.stages.stream_outputs import FRAME_ARRAYS, POSE_ARRAYS, nonfinite_camera_frames
 
@@ -186,7 +186,7 @@ def _frame_signals(state, out, prev_pose_enc: torch.Tensor | None) -> dict:
 
 def _last_pose_enc(stream_dir: Path, chunk: int, device) -> torch.Tensor:
     """pose_enc of the last frame of `chunk` (stored exactly: float32), for the next frame's s_cam on resume."""
-    rows = pq.read_table(stream_dir / "parts" / part_name(chunk), columns=["frame_index", "pose_enc"])
+    rows = pq.read_table(stream_dir / Path(PARTS_DIR).name / part_name(chunk), columns=["frame_index", "pose_enc"])
     last = rows.sort_by("frame_index").column("pose_enc")[-1].as_py()
     return torch.tensor(last, dtype=torch.float32, device=device)
 
@@ -377,15 +377,15 @@ class _StreamRun:
         """The chunk's three Parquet parts: stream rows, retention, signals."""
         columns = {name: [row[name] for row in rows] for name in STREAM_SCHEMA.names}
         write_table_atomic(make_table(columns, STREAM_SCHEMA, {**meta, "chunk_index": c}),
-                           self.stream_dir / "parts" / part_name(c))
+                           self.ctx.path(PARTS_DIR, part_name(c)))
         # A pure function of the state after the chunk: a resumed run writes the same bytes.
         write_table_atomic(make_table(retention_record(self.state, RETENTION_BINS), RETENTION_SCHEMA,
                                       {**meta, "chunk_index": c, "num_bins": RETENTION_BINS}),
-                           self.stream_dir / "retention" / part_name(c))
+                           self.ctx.path(RETENTION_DIR, part_name(c)))
         columns = {name: [row[name] for row in signal_rows] for name in SIGNALS_SCHEMA.names}
         source = "policy" if isinstance(self.state.signals, SignalTable) else "computed (not used by this policy)"
         write_table_atomic(make_table(columns, SIGNALS_SCHEMA, {**meta, "chunk_index": c, "signals_source": source}),
-                           self.stream_dir / "signals" / part_name(c))
+                           self.ctx.path(SIGNALS_DIR, part_name(c)))
 
     def _snapshot(self, c: int, done: int, chunk_s: float) -> None:
         t_snap = time.perf_counter()

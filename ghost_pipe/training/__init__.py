@@ -1,4 +1,4 @@
-"""Training the demo model from scratch on synthetic clips (issue 6's recipe; `ghost-pipe train-demo-model`).
+"""Training the demo model from scratch on synthetic clips (`ghost-pipe train-demo-model`).
 
 One concept per module: config (the recipe), data (clips and their ground truth), losses, init, schedule,
 checkpointing, evaluation (held-out metrics and baselines), model_card, device, loop (the run itself).

@@ -35,7 +35,7 @@ class TrainConfig:
     # Camera motion per clip: frame stride drawn uniformly from this range (the scene paths turn once every
     # 300-500 frames, so stride 1 is a slow pan and stride 8 a fast one).
     stride_range: tuple[int, int] = (1, 8)
-    # Horizontal field of view drawn per clip (degrees); the generator's default (7-Scenes) is 62.8 deg.
+    # Horizontal field of view drawn per clip (degrees); the generator's default (7-Scenes) is 62.7 deg (2 atan(320 / 525)).
     fov_range_deg: tuple[float, float] = (55.0, 70.0)
     alpha: float = 0.2                  # weight of -log(confidence) (DUSt3R eq. 3; VGGT sec. 3.3)
     camera_weight: float = 1.0          # VGGT: L = L_camera + L_depth + L_pmap (no track head here)

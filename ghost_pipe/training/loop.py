@@ -3,7 +3,8 @@
     OUT/model.safetensors           the model's weights only (load_streamvggt(path, preset=...))
     OUT/model_card.{md,json}        what it is, how it was trained, held-out metrics against baselines
     OUT/checkpoints/snap-NNNNN/     resumable training state (see checkpointing.py)
-    OUT/events.jsonl                one line per step, checkpoint and stage
+    OUT/events.jsonl                start, calibrated, step, held_out, checkpoint(_skipped), evaluate, done
+    OUT/pool/                       the pre-rendered clip pool (--pool-size; --pool-dir puts it elsewhere)
 
 Determinism: the initialisation comes from the seed, clip k of the run is a function of (seed, step, item)
 (data.py), and a checkpoint holds every other piece of state, so a run resumed from step k computes what the

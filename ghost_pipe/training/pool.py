@@ -94,7 +94,7 @@ def build_pool(pool_dir: str | Path, cfg: TrainConfig, size: int, device: str | 
 
 
 class ClipPool:
-    """The pool in memory (uint8 images: about 0.6 MB a clip of 8 frames at 126x98)."""
+    """The pool in memory (8 frames at 126x98: 0.3 MB of uint8 images, about 1.9 MB with depth and points)."""
 
     def __init__(self, pool_dir: str | Path, cfg: TrainConfig, size: int) -> None:
         pool_dir = Path(pool_dir)

@@ -51,20 +51,19 @@ from pathlib import Path
 from typing import Any
 
 from ghost_pipe.io.atomic import write_json_atomic
+from ghost_pipe.io.run_folder import PROGRESS_FILE, SNAPSHOT_DIR, TASK_FILE  # TASK_FILE: the driver's current task
+from ghost_pipe.stages.registry import STAGE_NAMES
 from ghost_pipe.jobs.executor import (RAY_MISSING, BackendError, Executor, StageCall, describe_resources,
                                       execute_stage, stage_resources)
 from ghost_pipe.jobs.lock import STALE_AFTER_S
 from ghost_pipe.jobs.spec import JobSpec
 from ghost_pipe.stages.context import StageContext, StageError
 
-PROGRESS_FILE = "progress.json"
-TASK_FILE = "task.json"          # the current task of the job (stage, attempt, token): written by the driver
 FENCE_EVERY_S = 1.0
 PROGRESS_EVERY_S = 2.0
 DEFAULT_MAX_RETRIES = 3
 # Ray's errors that mean "the process or node running the task went away", not "the stage failed".
 RETRYABLE = ("WorkerCrashedError", "NodeDiedError", "OutOfMemoryError", "ObjectLostError", "LocalRayletDiedError")
-_STAGE_ORDER = ("decode", "stream", "fuse", "mesh", "evaluate")
 
 
 def _import_ray():
@@ -254,7 +253,7 @@ class RayExecutor(Executor):
         return (have.get("CPU", 0.0) >= resources.get("num_cpus", 0.0)
                 and have.get("GPU", 0.0) >= resources.get("num_gpus", 0.0))
 
-    def _shortfall(self, spec: JobSpec, stages=_STAGE_ORDER) -> str | None:
+    def _shortfall(self, spec: JobSpec, stages=STAGE_NAMES) -> str | None:
         nodes = self.nodes()
         for stage in stages:
             need = stage_resources(spec, stage)
@@ -375,6 +374,6 @@ class RayExecutor(Executor):
 
 
 def _last_snapshot(run_dir: Path) -> str | None:
-    snaps = sorted(p.name for p in (run_dir / "snapshots").glob("snap-*") if p.is_dir()) \
-        if (run_dir / "snapshots").is_dir() else []
+    snaps = sorted(p.name for p in (run_dir / SNAPSHOT_DIR).glob("snap-*") if p.is_dir()) \
+        if (run_dir / SNAPSHOT_DIR).is_dir() else []
     return snaps[-1] if snaps else None

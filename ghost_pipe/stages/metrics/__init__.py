@@ -1,4 +1,4 @@
-"""The published evaluation protocol (../shared/spec/EVALUATION.md): alignment, reconstruction and depth metrics."""
+"""The published evaluation protocol (../shared/spec/EVALUATION.md): alignment, reconstruction, depth and pose metrics."""
 
 from ghost_pipe.stages.metrics.alignment import (
     AlignedClouds,

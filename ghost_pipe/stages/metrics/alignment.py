@@ -89,7 +89,8 @@ def align_reconstruction(
     """Section 2a: align per-pixel predicted points to GT points of the same frames and pixels.
 
     pred_points, gt_points: N x H x W x 3 (both in the first evaluated camera's frame; the prediction is
-    the point-map head's `pts3d_in_other_view`); valid: N x H x W, the GT mask (used for both clouds).
+    the point-map head's `pts3d_in_other_view`, or with `[evaluate] source = "depth"` the depth map
+    unprojected with the predicted camera); valid: N x H x W, the GT mask (used for both clouds).
     """
     if pred_points.shape != gt_points.shape or gt_points.shape[:-1] != valid.shape:
         raise ValueError(f"shapes differ: pred {pred_points.shape}, gt {gt_points.shape}, mask {valid.shape}")

@@ -1,0 +1,57 @@
+"""`[limits]` of a job file: how each stage's process is supervised (jobs/stage_process.py).
+
+    [limits]
+    isolate = true          # each stage in its own supervised process (false: in the runner's process)
+    minutes = { mesh = 60 } # wall-clock limit per stage, minutes; 0 = none (defaults below)
+    stall_minutes = 30      # no event and no progress for this long: the stage is hung and is stopped
+    memory_gb = 0           # resident memory of a stage's process; 0 = 90 % of this machine's RAM
+    grace_s = 20            # SIGTERM, then SIGKILL after this many seconds
+
+The stream and decode stages have no time limit by default (their time grows with the video; the stall
+limit catches a hang); fuse, mesh and evaluate do, far above what they need on a long run. Limits are not
+stage parameters: changing them never re-runs a stage.
+"""
+
+from __future__ import annotations
+
+import os
+from dataclasses import dataclass, field
+
+DEFAULT_MINUTES = {"decode": 0.0, "stream": 0.0, "fuse": 240.0, "mesh": 240.0, "evaluate": 120.0}
+MEMORY_FRACTION = 0.9
+
+
+def physical_memory_bytes() -> int | None:
+    try:
+        return os.sysconf("SC_PAGE_SIZE") * os.sysconf("SC_PHYS_PAGES")
+    except (ValueError, OSError, AttributeError):
+        return None
+
+
+@dataclass(frozen=True)
+class LimitsParams:
+    isolate: bool = True
+    minutes: dict = field(default_factory=dict)
+    stall_minutes: float = 30.0
+    memory_gb: float = 0.0
+    grace_s: float = 20.0
+
+    def validate(self) -> None:
+        from ghost_pipe.stages.registry import STAGE_NAMES
+        for stage, value in self.minutes.items():
+            if stage not in STAGE_NAMES:
+                raise ValueError(f"[limits] minutes: unknown stage {stage!r}; stages: {', '.join(STAGE_NAMES)}")
+            if isinstance(value, bool) or not isinstance(value, (int, float)) or value < 0:
+                raise ValueError(f"[limits] minutes.{stage} must be a number >= 0 (0: no limit), got {value!r}")
+        if self.stall_minutes < 0 or self.memory_gb < 0 or self.grace_s < 0:
+            raise ValueError("[limits] stall_minutes, memory_gb and grace_s must be >= 0")
+
+    def stage_minutes(self, stage: str) -> float:
+        return float(self.minutes.get(stage, DEFAULT_MINUTES.get(stage, 0.0)))
+
+    def memory_limit_gb(self) -> float:
+        """The resident-memory limit of a stage's process in GiB (0: none known)."""
+        if self.memory_gb:
+            return self.memory_gb
+        total = physical_memory_bytes()
+        return MEMORY_FRACTION * total / 2**30 if total else 0.0
