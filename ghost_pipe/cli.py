@@ -377,6 +377,11 @@ def status_cmd(job: str | None, root: str | None, as_json: bool) -> None:
         error = (r.get("error") or "").splitlines()[0][:80] if r.get("error") else ""
         click.echo(f"{r['job']:<24} {r['state']:<12} {r.get('backend') or 'local':<7} {r.get('stage') or '-':<9} "
                    f"{frames:>13} {rate:>8} {_duration(r.get('eta_s')):>9} {r.get('retries') or 0:>7}  {error}")
+    # Why each failed job failed, in full, and whether a worker will take it again.
+    for r in rows:
+        if r["state"] == "failed" and r.get("error"):
+            again = " (a worker takes it once more)" if r.get("retry") else ""
+            click.echo(f"\n{r['job']}: failed in {r.get('stage') or '-'}: {r['error']}{again}")
 
 
 @main.command("resume")

@@ -224,3 +224,37 @@ def test_depth_metrics_aggregate_by_valid_pixels():
         {"abs_rel": 0.5, "delta_1_25": 0.0, "valid_pixels": 100},
     ])
     assert total == pytest.approx({"abs_rel": 0.2, "delta_1_25": 0.75, "valid_pixels": 400})
+
+
+def test_icp_matches_open3ds_registration_icp():
+    """The k-d tree ICP against Open3D's registration_icp (same criteria) on a rotated, shifted surface."""
+    import open3d as o3d
+    from scipy.spatial.transform import Rotation
+    from ghost_pipe.stages.metrics.alignment import ICP_MAX_ITERATIONS, icp_point_to_point
+    rng = np.random.default_rng(5)
+    u, v = rng.uniform(-1, 1, (2, 4000))
+    target = np.stack([u, v, 0.3 * np.sin(2 * u) * np.cos(3 * v)], axis=1)
+    R = Rotation.from_euler("xyz", [2.0, -1.5, 3.0], degrees=True).as_matrix()
+    source = (target - [0.02, -0.01, 0.015]) @ R + rng.normal(0, 0.002, target.shape)
+    ours, fitness = icp_point_to_point(source, target, 0.1)
+
+    def cloud(p):
+        return o3d.geometry.PointCloud(o3d.utility.Vector3dVector(p))
+    ref = o3d.pipelines.registration.registration_icp(
+        cloud(source), cloud(target), 0.1, np.eye(4),
+        o3d.pipelines.registration.TransformationEstimationPointToPoint(with_scaling=False),
+        o3d.pipelines.registration.ICPConvergenceCriteria(relative_fitness=1e-6, relative_rmse=1e-6,
+                                                          max_iteration=ICP_MAX_ITERATIONS))
+    assert np.allclose(ours, np.asarray(ref.transformation), atol=1e-6)
+    assert fitness == pytest.approx(ref.fitness, abs=1e-4)
+
+
+def test_icp_on_a_collapsed_cloud_is_bounded():
+    """An untrained model's cloud: 60,000 points inside a ball far smaller than the correspondence radius.
+    Every point has every other within the radius; the nearest-neighbour search stays O(N log N)."""
+    from ghost_pipe.stages.metrics.alignment import icp_point_to_point
+    rng = np.random.default_rng(0)
+    blob = rng.normal(0, 1e-4, (60_000, 3))
+    transform, fitness = icp_point_to_point(blob, blob + 1e-5, 0.1)
+    assert fitness == 1.0 and np.abs(transform[:3, 3]).max() < 1e-4
+    assert np.allclose(transform[:3, :3] @ transform[:3, :3].T, np.eye(3), atol=1e-9)

@@ -211,6 +211,7 @@ def run_stage_process(call, ctx: StageContext, limits: Limits) -> dict[str, Any]
                       args=(call, child_conn, dict(os.environ), os.getcwd(), ctx.show_progress))
     proc.start()
     child_conn.close()
+    ctx.emit("stage_process", stage=call.stage, pid=proc.pid)
     supervisor = _Supervisor(call, ctx, limits, proc, parent_conn)
     try:
         return supervisor.run()

@@ -12,7 +12,6 @@ from __future__ import annotations
 from dataclasses import dataclass
 
 import numpy as np
-import open3d as o3d
 
 from ghost_pipe.datasets.geometry import depth_to_camera_points, invert_pose, transform_points
 
@@ -145,17 +144,54 @@ def align_long3d(
 
 
 def icp_point_to_point(source: np.ndarray, target: np.ndarray, threshold: float) -> tuple[np.ndarray, float]:
-    """Open3D rigid point-to-point ICP of source onto target from the identity: (4 x 4, fitness)."""
+    """Rigid point-to-point ICP of source onto target from the identity: (4 x 4, fitness).
+
+    Open3D's `registration_icp` loop and criteria (nearest target within `threshold`, Umeyama without scale,
+    stop when fitness and inlier RMSE change by less than 1e-6, at most ICP_MAX_ITERATIONS), with the
+    correspondence search done by a k-d tree query for the one nearest point under a distance bound: its cost
+    per iteration is O(N log M) however dense the clouds are. Open3D's hybrid radius search gathers every
+    target point within the radius first, which on a collapsed prediction (an untrained model's) made the
+    evaluate stage run for over ten minutes on four frames."""
+    from scipy.spatial import cKDTree
+    source = np.asarray(source, dtype=np.float64)
+    target = np.asarray(target, dtype=np.float64)
     if len(source) == 0 or len(target) == 0:
         raise ValueError("ICP needs non-empty clouds")
-    result = o3d.pipelines.registration.registration_icp(
-        _cloud(source), _cloud(target), threshold, np.eye(4),
-        o3d.pipelines.registration.TransformationEstimationPointToPoint(with_scaling=False),
-        o3d.pipelines.registration.ICPConvergenceCriteria(
-            relative_fitness=1e-6, relative_rmse=1e-6, max_iteration=ICP_MAX_ITERATIONS
-        ),
-    )
-    return np.asarray(result.transformation), float(result.fitness)
+    tree = cKDTree(target)
+    transform = np.eye(4)
+    moved = source.copy()
+
+    def correspond(points: np.ndarray):
+        distance, index = tree.query(points, k=1, distance_upper_bound=threshold, workers=-1)
+        hit = np.isfinite(distance)
+        fitness = float(hit.sum()) / len(points)
+        rmse = float(np.sqrt(np.mean(distance[hit] ** 2))) if hit.any() else 0.0
+        return hit, index, fitness, rmse
+
+    hit, index, fitness, rmse = correspond(moved)
+    for _ in range(ICP_MAX_ITERATIONS):
+        update = _rigid_fit(moved[hit], target[index[hit]]) if hit.any() else np.eye(4)
+        transform = update @ transform
+        moved = moved @ update[:3, :3].T + update[:3, 3]
+        previous = (fitness, rmse)
+        hit, index, fitness, rmse = correspond(moved)
+        if abs(previous[0] - fitness) < 1e-6 and abs(previous[1] - rmse) < 1e-6:
+            break
+    return transform, fitness
+
+
+def _rigid_fit(source: np.ndarray, target: np.ndarray) -> np.ndarray:
+    """The rotation and translation taking `source` onto `target` in least squares (Umeyama, no scale)."""
+    mu_s, mu_t = source.mean(axis=0), target.mean(axis=0)
+    covariance = (target - mu_t).T @ (source - mu_s) / len(source)
+    u, _, vt = np.linalg.svd(covariance)
+    d = np.eye(3)
+    if np.linalg.det(u) * np.linalg.det(vt) < 0:
+        d[2, 2] = -1.0
+    out = np.eye(4)
+    out[:3, :3] = u @ d @ vt
+    out[:3, 3] = mu_t - out[:3, :3] @ mu_s
+    return out
 
 
 def _median_radius(points: np.ndarray) -> float:
@@ -167,7 +203,3 @@ def _subsample(points: np.ndarray, max_points: int, rng: np.random.RandomState) 
     if len(points) <= max_points:
         return points.astype(np.float64)
     return points[rng.choice(len(points), max_points, replace=False)].astype(np.float64)
-
-
-def _cloud(points: np.ndarray) -> o3d.geometry.PointCloud:
-    return o3d.geometry.PointCloud(o3d.utility.Vector3dVector(np.ascontiguousarray(points, dtype=np.float64)))
