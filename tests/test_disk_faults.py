@@ -58,10 +58,28 @@ def _leftovers(run_dir: Path) -> list[Path]:
     return [p for p in run_dir.rglob(".*") if ".tmp-" in p.name]
 
 
-def test_disk_full_during_stream_then_resume(tmp_path, mount_point, reference):
-    # Room for the decoded frames (~0.2 MB) but not for the stream's arrays (~0.3 MB a frame).
+def test_stream_refused_before_it_starts_when_its_outputs_cannot_fit(tmp_path, mount_point, reference):
+    # Room for the decoded frames (~0.2 MB) but not for the stream's arrays (~0.3 MB a frame): the stage is
+    # refused before its first frame, with what it needs and what is free.
     _mount(mount_point, "900k")
     job = write_job(tmp_path / "disk.toml", JOB)
+    result = cli_subprocess("run", str(job), "--root", str(mount_point))
+    assert result.returncode == 1, result.stderr
+    line = _one_line_error(result, "failed in stream", "the stream stage needs about", "GiB free")
+    run_dir = mount_point / "disk"
+    state = json.loads((run_dir / "state.json").read_text())
+    assert state["state"] == "failed" and state["stage"] == "stream" and "needs about" in state["error"], line
+    assert not (run_dir / "stream").exists() and (run_dir / "frames" / "frames.parquet").is_file()
+    _remount(mount_point, "size=64m")
+    resumed = cli_subprocess("resume", str(run_dir))
+    assert resumed.returncode == 0, resumed.stderr
+    assert_same_outputs(reference, run_dir)
+
+
+def test_disk_full_during_stream_then_resume(tmp_path, mount_point, reference):
+    # The check before the stage turned off: the disk fills up while the stream writes.
+    _mount(mount_point, "900k")
+    job = write_job(tmp_path / "disk.toml", {**JOB, "limits": {"check_disk": False}})
     result = cli_subprocess("run", str(job), "--root", str(mount_point))
     assert result.returncode == 1, result.stderr
     _one_line_error(result, "No space left on device", "failed in stream")

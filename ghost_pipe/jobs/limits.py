@@ -6,6 +6,7 @@
     stall_minutes = 30      # no event and no progress for this long: the stage is hung and is stopped
     memory_gb = 0           # resident memory of a stage's process; 0 = 90 % of this machine's RAM
     grace_s = 20            # SIGTERM, then SIGKILL after this many seconds
+    check_disk = true       # refuse a stage whose predicted outputs do not fit the free space (disk_space.py)
 
 The stream and decode stages have no time limit by default (their time grows with the video; the stall
 limit catches a hang); fuse, mesh and evaluate do, far above what they need on a long run. Limits are not
@@ -35,6 +36,7 @@ class LimitsParams:
     stall_minutes: float = 30.0
     memory_gb: float = 0.0
     grace_s: float = 20.0
+    check_disk: bool = True
 
     def validate(self) -> None:
         from ghost_pipe.stages.registry import STAGE_NAMES

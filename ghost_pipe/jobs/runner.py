@@ -29,8 +29,8 @@ from ghost_pipe.jobs.events import EventLog
 from ghost_pipe.jobs.executor import Executor, StageCall
 from ghost_pipe.jobs.lock import JobLock
 from ghost_pipe.jobs.spec import JobSpec, JobSpecError, check_budget
-from ghost_pipe.io.run_folder import (CANCEL_FILE, CHECKPOINT_RECORD, JOB_FILE, MANIFEST_DIR, TEMP_FOLDERS,
-                                      is_temporary, manifest_file)
+from ghost_pipe.io.run_folder import (CANCEL_FILE, CHECKPOINT_RECORD, FRAMES_TABLE, JOB_FILE, MANIFEST_DIR,
+                                      TEMP_FOLDERS, is_temporary, manifest_file)
 from ghost_pipe.jobs.stage_process import StageCrashed, StageRaised
 from ghost_pipe.jobs.state import cancel_requested, record_process_failure, write_state
 from ghost_pipe.stages.context import StageContext, StageError, StopRequested
@@ -318,6 +318,9 @@ class Runner:
                 write_state(self.run_dir, stage=stage)
                 self._emit("stage_start", stage=stage, reason=reason)
                 self.log(f"{stage}: running ({reason})")
+                shortfall = self._space_shortfall(stage)
+                if shortfall:
+                    raise StageError(shortfall)
                 t0 = time.time()
                 summary = self._run_stage(stage, ctx, keys[stage])
                 seconds = time.time() - t0
@@ -385,6 +388,21 @@ class Runner:
                     finished=time.time(), seconds=round(seconds, 3), failures=[], retry=None)
         self._emit("job_done" if final == "done" else "job_stopped", seconds=round(seconds, 3), until=self.until)
         return summaries
+
+    def _space_shortfall(self, stage: str) -> str | None:
+        """The disk-space check before `stage` (jobs/disk_space.py): None, or why it cannot fit."""
+        from ghost_pipe.jobs.disk_space import space_shortfall
+        if not self.spec.params("limits").check_disk:
+            return None
+        info = self.validate()
+        frames = info["frames_estimate"]
+        if stage != "decode":
+            try:
+                import pyarrow.parquet as pq
+                frames = pq.read_metadata(self.run_dir / FRAMES_TABLE).num_rows
+            except OSError:
+                pass
+        return space_shortfall(stage, self.spec, self.run_dir, info["height"], info["width"], frames)
 
     def _stage_params(self, stage: str) -> dict[str, Any]:
         """The job-file sections that are `stage`'s parameters, as the manifest records them."""
