@@ -38,7 +38,10 @@ from ghost_pipe.stages.context import StageContext, StageError, StopRequested
 
 POLL_S = 0.2
 PROGRESS_EVERY_S = 0.5
-PRELOAD = ["ghost_pipe.stages.registry", "ghost_pipe.jobs.executor"]
+# Imported once by the fork server, so a stage process starts with them loaded (open3d and the metrics take
+# ~0.7 s to import; none of them starts a thread at import, so forking after them is safe).
+PRELOAD = ["ghost_pipe.stages.registry", "ghost_pipe.jobs.executor", "ghost_pipe.stages.metrics", "open3d",
+           "pyarrow.dataset", "tqdm"]
 
 
 class StageCrashed(RuntimeError):
