@@ -254,9 +254,34 @@ def _log(message: str) -> None:
     click.echo(message, err=True)
 
 
-def _load(job_file: str):
+def _load(job_file: str, overrides: tuple[str, ...] = (), **decode: int | None):
+    """The job file with `--set` overrides and the decode shortcuts (--start, --end, ...) applied."""
     from ghost_pipe.jobs.spec import load_job
-    return load_job(job_file)
+    shortcuts = [f"decode.{key}={value}" for key, value in decode.items() if value is not None]
+    return load_job(job_file, tuple(shortcuts) + tuple(overrides))
+
+
+def _spec_options(func):
+    """--set SECTION.KEY=VALUE (repeatable) and the common decode settings as shortcuts."""
+    options = [
+        click.option("--set", "overrides", multiple=True, metavar="SECTION.KEY=VALUE",
+                     help="Override a job-file setting (typed and checked like the file); repeatable, "
+                          "e.g. --set stream.budget=40000 --set fuse.voxel_fraction=0.01."),
+        click.option("--start", type=click.IntRange(min=0), default=None, help="decode.start: first source frame."),
+        click.option("--end", type=click.IntRange(min=0), default=None, help="decode.end: one past the last source frame."),
+        click.option("--stride", type=click.IntRange(min=1), default=None, help="decode.stride: every N-th frame."),
+        click.option("--target-frames", type=click.IntRange(min=1), default=None,
+                     help="decode.target_frames: choose the stride for about this many frames."),
+        click.option("--max-frames", type=click.IntRange(min=1), default=None, help="decode.max_frames."),
+    ]
+    for option in reversed(options):
+        func = option(func)
+    return func
+
+
+def _spec_from(job_file: str, kwargs: dict):
+    keys = ("start", "end", "stride", "target_frames", "max_frames")
+    return _load(job_file, kwargs.pop("overrides", ()), **{k: kwargs.pop(k, None) for k in keys})
 
 
 def _print_summary(run_dir, summaries: dict) -> None:
@@ -285,15 +310,21 @@ def _print_summary(run_dir, summaries: dict) -> None:
               help="Re-run this stage (and so the later ones) even if it is up to date. Repeatable.")
 @click.option("--until", "until", default=None, metavar="STAGE", help="Stop after this stage.")
 @click.option("--progress/--no-progress", default=None, help="tqdm bars [default: only on a terminal].")
+@click.option("--dry-run", is_flag=True, help="Print the plan (`ghost-pipe plan`) and stop.")
+@_spec_options
 @_job_errors
-def run_cmd(job_file: str, root: str | None, force: tuple[str, ...], until: str | None, progress: bool | None) -> None:
+def run_cmd(job_file: str, root: str | None, force: tuple[str, ...], until: str | None, progress: bool | None,
+            dry_run: bool, **spec_options) -> None:
     """Run JOB_FILE (TOML) in the foreground: decode -> stream -> fuse -> mesh -> evaluate.
 
     Stages already done with the same inputs and parameters are skipped; an interrupted stream resumes from
     its last snapshot. Outputs go to ROOT/<job name>/.
     """
     from ghost_pipe.jobs.queue import run_job
-    spec = _load(job_file)
+    spec = _spec_from(job_file, spec_options)
+    if dry_run:
+        _print_plan(spec, root, force=force, until=until)
+        return
     run_dir, summaries = run_job(_root(root, spec), spec, show_progress=progress, log=_log,
                                  force=force, until=until)
     _print_summary(run_dir, summaries)
@@ -303,16 +334,49 @@ def run_cmd(job_file: str, root: str | None, force: tuple[str, ...], until: str 
 @click.argument("job_file", type=click.Path(dir_okay=False, path_type=str))
 @_root_option
 @_backend_options
+@click.option("--dry-run", is_flag=True, help="Print the plan (`ghost-pipe plan`) and queue nothing.")
+@_spec_options
 @_job_errors
-def submit_cmd(job_file: str, root: str | None, backend: str, address: str | None) -> None:
+def submit_cmd(job_file: str, root: str | None, backend: str, address: str | None, dry_run: bool,
+               **spec_options) -> None:
     """Validate JOB_FILE and queue it for `ghost-pipe worker` (of the same --backend). With --backend ray the
     cluster is first checked for the resources every stage asks for (a GPU for the stream stage)."""
     from ghost_pipe.jobs.executor import make_executor
     from ghost_pipe.jobs.queue import submit
-    spec = _load(job_file)
+    spec = _spec_from(job_file, spec_options)
+    if dry_run:
+        _print_plan(spec, root)
+        return
     with make_executor(backend, address=address) as executor:
         run_dir = submit(_root(root, spec), spec, executor=executor)
     click.echo(f"queued {run_dir.name} ({run_dir})" + (f" for the {backend} backend" if backend != "local" else ""))
+
+
+def _print_plan(spec, root: str | None, *, force=(), until: str | None = None, calibrate_steps: int = 3,
+                show_spec: bool = True) -> None:
+    from ghost_pipe.jobs.plan import format_plan, make_plan
+    run_dir = _root(root, spec) / spec.name
+    click.echo(format_plan(make_plan(run_dir, spec, force=force, until=until, calibrate_steps=calibrate_steps),
+                           show_spec=show_spec))
+
+
+@main.command("plan")
+@click.argument("job_file", type=click.Path(dir_okay=False, path_type=str))
+@_root_option
+@click.option("--force", "force", multiple=True, metavar="STAGE", help="As `run --force`.")
+@click.option("--until", "until", default=None, metavar="STAGE", help="As `run --until`.")
+@click.option("--calibrate", "calibrate_steps", type=click.IntRange(min=0), default=3, show_default=True,
+              help="Model steps on the first frames to measure the ETA (0: no ETA, no model loaded).")
+@click.option("--spec/--no-spec", "show_spec", default=True, help="Print the resolved job.toml after the plan.")
+@_spec_options
+@_job_errors
+def plan_cmd(job_file: str, root: str | None, force: tuple[str, ...], until: str | None, calibrate_steps: int,
+             show_spec: bool, **spec_options) -> None:
+    """What `run JOB_FILE` would do, without doing it: the stages that run or are kept and why (the
+    parameters that changed, old -> new), frames to decode, per-layer KV budgets, predicted KV memory
+    against the device's and the full cache's, disk to be written, and an ETA from a few measured steps."""
+    _print_plan(_spec_from(job_file, spec_options), root, force=force, until=until,
+                calibrate_steps=calibrate_steps, show_spec=show_spec)
 
 
 @main.command("worker")
@@ -526,9 +590,11 @@ def train_demo_model_cmd(ctx: click.Context, out_dir: str, preset: str, steps: i
               help="A real video instead of the synthetic room (no ground truth, so no metrics).")
 @click.option("--width", type=int, default=None, help="Model input width (multiple of 14) [126 on the built-in demo model, 518 with --checkpoint].")
 @click.option("--progress/--no-progress", default=None, help="tqdm bars [default: only on a terminal].")
+@click.option("--set", "overrides", multiple=True, metavar="SECTION.KEY=VALUE",
+              help="Override a setting of the demo's job (e.g. --set stream.policy=recent); repeatable.")
 @_job_errors
 def demo_cmd(out_dir: str, frames: int, checkpoint: str | None, video: str | None, width: int | None,
-             progress: bool | None) -> None:
+             progress: bool | None, overrides: tuple[str, ...]) -> None:
     """The whole pipeline on a synthetic room with ground truth: scene -> decode -> stream (GHOST) -> fuse ->
     mesh -> evaluate, then a summary. No downloads, no GPU; a few minutes on two cores."""
     from ghost_pipe.jobs.demo import run_demo
@@ -538,7 +604,7 @@ def demo_cmd(out_dir: str, frames: int, checkpoint: str | None, video: str | Non
     if checkpoint and not video:
         click.echo("note: --checkpoint without --video runs the official model on the synthetic room", err=True)
     result = run_demo(out_dir, frames=frames, checkpoint=checkpoint, video=video, width=width,
-                      show_progress=progress, log=_log)
+                      show_progress=progress, log=_log, overrides=overrides)
     click.echo("")
     for line in result.lines:
         click.echo(line)
@@ -578,13 +644,16 @@ def eval_cmd(run_dir: str, dataset: str | None, data_root: str | None, sequence:
                    "[default: $GHOST_PIPE_ROOT or ./outputs, then bench/<name>].")
 @click.option("--dry-run", is_flag=True, help="List the cells the matrix expands to, run nothing.")
 @click.option("--progress/--no-progress", default=None, help="tqdm bars [default: only on a terminal].")
+@click.option("--set", "overrides", multiple=True, metavar="SECTION.KEY=VALUE",
+              help="Override a setting of the matrix file (e.g. --set decode.max_frames=100); repeatable.")
 @_job_errors
-def bench_cmd(matrix_file: str, out_dir: str | None, dry_run: bool, progress: bool | None) -> None:
+def bench_cmd(matrix_file: str, out_dir: str | None, dry_run: bool, progress: bool | None,
+              overrides: tuple[str, ...]) -> None:
     """Run MATRIX_FILE's policies x budgets x sequences (one job per cell; cells already done are skipped)
     and write a results table laid out like the paper's: Acc / Comp / NC, KV GiB, frames/s."""
     from ghost_pipe.jobs.bench import default_out, describe, load_matrix, mean_table, run_bench
 
-    matrix = load_matrix(matrix_file)
+    matrix = load_matrix(matrix_file, overrides)
     if dry_run:
         for line in describe(matrix):
             click.echo(line)

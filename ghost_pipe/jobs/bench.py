@@ -49,7 +49,7 @@ from pathlib import Path
 from typing import Any
 
 from ghost_pipe.io.run_folder import METRICS_JSON, NAME_PATTERN
-from ghost_pipe.jobs.spec import (PARAMS, JobSpec, JobSpecError, check_budget, known_policies, parse,
+from ghost_pipe.jobs.spec import (PARAMS, JobSpec, JobSpecError, apply_overrides, check_budget, known_policies, parse,
                                  read_toml_with_includes)
 
 BENCH_KEYS = ("name", "description", "dataset", "root", "sequences", "budgets", "policies")
@@ -285,14 +285,18 @@ def _sequences(bench: dict, dataset: str, root: Path, origin: str) -> list[str]:
     return sequences
 
 
-def load_matrix(path: str | Path) -> Matrix:
-    """Read, validate and expand a matrix file into its cells (each a validated job spec). Nothing runs."""
+def load_matrix(path: str | Path, overrides: tuple[str, ...] = ()) -> Matrix:
+    """Read, validate and expand a matrix file into its cells (each a validated job spec). Nothing runs.
+    `overrides`: `--set SECTION.KEY=VALUE` applied to the file's tables (bench or job sections) first."""
     from ghost_pipe.datasets.registry import DATASET_KINDS
     from ghost_pipe.model import get_config
 
     path = Path(path).resolve()
     origin = str(path)
     data = _expand(read_toml_with_includes(path, MatrixError, "matrix file"), "", origin)
+    if overrides:
+        data = apply_overrides(data, overrides)
+        origin = f"{origin} with --set {' --set '.join(overrides)}"
     for section in data:
         if section not in ("bench", "methods", *JOB_SECTIONS):
             hint = " (set per cell from [bench] and [methods])" if section in ("job", "input") else ""

@@ -65,7 +65,7 @@ def demo_job(out: Path, frames: int, checkpoint: Path | None, video: Path | None
 
 def run_demo(out: str | Path, frames: int = DEMO_FRAMES, checkpoint: str | Path | None = None,
              video: str | Path | None = None, width: int | None = None, show_progress: bool | None = None,
-             log: Callable[[str], None] | None = None) -> DemoResult:
+             log: Callable[[str], None] | None = None, overrides: tuple[str, ...] = ()) -> DemoResult:
     out = Path(out).resolve()
     out.mkdir(parents=True, exist_ok=True)
     checkpoint = Path(checkpoint).resolve() if checkpoint else None
@@ -85,7 +85,7 @@ def run_demo(out: str | Path, frames: int = DEMO_FRAMES, checkpoint: str | Path 
     job_file = out / "demo.toml"
     job_file.write_text("# Written by `ghost-pipe demo`; re-run with `ghost-pipe run " + str(job_file)
                         + " --root " + str(out) + "`\n" + dumps(spec_dict))
-    spec = load_job(job_file)
+    spec = load_job(job_file, overrides)          # --set: recorded in the run folder's job.toml
     start = time.perf_counter()
     run_dir, summaries = run_job(out, spec, show_progress=show_progress, log=log)
     wall = time.perf_counter() - start

@@ -36,6 +36,7 @@ from ghost_pipe.jobs.state import cancel_requested, record_process_failure, writ
 from ghost_pipe.stages.context import StageContext, StageError, StopRequested
 from ghost_pipe.stages.registry import STAGE_NAMES, STAGES
 
+FORCED = "forced (--force)"
 HASH_LIMIT = 16 << 20   # outputs up to this size get a SHA-256 in the manifest (bigger: size only)
 
 
@@ -180,7 +181,7 @@ class Runner:
         except (OSError, ValueError):
             return False
 
-    def _checkpoint_sha256(self) -> str | None:
+    def _checkpoint_sha256(self, record: bool = True) -> str | None:
         """SHA-256 of the weights the stream stage loads: the job's checkpoint, or the preset's shipped weights
         (so a new built-in model re-runs the stream of an old run folder); None for random weights."""
         from ghost_pipe.model.builtin import builtin_weights
@@ -200,23 +201,32 @@ class Runner:
         except (OSError, ValueError, KeyError):
             pass
         digest = sha256_file(path)   # seconds for a 5 GB checkpoint, once per checkpoint file
-        cache_file.parent.mkdir(exist_ok=True)
-        write_json_atomic(cache_file, {**ident, "sha256": digest})
+        if record:
+            cache_file.parent.mkdir(exist_ok=True)
+            write_json_atomic(cache_file, {**ident, "sha256": digest})
         return digest
 
-    def stage_keys(self) -> dict[str, str]:
+    def stage_identity(self, record: bool = True) -> dict[str, dict[str, Any]]:
+        """What identifies a stage's inputs beyond its parameters: decode, the input file or folder; stream,
+        the model (weights by SHA-256, device). Recorded in the manifest, so `plan` can say what changed."""
         d = self.spec.data
-        keys: dict[str, str] = {}
-        keys["decode"] = sha256_json({"stage": "decode", "v": STAGES["decode"].version, "params": d["decode"],
-                                      "input": {"path": d["input"]["path"], "kind": d["input"]["kind"],
-                                                "fingerprint": input_fingerprint(self.spec.input_path)}})
         model = {"preset": d["model"]["preset"], "predictor": d["model"]["predictor"],
                  "seed": d["model"]["seed"] if not d["model"]["checkpoint"] else None,
-                 "checkpoint_sha256": self._checkpoint_sha256(),
+                 "checkpoint_sha256": self._checkpoint_sha256(record),
                  # Numerics differ between devices: a resume on another device starts the stream over.
                  "device": self.executor.stream_device(self.spec)}
+        return {"decode": {"path": d["input"]["path"], "kind": d["input"]["kind"],
+                           "fingerprint": input_fingerprint(self.spec.input_path)},
+                "stream": model}
+
+    def stage_keys(self, record: bool = True) -> dict[str, str]:
+        d = self.spec.data
+        ident = self.stage_identity(record)
+        keys: dict[str, str] = {}
+        keys["decode"] = sha256_json({"stage": "decode", "v": STAGES["decode"].version, "params": d["decode"],
+                                      "input": ident["decode"]})
         keys["stream"] = sha256_json({"stage": "stream", "v": STAGES["stream"].version, "up": keys["decode"],
-                                      "model": model, "params": d["stream"]})
+                                      "model": ident["stream"], "params": d["stream"]})
         previous = keys["stream"]
         # Every later stage: its own parameters and the key before it (a change re-runs it and what follows).
         for stage in STAGE_NAMES[2:]:
@@ -247,6 +257,37 @@ class Runner:
             if not path.is_file() or path.stat().st_size != entry["size"]:
                 return False, f"output {rel} is missing or changed"
         return True, "up to date"
+
+    def plan(self, record: bool = True) -> list[dict[str, Any]]:
+        """What `run` will do with each stage, in order: `action` run | skip | after-until, `reason`, and for
+        a re-run the `changes` that cause it ([key, old, new], from the manifest's recorded parameters and
+        identity against the spec's), or the stage before it that re-runs."""
+        from ghost_pipe.jobs.changes import stage_changes
+        keys = self.stage_keys(record)
+        ident = self.stage_identity(record)
+        last = STAGE_NAMES.index(self.until) if self.until else len(STAGE_NAMES) - 1
+        out, upstream = [], None
+        for i, stage in enumerate(STAGE_NAMES):
+            if i > last:
+                out.append({"stage": stage, "action": "after-until", "reason": f"after --until {self.until}",
+                            "changes": []})
+                continue
+            done, reason = self.is_done(stage, keys[stage])
+            manifest = self.read_manifest(stage) or {}
+            changes: list = []
+            if done and stage in self.force:
+                done, reason = False, FORCED
+            elif not done and manifest:
+                changes = stage_changes(manifest, self._stage_params(stage), ident.get(stage, {}),
+                                        STAGES[stage].version)
+                if changes:
+                    reason = "changed: " + "; ".join(f"{k} {old!r} -> {new!r}" for k, old, new in changes)
+                elif upstream and manifest.get("key") != keys[stage]:
+                    reason = f"the {upstream} stage before it re-runs"
+            if not done:
+                upstream = upstream or stage
+            out.append({"stage": stage, "action": "skip" if done else "run", "reason": reason, "changes": changes})
+        return out
 
     # ---- running -----------------------------------------------------------------------------------------
     def _emit(self, event: str, **fields: Any) -> None:
@@ -303,18 +344,20 @@ class Runner:
             self.validate()
             self.executor.check(self.spec)
             keys = self.stage_keys()
-            self._emit("job_start", input=str(self.spec.input_path), keys={k: v[:12] for k, v in keys.items()})
+            identity = self.stage_identity()
+            steps = [step for step in self.plan() if step["action"] != "after-until"]
+            # The plan, with the parameters that make each stage re-run, is the run's first record.
+            self._emit("job_start", input=str(self.spec.input_path), keys={k: v[:12] for k, v in keys.items()},
+                       plan=[{k: step[k] for k in ("stage", "action", "reason")} for step in steps])
             ctx = self._context()
-            last = STAGE_NAMES.index(self.until) if self.until else len(STAGE_NAMES) - 1
-            for stage in STAGE_NAMES[: last + 1]:
-                done, reason = self.is_done(stage, keys[stage])
-                if done and stage not in self.force:
+            for step in steps:
+                stage, reason = step["stage"], step["reason"]
+                if step["action"] == "skip":
                     self._emit("stage_skip", stage=stage, reason=reason)
                     self.log(f"{stage}: up to date, skipped")
                     summaries[stage] = (self.read_manifest(stage) or {}).get("summary")
                     continue
-                reason = "forced" if done else reason
-                self._invalidate_from(stage, include_self=reason == "forced")
+                self._invalidate_from(stage, include_self=reason == FORCED)
                 write_state(self.run_dir, stage=stage)
                 self._emit("stage_start", stage=stage, reason=reason)
                 self.log(f"{stage}: running ({reason})")
@@ -325,7 +368,7 @@ class Runner:
                 summary = self._run_stage(stage, ctx, keys[stage])
                 seconds = time.time() - t0
                 manifest = {"stage": stage, "key": keys[stage], "version": STAGES[stage].version,
-                            "params": self._stage_params(stage),
+                            "params": self._stage_params(stage), "identity": identity.get(stage, {}),
                             "summary": summary, "seconds": round(seconds, 3), "finished": time.time(),
                             "outputs": _list_outputs(self.run_dir, STAGES[stage].checked_outputs)}
                 (self.run_dir / MANIFEST_DIR).mkdir(exist_ok=True)

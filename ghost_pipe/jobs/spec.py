@@ -176,10 +176,46 @@ def parse(data: dict, origin: str, base_dir: Path, default_name: str = "") -> Jo
     return spec
 
 
-def load_job(path: str | Path) -> JobSpec:
-    """Read, merge includes, validate and resolve a job file."""
+def parse_override(text: str) -> tuple[list[str], Any]:
+    """`section.key=value` (or `section.table.key=value`) -> (path, value). The value is read as a TOML value
+    (`3`, `0.5`, `true`, `"x"`, `[1, 2]`, `{ a = 1 }`); anything that is not one is taken as a plain string,
+    so `--set stream.policy=ghost` needs no quotes."""
+    key, sep, raw = text.partition("=")
+    path = [part.strip() for part in key.split(".")]
+    if not sep or len(path) < 2 or not all(path):
+        raise JobSpecError(f"--set {text}: expected SECTION.KEY=VALUE (e.g. stream.budget=40000)")
+    raw = raw.strip()
+    try:
+        value = tomllib.loads(f"v = {raw}")["v"]
+    except tomllib.TOMLDecodeError:
+        value = raw
+    return path, value
+
+
+def apply_overrides(data: dict, overrides: list[str] | tuple[str, ...]) -> dict:
+    """`data` with each `--set` override applied in order (checked with the file by `parse`)."""
+    out = merge_tables({}, data)
+    for text in overrides:
+        path, value = parse_override(text)
+        table = out
+        for part in path[:-1]:
+            nxt = table.setdefault(part, {})
+            if not isinstance(nxt, dict):
+                raise JobSpecError(f"--set {text}: {'.'.join(path[:-1])} is not a table")
+            table = nxt
+        table[path[-1]] = value
+    return out
+
+
+def load_job(path: str | Path, overrides: list[str] | tuple[str, ...] = ()) -> JobSpec:
+    """Read, merge includes, apply `--set` overrides, validate and resolve a job file."""
     path = Path(path).resolve()
-    return parse(read_toml_with_includes(path), str(path), path.parent, default_name=path.stem)
+    data = read_toml_with_includes(path)
+    origin = str(path)
+    if overrides:
+        data = apply_overrides(data, overrides)
+        origin = f"{path} with --set {' --set '.join(overrides)}"
+    return parse(data, origin, path.parent, default_name=path.stem)
 
 
 def check_budget(spec: JobSpec, height: int, width: int) -> None:

@@ -1,0 +1,149 @@
+"""`ghost-pipe plan` (and `run --dry-run`, `submit --dry-run`): what a job will do, before an overnight run.
+
+For a job file and its run folder: which stages run and which are kept, and for each re-run the parameters
+that changed (old -> new) or the stage before it that re-runs; the frames to decode; the per-layer KV
+budgets; the predicted peak KV memory against the device's memory and against the full cache; the disk the
+run will write against the free space; and an ETA from a few measured model steps on the first frames.
+Nothing is written: not the run folder, not the checkpoint's hash record.
+"""
+
+from __future__ import annotations
+
+import shutil
+import time
+from pathlib import Path
+from typing import Any
+
+from ghost_pipe.io.run_folder import JOB_FILE
+from ghost_pipe.jobs.disk_space import kv_bytes_at_end, predicted_bytes
+from ghost_pipe.jobs.limits import physical_memory_bytes
+from ghost_pipe.jobs.runner import Runner
+from ghost_pipe.jobs.spec import JobSpec
+
+MIB = 2**20
+
+
+def layer_budgets(spec: JobSpec, height: int, width: int) -> list[int] | None:
+    """The eviction policy's per-layer budgets for frames of height x width (None: the full cache)."""
+    s = spec.data["stream"]
+    if s["policy"] == "full":
+        return None
+    from ghost_pipe.eviction import make_policy
+    from ghost_pipe.model import get_config
+    cfg = get_config(spec.data["model"]["preset"])
+    policy = make_policy(s["policy"], s["budget"], cfg.depth, s["allocation"] or None, **dict(s["policy_params"]))
+    policy.set_tokens_per_frame(cfg.tokens_per_frame(height, width))
+    return list(policy.budgets)
+
+
+def device_memory(device: str) -> tuple[str, int | None]:
+    """(what, bytes) of the memory the KV cache lives in on `device`."""
+    if device.startswith("cuda"):
+        import torch
+        props = torch.cuda.get_device_properties(torch.device(device))
+        return f"{props.name} memory", int(props.total_memory)
+    return "RAM", physical_memory_bytes()
+
+
+def calibrate(spec: JobSpec, steps: int) -> dict[str, Any] | None:
+    """Seconds per frame of the job's model on its device, from `steps` steps on the input's first frames
+    (the first step, with its one-off costs, not counted)."""
+    if steps < 2 or spec.data["model"]["predictor"] == "oracle":
+        return None
+    from ghost_pipe.stages.decode import iter_selected, open_source, preprocess
+    from ghost_pipe.stages.stream import load_model, new_state
+    model = load_model(spec.params("model"))
+    source, _ = open_source(spec.input_path, spec.input_kind)
+    frames = []
+    for frame in iter_selected(source, spec.params("decode")):
+        frames.append(preprocess(frame, spec.params("decode")))
+        if len(frames) == steps:
+            break
+    state = new_state(model, spec.params("stream"), tuple(frames[0].shape[1:]))
+    times = []
+    for image in frames:
+        t0 = time.perf_counter()
+        model.step(image.to(model.device), state)
+        if str(model.device).startswith("cuda"):
+            import torch
+            torch.cuda.synchronize()
+        times.append(time.perf_counter() - t0)
+    if len(times) < 2:
+        return None
+    per_frame = sum(times[1:]) / len(times[1:])
+    return {"steps": len(times), "seconds_per_frame": per_frame, "device": str(model.device)}
+
+
+def make_plan(run_dir: Path, spec: JobSpec, *, force=(), until: str | None = None,
+              calibrate_steps: int = 3) -> dict[str, Any]:
+    runner = Runner(run_dir, spec, force=force, until=until)
+    info = runner.validate()
+    height, width, frames = info["height"], info["width"], info["frames_estimate"]
+    exists = (run_dir / JOB_FILE).is_file()
+    stages = runner.plan(record=False)
+    device = runner.executor.stream_device(spec)
+    what, memory = device_memory(device)
+    kv_peak = kv_bytes_at_end(spec, height, width, frames)
+    full = JobSpec({**spec.data, "stream": {**spec.data["stream"], "policy": "full"}}, spec.origin)
+    kv_full = kv_bytes_at_end(full, height, width, frames)
+    running = {s["stage"] for s in stages if s["action"] == "run"}
+    disk = {stage: predicted_bytes(stage, spec, height, width, frames) for stage in ("decode", "stream")
+            if stage in running}
+    existing = run_dir.resolve()
+    while not existing.exists() and existing != existing.parent:
+        existing = existing.parent                     # the file system the run folder will be made on
+    try:
+        free = shutil.disk_usage(existing).free
+    except OSError:
+        free = None
+    timing = calibrate(spec, calibrate_steps) if "stream" in running else None
+    return {"job": spec.name, "run_dir": str(run_dir), "exists": exists, "input": str(spec.input_path),
+            "kind": info["kind"], "frames": frames, "height": height, "width": width, "stages": stages,
+            "policy": spec.data["stream"]["policy"], "budget": spec.data["stream"]["budget"],
+            "layer_budgets": layer_budgets(spec, height, width), "device": device, "memory_what": what,
+            "memory_bytes": memory, "kv_peak_bytes": kv_peak, "kv_full_bytes": kv_full,
+            "disk_bytes": disk, "disk_free_bytes": free,
+            "calibration": timing, "eta_s": timing["seconds_per_frame"] * frames if timing else None,
+            "spec_toml": spec.to_toml()}
+
+
+def _mib(n: int | None) -> str:
+    return "?" if n is None else f"{n / MIB:,.1f} MiB" if n < 10 * 2**30 else f"{n / 2**30:,.2f} GiB"
+
+
+def format_plan(plan: dict[str, Any], show_spec: bool = True) -> str:
+    lines = [f"job {plan['job']}: {plan['run_dir']} ({'existing run folder' if plan['exists'] else 'new'})",
+             f"input {plan['input']} ({plan['kind']}): {plan['frames']} frames to decode at "
+             f"{plan['width']}x{plan['height']}", "stages:"]
+    for s in plan["stages"]:
+        lines.append(f"  {s['stage']:<9} {s['action']:<11} {s['reason']}")
+    if plan["layer_budgets"] is None:
+        lines.append("KV cache: policy full (no eviction): grows with every frame")
+    else:
+        b = plan["layer_budgets"]
+        lines.append(f"KV cache: policy {plan['policy']}, budget {plan['budget']:,} positions over {len(b)} "
+                     f"layers: per layer {', '.join(str(x) for x in b)}")
+    share = (f", {plan['kv_peak_bytes'] / plan['memory_bytes']:.1%} of its {_mib(plan['memory_bytes'])} "
+             f"{plan['memory_what']}") if plan["memory_bytes"] else ""
+    lines.append(f"KV memory: peak about {_mib(plan['kv_peak_bytes'])} on {plan['device']}{share}; the full "
+                 f"cache would reach {_mib(plan['kv_full_bytes'])} after {plan['frames']} frames")
+    if plan["disk_bytes"]:
+        parts = ", ".join(f"{stage} about {_mib(n)}" for stage, n in plan["disk_bytes"].items())
+        lines.append(f"disk: {parts}; {_mib(plan['disk_free_bytes'])} free")
+    c = plan["calibration"]
+    if c:
+        lines.append(f"ETA: stream about {_duration(plan['eta_s'])} ({c['seconds_per_frame']:.3f} s a frame, "
+                     f"measured over {c['steps'] - 1} steps on {c['device']}; a full cache slows as it grows)")
+    if show_spec:
+        lines += ["", "resolved job.toml:", plan["spec_toml"].rstrip()]
+    return "\n".join(lines)
+
+
+def _duration(seconds: float | None) -> str:
+    if seconds is None:
+        return "?"
+    if seconds < 120:
+        return f"{seconds:.0f} s"
+    if seconds < 7200:
+        return f"{seconds / 60:.0f} min"
+    return f"{seconds / 3600:.1f} h"

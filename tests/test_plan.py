@@ -1,0 +1,98 @@
+"""`ghost-pipe plan`, `--dry-run` and `--set`: what a run will do and why, before it does anything."""
+
+from __future__ import annotations
+
+import json
+import tomllib
+from pathlib import Path
+
+from ghost_pipe.jobs.events import read_events
+from ghost_pipe.model import get_config
+from tests.pipeline_support import BUILDING, cli, job_dict, write_job
+
+JOB = job_dict("plan", BUILDING, decode={"max_frames": 5})
+
+
+def _tree(folder: Path) -> dict[str, tuple[int, int]]:
+    return {str(p.relative_to(folder)): (p.stat().st_size, p.stat().st_mtime_ns)
+            for p in sorted(folder.rglob("*")) if p.is_file()}
+
+
+def _stage_lines(output: str) -> dict[str, tuple[str, str]]:
+    out = {}
+    for line in output.splitlines():
+        parts = line.split(None, 2)
+        if line.startswith("  ") and len(parts) == 3 and parts[0] in ("decode", "stream", "fuse", "mesh", "evaluate"):
+            out[parts[0]] = (parts[1], parts[2])
+    return out
+
+
+def test_plan_names_the_changed_parameter_and_writes_nothing(tmp_path):
+    job = write_job(tmp_path / "plan.toml", JOB)
+    root = tmp_path / "out"
+    assert cli("run", str(job), "--root", str(root)).exit_code == 0
+    before = _tree(root)
+    result = cli("plan", str(job), "--root", str(root), "--calibrate", "0", "--no-spec",
+                 "--set", "fuse.voxel_fraction=0.01")
+    assert result.exit_code == 0, result.output
+    stages = _stage_lines(result.output)
+    assert stages["decode"] == ("skip", "up to date") and stages["stream"] == ("skip", "up to date")
+    assert stages["fuse"] == ("run", "changed: fuse.voxel_fraction 0.00390625 -> 0.01")
+    assert stages["mesh"] == stages["evaluate"] == ("run", "the fuse stage before it re-runs")
+    assert _tree(root) == before, "plan wrote into the run folder"
+    # The run with the same override: the job.toml records it and events.jsonl the same reasons.
+    assert cli("run", str(job), "--root", str(root), "--set", "fuse.voxel_fraction=0.01").exit_code == 0
+    assert tomllib.loads((root / "plan" / "job.toml").read_text())["fuse"]["voxel_fraction"] == 0.01
+    start = [e for e in read_events(root / "plan") if e["event"] == "job_start"][-1]
+    reasons = {s["stage"]: (s["action"], s["reason"]) for s in start["plan"]}
+    assert reasons["fuse"] == stages["fuse"] and reasons["stream"] == ("skip", "up to date")
+    starts = [e["stage"] for e in read_events(root / "plan") if e["event"] == "stage_start"]
+    assert starts[-3:] == ["fuse", "mesh", "evaluate"] and starts.count("stream") == 1
+
+
+def test_plan_of_a_new_eviction_run_budgets_memory_and_eta(tmp_path):
+    job = write_job(tmp_path / "plan.toml", {**JOB, "stream": {"policy": "ghost", "budget": 3000}})
+    result = cli("plan", str(job), "--root", str(tmp_path / "out"), "--calibrate", "3", "--no-spec")
+    assert result.exit_code == 0, result.output
+    assert not (tmp_path / "out").exists()
+    stages = _stage_lines(result.output)
+    assert all(action == "run" for action, _ in stages.values())
+    cfg = get_config("tiny")
+    line = next(l for l in result.output.splitlines() if l.startswith("KV cache:"))
+    per_layer = [int(x) for x in line.split("per layer ")[1].split(", ")]
+    assert len(per_layer) == cfg.depth and sum(per_layer) == 3000      # uniform split, remainder included
+    memory = next(l for l in result.output.splitlines() if l.startswith("KV memory:"))
+    kv = 3000 * 2 * cfg.embed_dim * 4                                   # K and V, float32
+    full = 5 * cfg.tokens_per_frame(98, 126) * cfg.depth * 2 * cfg.embed_dim * 4
+    assert f"{kv / 2**20:,.1f} MiB" in memory and f"{full / 2**20:,.1f} MiB after 5 frames" in memory
+    assert "ETA: stream about" in result.output and "measured over 2 steps" in result.output
+    assert "5 frames to decode at 126x98" in result.output
+
+
+def test_set_is_typed_and_checked_before_any_work(tmp_path):
+    job = write_job(tmp_path / "plan.toml", JOB)
+    root = tmp_path / "out"
+    for args, needle in ((["--set", "stream.budget=abc"], "[stream] budget must be an integer, got 'abc'"),
+                         (["--set", "stream.budgets=1"], "unknown key [stream] budgets"),
+                         (["--set", "budget"], "expected SECTION.KEY=VALUE"),
+                         (["--set", "stream.policy=lru", "--set", "stream.budget=10"], "policy 'lru' is unknown")):
+        result = cli("run", str(job), "--root", str(root), *args)
+        assert result.exit_code == 2, result.output
+        last = result.output.strip().splitlines()[-1]
+        assert last.startswith("Error: ") and needle in last and "--set" in last, last
+        assert not root.exists()
+    result = cli("run", str(job), "--root", str(root), "--max-frames", "3", "--set", "stream.policy=recent",
+                 "--set", "stream.budget=2000", "--until", "stream")
+    assert result.exit_code == 0, result.output
+    spec = tomllib.loads((root / "plan" / "job.toml").read_text())
+    assert spec["decode"]["max_frames"] == 3 and spec["stream"]["policy"] == "recent"
+    assert json.loads((root / "plan" / "manifests" / "stream.json").read_text())["summary"]["frames"] == 3
+
+
+def test_dry_run_prints_the_plan_and_runs_nothing(tmp_path):
+    job = write_job(tmp_path / "plan.toml", JOB)
+    for command in ("run", "submit"):
+        result = cli(command, str(job), "--root", str(tmp_path / "out"), "--dry-run")
+        assert result.exit_code == 0, result.output
+        assert "stages:" in result.output and "resolved job.toml:" in result.output
+        assert not (tmp_path / "out").exists()
