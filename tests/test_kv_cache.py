@@ -72,3 +72,32 @@ def test_append_grows_without_losing_data_and_keep_compacts():
     assert cache.token_index.tolist() == [0, 1, 2, 1, 2]
     cache.append(torch.ones(1, 2, 1, 4), torch.ones(1, 2, 1, 4), frame_index=5)
     assert cache.length == 6 and cache.frame_index[-1] == 5
+
+
+def test_full_cache_allocates_at_most_one_block_over_what_it_holds(tiny_model):
+    """600 frames through the full cache: after every step each store's capacity is at least what it holds
+    and at most one block (GROWTH_FRAMES frames' positions) more; growths happen once per block, not per frame,
+    and the state's allocated bytes are the capacities' K and V bytes."""
+    from ghost_pipe.model.kv_cache import GROWTH_FRAMES
+    state = tiny_model.new_state()
+    frames = random_frames(600, height=28, width=28, seed=3)
+    per_frame = tiny_model.cfg.tokens_per_frame(28, 28)
+    growths = 0
+    last_capacity = 0
+    with torch.inference_mode():
+        for t in range(len(frames)):
+            tiny_model.step(frames[t], state)
+            for layer in state.cache.layers:
+                assert layer.length == (t + 1) * per_frame
+                assert layer.length <= layer.capacity <= layer.length + GROWTH_FRAMES * per_frame
+            capacity = state.cache.layers[0].capacity
+            growths += capacity != last_capacity
+            last_capacity = capacity
+            used, alloc = state.kv_bytes(), state.kv_alloc_bytes()
+            assert used <= alloc
+    element = state.cache.layers[0].keys.element_size()
+    expected = sum(2 * layer.capacity * layer.num_heads * layer.head_dim * element
+                   for store in (state.cache, state.camera_cache) for layer in store.layers)
+    assert state.kv_alloc_bytes() == expected
+    # Each growth makes room for the frame that needed it and GROWTH_FRAMES more: one every 17 frames.
+    assert growths == -(-600 // (GROWTH_FRAMES + 1))

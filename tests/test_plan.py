@@ -96,3 +96,20 @@ def test_dry_run_prints_the_plan_and_runs_nothing(tmp_path):
         assert result.exit_code == 0, result.output
         assert "stages:" in result.output and "resolved job.toml:" in result.output
         assert not (tmp_path / "out").exists()
+
+
+def test_full_cache_that_cannot_fit_is_refused_before_the_stream_with_a_budget_that_fits(tmp_path):
+    """[limits] memory_gb bounds a stage process on a CPU; the full cache of 5 tiny frames needs about
+    0.45 MiB of KV, more than half of a 0.5 MiB limit: refused before the first frame, naming a budget."""
+    from ghost_pipe.jobs.disk_space import kv_bytes_at_end
+    from ghost_pipe.jobs.spec import load_job
+    job = write_job(tmp_path / "plan.toml", {**JOB, "limits": {"memory_gb": 0.5 / 1024, "isolate": False}})
+    spec = load_job(job)
+    need = kv_bytes_at_end(spec, 98, 126, 5)
+    assert need > 0.25 * 2**20
+    result = cli("run", str(job), "--root", str(tmp_path / "out"))
+    assert result.exit_code == 1, result.output
+    line = result.output.strip().splitlines()[-1]
+    fits = int(0.25 * 2**20 // (2 * get_config("tiny").embed_dim * 4))
+    assert "failed in stream" in line and 'policy "full" would hold' in line and f"budget <= {fits:,}" in line, line
+    assert not (tmp_path / "out" / "plan" / "stream").exists()

@@ -83,6 +83,7 @@ STREAM_SCHEMA = pa.schema([
     pa.field("points_conf_p10", _F32, nullable=False),
     pa.field("points_conf_p90", _F32, nullable=False),
     pa.field("kv_bytes", pa.int64(), nullable=False),              # all KV held after this step (camera head incl.)
+    pa.field("kv_alloc_bytes", pa.int64(), nullable=False),        # KV allocated (held + spare capacity), all caches
     pa.field("kv_tokens", pa.int64(), nullable=False),             # positions held by the global layers; -1 unknown
     pa.field("camera_kv_bytes", pa.int64(), nullable=False),       # of kv_bytes: the camera head's trunk cache
     pa.field("kv_layer_tokens", pa.list_(pa.int64()), nullable=False),  # positions held by each global layer

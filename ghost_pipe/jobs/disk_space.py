@@ -31,17 +31,44 @@ def folder_bytes(path: Path) -> int:
     return sum(f.stat().st_size for f in path.rglob("*") if f.is_file())
 
 
-def kv_bytes_at_end(spec, height: int, width: int, frames: int) -> int:
+def kv_bytes_per_position(spec, element_size: int = 4) -> int:
+    """K and V of one cached position of one layer (float32 by default)."""
+    from ghost_pipe.model import get_config
+    return 2 * get_config(spec.data["model"]["preset"]).embed_dim * element_size
+
+
+def kv_bytes_at_end(spec, height: int, width: int, frames: int, element_size: int = 4) -> int:
     """Bytes of the global layers' KV cache after `frames` frames (what one snapshot holds, roughly)."""
     from ghost_pipe.model import get_config
     cfg = get_config(spec.data["model"]["preset"])
     stream = spec.data["stream"]
-    per_token = 2 * cfg.embed_dim * 4                      # K and V, float32, one layer
+    per_token = kv_bytes_per_position(spec, element_size)
     if stream["policy"] == "full":
         tokens = frames * cfg.tokens_per_frame(height, width) * cfg.depth
     else:
         tokens = stream["budget"]
     return int(tokens * per_token)
+
+
+def full_cache_shortfall(spec, height: int, width: int, frames: int, memory_bytes: int | None,
+                         where: str, element_size: int = 4) -> str | None:
+    """For the `full` policy: None when the whole run's cache fits half of `memory_bytes` (the rest is the
+    model and its activations); else a message with the frame it would run out at and a budget that fits."""
+    if spec.data["stream"]["policy"] != "full" or not memory_bytes:
+        return None
+    need = kv_bytes_at_end(spec, height, width, frames, element_size)
+    room = memory_bytes // 2
+    if need <= room:
+        return None
+    from ghost_pipe.model import get_config
+    cfg = get_config(spec.data["model"]["preset"])
+    per_frame = max(1, need // max(frames, 1))
+    fits = int(room // kv_bytes_per_position(spec, element_size))
+    gib = 2**30
+    return (f"[stream] policy \"full\" would hold {need / gib:.2f} GiB of KV cache after {frames} frames at "
+            f"{width}x{height}, more than half of the {memory_bytes / gib:.2f} GiB of {where} (it would run out "
+            f"near frame {room // per_frame}); bound it: policy = \"ghost\" with budget <= {fits:,} positions "
+            f"over its {cfg.depth} layers fits, or stream fewer frames")
 
 
 def predicted_bytes(stage: str, spec, height: int, width: int, frames: int) -> int:

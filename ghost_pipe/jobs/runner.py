@@ -433,9 +433,10 @@ class Runner:
         return summaries
 
     def _space_shortfall(self, stage: str) -> str | None:
-        """The disk-space check before `stage` (jobs/disk_space.py): None, or why it cannot fit."""
+        """The checks before `stage`: the full cache against the memory it will live in (stream), the
+        predicted outputs against the free disk (jobs/disk_space.py). None, or why it cannot fit."""
         from ghost_pipe.jobs.disk_space import space_shortfall
-        if not self.spec.params("limits").check_disk:
+        if stage not in ("decode", "stream"):
             return None
         info = self.validate()
         frames = info["frames_estimate"]
@@ -445,7 +446,27 @@ class Runner:
                 frames = pq.read_metadata(self.run_dir / FRAMES_TABLE).num_rows
             except OSError:
                 pass
+        if stage == "stream":
+            memory = self._memory_shortfall(info["height"], info["width"], frames)
+            if memory:
+                return memory
+        if not self.spec.params("limits").check_disk:
+            return None
         return space_shortfall(stage, self.spec, self.run_dir, info["height"], info["width"], frames)
+
+    def _memory_shortfall(self, height: int, width: int, frames: int) -> str | None:
+        """The full cache's predicted size against the memory it lives in: the GPU's, or on a CPU the stage
+        process's memory limit ([limits] memory_gb, by default 90 % of RAM)."""
+        from ghost_pipe.jobs.disk_space import full_cache_shortfall
+        device = self.executor.stream_device(self.spec)
+        if device.startswith("cuda"):
+            import torch
+            props = torch.cuda.get_device_properties(torch.device(device))
+            return full_cache_shortfall(self.spec, height, width, frames, int(props.total_memory),
+                                        f"{props.name} memory", element_size=2)   # K, V under bf16/fp16 autocast
+        limit = self.spec.params("limits").memory_limit_gb()
+        return full_cache_shortfall(self.spec, height, width, frames, int(limit * 2**30) if limit else None,
+                                    "memory a stage may use ([limits] memory_gb)")
 
     def _stage_params(self, stage: str) -> dict[str, Any]:
         """The job-file sections that are `stage`'s parameters, as the manifest records them."""

@@ -2,7 +2,10 @@
 
 Keys are stored after k-norm and RoPE, once, when they are made (the official code re-normalises, re-rotates
 and re-concatenates the whole cache every step; MODEL.md s.2 shows the two are equal). Buffers are
-preallocated (at the budget when there is one) and grow geometrically otherwise, so an
+preallocated (at the budget when there is one), and without one grow by a fixed block of GROWTH_FRAMES appends'
+positions, so what is allocated never exceeds what is held by more than one block (doubling would reserve up
+to twice the cache: out of memory near frame 513 at 518x392 on an 80 GB GPU). A growth copies the layer once;
+attention reads the whole cache every frame anyway, so the copies cost 1/GROWTH_FRAMES of that traffic. An
 append copies only the new positions; `keep` compacts in place, which is all an eviction policy needs.
 
 Each retained position carries (frame index, token index within the frame), so a policy can reason in frames
@@ -15,6 +18,8 @@ from __future__ import annotations
 from typing import Protocol
 
 import torch
+
+GROWTH_FRAMES = 16     # an unbounded store grows by this many appends' positions at a time
 
 
 class EvictionHook(Protocol):
@@ -80,6 +85,13 @@ class LayerKVCache:
             return 0
         return 2 * self.length * self.num_heads * self.head_dim * self._k.element_size()
 
+    @property
+    def alloc_nbytes(self) -> int:
+        """Bytes allocated for K and V (the capacity, held or not)."""
+        if self._k is None:
+            return 0
+        return 2 * self.capacity * self.num_heads * self.head_dim * self._k.element_size()
+
     def bind(self, budget: int | None, per_head: bool = False, evict: EvictionHook | None = None) -> None:
         """The one way a policy meets the store: its budget (None = unbounded), whether index sets are per
         head, and the hook `append` calls when the budget would be exceeded. Re-binding (a dynamic budget
@@ -108,7 +120,7 @@ class LayerKVCache:
         if self.length and int(self._frame[..., self.length - 1].reshape(-1)[0]) == frame_index:
             # Token indices continue across appends of the same frame (the camera head appends per iteration).
             first = int(self._token[..., self.length - 1].reshape(-1)[0]) + 1
-        self._reserve(self.length + n, k)
+        self._reserve(self.length + n, k, incoming=n)
         end = self.length + n
         self._k[:, :, self.length:end].copy_(k)
         self._v[:, :, self.length:end].copy_(v)
@@ -143,7 +155,7 @@ class LayerKVCache:
             self._token[:, :n] = torch.gather(self._token[:, :L], 1, idx)
         self.length = n
 
-    def _reserve(self, needed: int, like: torch.Tensor) -> None:
+    def _reserve(self, needed: int, like: torch.Tensor, incoming: int = 0) -> None:
         if self._k is not None and needed <= self.capacity:
             return
         if self.budget is not None:
@@ -151,8 +163,8 @@ class LayerKVCache:
             # doubling that could reserve up to twice the memory the budget promises.
             new_cap = max(needed, self.budget, self.initial_capacity)
         else:
-            # Geometric growth: amortised O(1) per appended position, never a per-step copy of the whole cache.
-            new_cap = max(needed, self.initial_capacity, 2 * self.capacity)
+            # Fixed blocks: the need plus GROWTH_FRAMES more appends of this size (0 on a restore: exact).
+            new_cap = max(needed + GROWTH_FRAMES * incoming, self.initial_capacity)
         shape = (1, self.num_heads, new_cap, self.head_dim)
         idx_shape = (self.num_heads, new_cap) if self.per_head else (new_cap,)
         k = torch.empty(shape, dtype=like.dtype, device=like.device)
@@ -213,6 +225,10 @@ class KVCache:
     @property
     def nbytes(self) -> int:
         return sum(layer.nbytes for layer in self.layers)
+
+    @property
+    def alloc_nbytes(self) -> int:
+        return sum(layer.alloc_nbytes for layer in self.layers)
 
     def state_dict(self) -> dict:
         sd: dict = {"num_layers": len(self.layers)}

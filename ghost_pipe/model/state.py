@@ -27,6 +27,10 @@ class StreamState:
         """All KV bytes held: global layers plus the camera-head cache."""
         return self.cache.nbytes + self.camera_cache.nbytes
 
+    def kv_alloc_bytes(self) -> int:
+        """All KV bytes allocated (held plus spare capacity), global layers and camera head."""
+        return self.cache.alloc_nbytes + self.camera_cache.alloc_nbytes
+
     def state_dict(self) -> dict:
         sd: dict = {"frames_seen": self.frames_seen}
         for prefix, store in (("cache", self.cache), ("camera_cache", self.camera_cache)):

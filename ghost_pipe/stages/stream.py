@@ -352,6 +352,7 @@ class _StreamRun:
                     arrays[name].write(getattr(out, name).detach().float().cpu().numpy())
                 row = _frame_row(out, frame, c, r, step_ms, state.kv_bytes(), _kv_tokens(state))
                 row["camera_kv_bytes"] = state.camera_cache.nbytes
+                row["kv_alloc_bytes"] = state.kv_alloc_bytes()
                 row["kv_layer_tokens"] = [layer.length for layer in state.cache.layers]
                 signal_rows.append(_frame_signals(state, out, self.prev_pose_enc))
                 self.prev_pose_enc = out.pose_enc.detach().float().clone()
@@ -395,7 +396,8 @@ class _StreamRun:
         prune_snapshots(self.snap_dir, keep=self.p.keep_snapshots)
         snap_bytes = sum(f.stat().st_size for f in snap.iterdir())
         self.ctx.emit("snapshot", snapshot=snap.name, chunk=c, frames_done=done, bytes=snap_bytes,
-                      write_s=round(snap_s, 4), chunk_s=round(chunk_s, 4), kv_bytes=self.state.kv_bytes())
+                      write_s=round(snap_s, 4), chunk_s=round(chunk_s, 4), kv_bytes=self.state.kv_bytes(),
+                      kv_alloc_bytes=self.state.kv_alloc_bytes())
 
     # ---- the session -----------------------------------------------------------------------------------------
     def run(self, table_meta: dict[str, Any]) -> dict:
