@@ -198,7 +198,9 @@ def _child_main(call, conn, env: dict[str, str], cwd: str, show_progress: bool |
         else:
             send(("raised", f"{type(exc).__name__}: {exc}", traceback.format_exc()))
     else:
-        send(("done", summary))
+        import resource
+        peak = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss * (1 if sys.platform == "darwin" else 1024)
+        send(("done", summary, peak))
     conn.close()
 
 
@@ -294,6 +296,10 @@ class _Supervisor:
             self.ctx.warn(message[1])
             return None
         if kind == "done":
+            peak = message[2] if len(message) > 2 else None
+            self.ctx.emit("stage_process_done", stage=self.call.stage, pid=self.proc.pid,
+                          peak_rss_mib=round(peak / 2**20, 1) if peak else None,
+                          seconds=round(time.monotonic() - self.start, 3))
             return {"summary": message[1]}
         if kind == "stop":
             raise StopRequested()

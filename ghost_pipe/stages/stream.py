@@ -137,6 +137,15 @@ def new_state(model, p: StreamParams, image_size: tuple[int, int] | None = None)
         raise StageError(f"eviction settings rejected: {exc}") from None
 
 
+def _rss_mib() -> float | None:
+    """This process's resident memory now (Linux /proc), for the chunk_done event: memory over a long run."""
+    try:
+        with open("/proc/self/statm", encoding="ascii") as handle:
+            return round(int(handle.read().split()[1]) * os.sysconf("SC_PAGE_SIZE") / 2**20, 1)
+    except (OSError, ValueError, IndexError):
+        return None
+
+
 def _kv_tokens(state) -> int:
     layers = getattr(getattr(state, "cache", None), "layers", None)
     if layers is None:
@@ -419,7 +428,8 @@ class _StreamRun:
                 done += len(rows)
                 self._write_parts(c, rows, signal_rows, meta)
                 chunk_s = time.perf_counter() - t_chunk
-                ctx.emit("chunk_done", chunk=c, frames_done=done, frames_total=n, seconds=round(chunk_s, 4))
+                ctx.emit("chunk_done", chunk=c, frames_done=done, frames_total=n, seconds=round(chunk_s, 4),
+                         rss_mib=_rss_mib())
                 self._snapshot(c, done, chunk_s)
         finally:
             bar.close()

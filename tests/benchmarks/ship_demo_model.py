@@ -1,6 +1,6 @@
 """Ship a trained demo model into the package and measure it where users meet it: the demo and the bench.
 
-    .venv/bin/python tests/benchmarks/ship_demo_model.py TRAIN_OUT [--skip-bench]
+    .venv/bin/python tests/benchmarks/ship_demo_model.py TRAIN_OUT [--phase EARLIER_RUN ...] [--skip-bench]
 
 1. copies TRAIN_OUT/model.safetensors to ghost_pipe/weights/demo.safetensors, stored as float16 (half the
    bytes: the package keeps it under 20 MB; the model computes in float32, loading casts), and the card to
@@ -152,8 +152,19 @@ def demo_section(out: Path, card: dict) -> dict:
     return {"title": "The demo", "key": "demo", "figures": figures, "lines": lines}
 
 
-def phase1_section(run: Path, card: dict) -> dict:
-    """The first phase of a two-phase recipe, from its events: recipe, steps done, held-out curve."""
+def _phase_wall_s(run: Path, events: list[dict]) -> float:
+    """Training time of a phase: its card's (summed over sessions), else from its step events (gaps between
+    sessions, over 10 minutes, not counted)."""
+    card = run / "model_card.json"
+    if card.is_file():
+        return float(json.loads(card.read_text())["training"]["wall_time_s"])
+    times = [e["t"] for e in events if e["event"] == "step"]
+    return float(sum(b - a for a, b in zip(times, times[1:]) if b - a < 600))
+
+
+def phase_section(run: Path, card: dict, number: int, next_run: str) -> dict:
+    """An earlier phase of the recipe (the run whose weights the next one started from), from its events:
+    recipe, steps done, held-out curve."""
     events = [json.loads(line) for line in (run / "events.jsonl").read_text().splitlines()]
     start = next(e for e in events if e["event"] == "start")
     steps = [e for e in events if e["event"] == "step"]
@@ -161,21 +172,24 @@ def phase1_section(run: Path, card: dict) -> dict:
     curve = [e for e in events if e["event"] == "held_out"]
     cfg = start["config"]
     used = checkpoints[-1] if checkpoints else len(steps)
+    stopped = (f"Stopped by hand after {len(steps)} steps; its checkpoint at step {used}"
+               if len(steps) < cfg["steps"] else f"Its {cfg['steps']} steps complete; its weights")
     lines = [
-        f"Phase 1 ({run.name}): {cfg['frames']}-frame clips at {cfg['width']}x{cfg['height']}, batch {cfg['batch']}, "
+        f"Phase {number} ({run.name}): {cfg['frames']}-frame clips at {cfg['width']}x{cfg['height']}, batch {cfg['batch']}, "
         f"frame stride {cfg['stride_range'][0]}-{cfg['stride_range'][1]}, a pool of {cfg['pool_size']} clips "
         f"(seed {cfg['seed']}), AdamW lr {cfg['lr']:g} with warmup and cosine over {cfg['steps']} planned steps, "
-        f"LayerScale start {cfg['layer_scale']}, camera and point losses ramped in over {cfg['ramp_steps']} steps. "
-        f"Stopped by hand after {len(steps)} steps; its checkpoint at step {used} started phase 2 "
-        f"(the recipe above: longer clips, faster camera motion, for the camera head).",
-        "", "| phase-1 step | held-out depth AbsRel (baseline) | rotation error, all pairs (identity) |",
+        f"LayerScale start {cfg['layer_scale']}, camera and point losses ramped in over {cfg['ramp_steps']} steps"
+        f"{', from ' + Path(cfg['init_weights']).name if cfg.get('init_weights') else ''}. "
+        f"{stopped} started {next_run}.",
+        "", f"| phase-{number} step | held-out depth AbsRel (baseline) | rotation error, all pairs (identity) |",
         "|---|---|---|",
         *[f"| {e['step']} | {e['model']['abs_rel']:.4f} ({e['baseline']['abs_rel']:.4f}) | "
           f"{e['model']['rotation_deg_all_pairs']:.2f} ({e['baseline']['rotation_deg_all_pairs']:.2f}) |" for e in curve],
     ]
-    card["phase1"] = {"config": cfg, "steps_done": len(steps), "steps_used": used,
-                      "curve": [{k: e[k] for k in ("step", "clips", "model", "baseline")} for e in curve]}
-    return {"title": "Phase 1 of the recipe", "key": "phase1", "lines": lines}
+    card[f"phase{number}"] = {"config": cfg, "steps_done": len(steps), "steps_used": used,
+                              "wall_s": _phase_wall_s(run, events),
+                              "curve": [{k: e[k] for k in ("step", "clips", "model", "baseline")} for e in curve]}
+    return {"title": f"Phase {number} of the recipe", "key": f"phase{number}", "lines": lines}
 
 
 def bench_section() -> dict:
@@ -199,6 +213,10 @@ def outlook_section(card: dict) -> dict:
     held = card["held_out"]
     ratio = held["model_over_baseline"]
     demo = next(s for s in card["sections"] if s["key"] == "demo")["figures"]
+    phases = [card[key] for key in sorted(k for k in card if k.startswith("phase") and k[5:].isdigit())]
+    steps = sum(p["steps_done"] for p in phases) + card["training"]["steps_done"]
+    hours = (sum(p["wall_s"] for p in phases) + card["training"]["wall_time_s"]) / 3600
+    phases.append(card["training"])
     lines = [
         f"Held-out, against the baselines: depth AbsRel {ratio['abs_rel']:.2f}x the mean-depth map (bar: 0.5x), "
         f"rotation error {ratio['rotation_deg_all_pairs']:.2f}x the identity (bar: 0.5x). On the demo's 240 "
@@ -206,7 +224,8 @@ def outlook_section(card: dict) -> dict:
         f"diagonal (bar: 2 %), rotation error {demo['rre_deg']:.1f} deg against the identity's "
         f"{demo['baselines']['rre_deg_identity']:.1f}.",
         "",
-        "Both phases together ran about 2 hours on two CPU cores, about 3,000 optimizer steps of 8 frames. The "
+        f"All {len(phases)} phases together ran about {hours:.1f} hours on two CPU cores, {steps:,} optimizer steps "
+        "of 4- and 8-frame clips. The "
         "held-out curves were still falling when each phase stopped (see the tables), and the training loss "
         "had not flattened. Depth is the closer of the two to its bar; the camera head learns slowest, and "
         "on a long stream its error compounds: the demo's rotation error over all frame pairs is what keeps "
@@ -225,8 +244,9 @@ def main() -> None:
     ap.add_argument("train_out", type=Path)
     ap.add_argument("--skip-bench", action="store_true")
     ap.add_argument("--pool-dir", type=Path, default=None, help="the run's clip pool, if its card does not say")
-    ap.add_argument("--phase1", type=Path, default=None,
-                    help="the run whose weights TRAIN_OUT started from (--init-weights): its recipe and curve")
+    ap.add_argument("--phase", type=Path, action="append", default=[],
+                    help="an earlier run of the recipe, in order (the last one's weights started TRAIN_OUT via "
+                         "--init-weights): its recipe and curve; repeatable")
     args = ap.parse_args()
     WEIGHTS_DIR.mkdir(exist_ok=True)
     weights = WEIGHTS_DIR / "demo.safetensors"
@@ -247,7 +267,9 @@ def main() -> None:
     card["held_out_float32"] = card["held_out"]
     card["held_out"] = remeasure(weights, card)
     card["load"] = "load_streamvggt(builtin_weights('demo'), preset='demo')  # ghost_pipe.model.builtin"
-    card["sections"] = [phase1_section(args.phase1, card)] if args.phase1 else []
+    runs = [*args.phase, args.train_out]
+    card["sections"] = [phase_section(run, card, i + 1, f"phase {i + 2} ({runs[i + 1].name})")
+                        for i, run in enumerate(args.phase)]
     write_json_atomic(WEIGHTS_DIR / "model_card.json", card)
     card["sections"].append(demo_section(REPO / "outputs" / "ship" / "demo", card))
     write_json_atomic(WEIGHTS_DIR / "model_card.json", card)
