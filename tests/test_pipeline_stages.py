@@ -3,6 +3,7 @@ voxel accumulation, canonical mesh order."""
 
 from __future__ import annotations
 
+import dataclasses
 import shutil
 
 import numpy as np
@@ -106,3 +107,25 @@ def test_empty_results_fail_loudly(small_run, tmp_path):
     with pytest.raises(StageError, match="TSDF mesh is empty"):
         run_mesh(StageContext(run_dir), MeshParams(weight_threshold=1e9))
     assert not (run_dir / "mesh.ply").exists()
+
+
+def test_fused_cloud_past_max_points_equals_fusing_at_the_coarser_voxel(small_run, tmp_path):
+    """The cap: past max_points the voxel doubles, merging what was accumulated. The grids nest, so the
+    cloud equals one fused at the final voxel from the start (same voxels, same means up to rounding)."""
+    import open3d as o3d
+    capped_dir, direct_dir = tmp_path / "capped", tmp_path / "direct"
+    shutil.copytree(small_run, capped_dir)
+    shutil.copytree(small_run, direct_dir)
+    warnings = []
+    base = FuseParams(voxel_size=0.002, merge_points=5_000)
+    capped = run_fuse(StageContext(capped_dir, warn=warnings.append), dataclasses.replace(base, max_points=2_000))
+    assert capped["voxel_size"] > base.voxel_size and capped["points"] <= 2_000
+    assert capped["voxel_size_requested"] == base.voxel_size and "max_points" in warnings[0]
+    doublings = round(np.log2(capped["voxel_size"] / base.voxel_size))
+    assert capped["voxel_size"] == base.voxel_size * 2 ** doublings
+    direct = run_fuse(StageContext(direct_dir), dataclasses.replace(base, voxel_size=capped["voxel_size"]))
+    assert direct["points"] == capped["points"]
+    a = np.asarray(o3d.io.read_point_cloud(str(capped_dir / "fused.ply")).points)
+    b = np.asarray(o3d.io.read_point_cloud(str(direct_dir / "fused.ply")).points)
+    order = lambda p: np.lexsort(np.floor(p / capped["voxel_size"]).astype(np.int64).T[::-1])  # noqa: E731
+    np.testing.assert_allclose(a[order(a)], b[order(b)], rtol=1e-5, atol=1e-6)

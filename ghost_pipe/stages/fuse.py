@@ -2,8 +2,10 @@
 
 Built incrementally: points of a few frames at a time are binned into voxels and merged into a running
 per-voxel sum (xyz, rgb, confidence, count), so RAM is bounded by the number of occupied voxels, not by the
-number of frames. The output point of a voxel is the mean of the points that fell into it. Merging happens
-in a fixed order, so two runs over the same stream write byte-identical files.
+number of frames; past `max_points` occupied voxels the voxel doubles (the grids nest, so merging the sums
+is exact), which bounds memory and file by the grid however long the video. The output point of a voxel is
+the mean of the points that fell into it. Merging happens in a fixed order, so two runs over the same stream
+write byte-identical files.
 """
 
 from __future__ import annotations
@@ -31,6 +33,8 @@ class FuseParams:
     voxel_size: float = 0.0           # model units; 0 = voxel_fraction x the median frame depth
     voxel_fraction: float = 1 / 256
     merge_points: int = 4_000_000     # points gathered before a merge (bounds the working memory)
+    max_points: int = 4_000_000       # the cloud's cap: past it the voxel doubles (exactly: the grids nest), so
+                                      # memory and file size are bounded by the grid, not by the frame count
 
     def validate(self) -> None:
         if self.source not in ("points", "depth"):
@@ -41,8 +45,8 @@ class FuseParams:
             raise ValueError(f"[fuse] conf_percentile must be in [0, 100), got {self.conf_percentile}")
         if self.voxel_size < 0 or self.voxel_fraction <= 0:
             raise ValueError("[fuse] voxel_size must be >= 0 and voxel_fraction > 0")
-        if self.merge_points < 1:
-            raise ValueError("[fuse] merge_points must be >= 1")
+        if self.merge_points < 1 or self.max_points < 1:
+            raise ValueError("[fuse] merge_points and max_points must be >= 1")
 
 
 def frame_mask(conf: np.ndarray, p: FuseParams) -> tuple[np.ndarray, float]:
@@ -87,6 +91,19 @@ class VoxelAccumulator:
     def __len__(self) -> int:
         return len(self.keys)
 
+    def coarsen(self) -> None:
+        """Merge into the grid of twice the voxel size. The grids nest (floor(x / 2v) = floor(floor(x / v) / 2)),
+        so the result is what accumulating at 2v from the start gives, up to the order of the sums."""
+        mask = (1 << _BITS) - 1
+        q = np.stack([(self.keys >> (2 * _BITS)) & mask, (self.keys >> _BITS) & mask, self.keys & mask], axis=1)
+        q = (q - _OFFSET) // 2 + _OFFSET
+        keys = (q[:, 0] << (2 * _BITS)) | (q[:, 1] << _BITS) | q[:, 2]
+        sums, counts = self.sums, self.counts
+        self.keys = np.empty(0, np.int64)
+        self.sums = np.empty((0, 7), np.float64)
+        self.counts = np.empty(0, np.int64)
+        self.add(keys, sums, counts)
+
     def mean(self) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         mean = self.sums / self.counts[:, None]
         rgb = np.clip(np.rint(mean[:, 3:6]), 0, 255).astype(np.uint8)
@@ -101,6 +118,7 @@ def run_fuse(ctx: StageContext, p: FuseParams) -> dict:
     if not np.isfinite(voxel) or voxel <= 0:
         raise StageError(f"[fuse] voxel size {voxel} is not positive (median depth {scale}); set [fuse] voxel_size")
     acc = VoxelAccumulator()
+    voxel_now = [voxel]          # doubled by flush() when the cloud passes max_points
     pending: list[tuple[np.ndarray, np.ndarray]] = []
     pending_n = 0
     seen = kept = outside = 0
@@ -117,6 +135,9 @@ def run_fuse(ctx: StageContext, p: FuseParams) -> dict:
         sums = np.stack([np.bincount(inverse, weights=values[:, j], minlength=len(uniq)) for j in range(7)], axis=1)
         acc.add(uniq, sums, np.bincount(inverse, minlength=len(uniq)).astype(np.int64))
         pending, pending_n = [], 0
+        while len(acc) > p.max_points:
+            acc.coarsen()
+            voxel_now[0] *= 2
 
     n = len(table)
     bar = ctx.progress(total=n, desc="fuse")
@@ -130,7 +151,7 @@ def run_fuse(ctx: StageContext, p: FuseParams) -> dict:
             mask &= np.all(np.isfinite(points), axis=1)
             thresholds.append(threshold)
             seen += mask.size
-            keys, inside = voxel_keys(points[mask], voxel)
+            keys, inside = voxel_keys(points[mask], voxel_now[0])
             outside += int((~inside).sum())
             values = np.concatenate([points[mask][inside], rgb[mask][inside], conf[mask][inside, None]], axis=1)
             kept += len(keys)
@@ -148,10 +169,13 @@ def run_fuse(ctx: StageContext, p: FuseParams) -> dict:
         raise StageError(f"fused cloud is empty: 0 of {seen} points passed the confidence filter "
                          f"({p.conf_filter}, percentile {p.conf_percentile}, threshold {p.conf_threshold}); "
                          "lower the threshold")
+    if voxel_now[0] != voxel:
+        ctx.warn(f"fuse: the cloud passed [fuse] max_points = {p.max_points:,} at voxel {voxel:.4g}; "
+                 f"fused at voxel {voxel_now[0]:.4g} instead")
     xyz, rgb, confidence = acc.mean()
     write_point_cloud(ctx.path(FUSED_PLY), xyz, rgb, confidence,
                       comments=["ghost-pipe fused cloud", "scale_units normalized",
-                                "world_frame camera of frame 0 (OpenCV axes)", f"voxel_size {voxel!r}"])
+                                "world_frame camera of frame 0 (OpenCV axes)", f"voxel_size {voxel_now[0]!r}"])
     return {"points": int(len(acc)), "points_in": int(seen), "points_kept": int(kept), "points_outside_grid": outside,
-            "voxel_size": voxel, "scene_scale": scale,
+            "voxel_size": voxel_now[0], "voxel_size_requested": voxel, "scene_scale": scale,
             "conf_threshold_median": float(np.median(thresholds)) if thresholds else None}

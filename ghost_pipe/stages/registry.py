@@ -92,13 +92,13 @@ def _evaluate(ctx: StageContext, job: StageJob) -> dict:
 
 
 # Bumped versions so far: decode 2 / stream 2 (source-resolution intrinsics), stream 3 (kv_alloc_bytes),
-# evaluate 2 (rotation error).
+# fuse 2 (max_points), evaluate 2 (rotation error).
 REGISTRY: tuple[Stage, ...] = (
     Stage("decode", 2, ("input", "decode"), (FRAMES_DIR,), _decode,
           doc="video, image folder or benchmark sequence -> frames at model resolution (PNG + Parquet)"),
     Stage("stream", 3, ("model", "stream"), (STREAM_DIR, SNAPSHOT_DIR), _stream, checked=(STREAM_DIR,),
           uses_gpu=True, doc="frames through StreamVGGT with the eviction policy, in chunks with snapshots"),
-    Stage("fuse", 1, ("fuse",), (FUSED_PLY,), _fuse, doc="confidence-filtered point maps -> one voxel cloud"),
+    Stage("fuse", 2, ("fuse",), (FUSED_PLY,), _fuse, doc="confidence-filtered point maps -> one voxel cloud"),
     Stage("mesh", 1, ("mesh",), (MESH_PLY,), _mesh, doc="TSDF (or Poisson) mesh"),
     Stage("evaluate", 2, ("evaluate",), (METRICS_JSON,), _evaluate,
           doc="metrics against the input's ground truth (EVALUATION.md)"),
