@@ -434,13 +434,16 @@ def status_cmd(job: str | None, root: str | None, as_json: bool) -> None:
         click.echo(f"no jobs under {root_path}")
         return
     click.echo(f"{'job':<24} {'state':<12} {'backend':<7} {'stage':<9} {'frames':>13} {'rate/s':>8} {'ETA':>9} "
-               f"{'retries':>7}  last error")
+               f"{'KV MiB':>9} {'snapshot':>12} {'retries':>7}  last error")
     for r in rows:
         frames = f"{r['frames_done'] or 0}/{r['frames_total']}" if r.get("frames_total") else "-"
         rate = f"{r['rate_fps']:.2f}" if r.get("rate_fps") else "-"
+        kv = f"{r['kv_mib']:,.1f}" if r.get("kv_mib") is not None else "-"
+        snapshot = f"{_duration(r['snapshot_age_s'])} ago" if r.get("snapshot_age_s") is not None else "-"
         error = (r.get("error") or "").splitlines()[0][:80] if r.get("error") else ""
         click.echo(f"{r['job']:<24} {r['state']:<12} {r.get('backend') or 'local':<7} {r.get('stage') or '-':<9} "
-                   f"{frames:>13} {rate:>8} {_duration(r.get('eta_s')):>9} {r.get('retries') or 0:>7}  {error}")
+                   f"{frames:>13} {rate:>8} {_duration(r.get('eta_s')):>9} {kv:>9} {snapshot:>12} "
+                   f"{r.get('retries') or 0:>7}  {error}")
     # Why each failed job failed, in full, and whether a worker will take it again.
     for r in rows:
         if r["state"] == "failed" and r.get("error"):

@@ -193,3 +193,37 @@ def test_cancel_a_running_job_then_resume(tmp_path):
     result = cli("resume", "a", "--root", str(root))
     assert result.exit_code == 0 and "done:" in result.output
     assert job_status(root / "a")["state"] == "done"
+
+
+def test_status_of_a_running_stream_shows_frames_rate_kv_and_snapshot_age(tmp_path):
+    """While a job streams (in another process), `status --json` carries what its heartbeat says: frames
+    done / total, rate, ETA, the KV cache held (MiB, tokens) and the age of the last snapshot."""
+    import subprocess
+    import sys
+    import time as _time
+    from ghost_pipe.datasets.synthetic import write_scene
+    write_scene(tmp_path / "scene", 120, seed=2, width=168, height=126, gt_stride=8)
+    job = write_job(tmp_path / "live.toml", job_dict("live", tmp_path / "scene" / "seq-01", "7scenes",
+                                                     stream={"chunk_size": 16, "policy": "ghost", "budget": 4000},
+                                                     mesh={"method": "none"}, evaluate={"run": "off"}))
+    proc = subprocess.Popen([sys.executable, "-c", "from ghost_pipe.cli import main; main()", "run", str(job),
+                             "--root", str(tmp_path / "out")], stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+    seen = None
+    try:
+        deadline = _time.monotonic() + 240
+        while _time.monotonic() < deadline and proc.poll() is None:
+            done = cli("status", "live", "--root", str(tmp_path / "out"), "--json")
+            row = json.loads(done.output)[0] if done.exit_code == 0 and done.output.strip() else {}
+            if row.get("state") == "running" and row.get("stage") == "stream" and row.get("snapshot_age_s") is not None \
+                    and row.get("kv_mib"):
+                seen = row
+                break
+            _time.sleep(0.3)
+    finally:
+        proc.terminate()                 # as Ctrl-C: interrupted, resumable; nothing more to see here
+        proc.wait(60)
+    assert seen is not None, "status never showed the running stream's live figures"
+    assert 0 < seen["frames_done"] <= seen["frames_total"] == 120
+    assert seen["kv_tokens"] > 0 and seen["kv_mib"] > 0 and seen["snapshot_age_s"] >= 0
+    table = cli("status", "--root", str(tmp_path / "out")).output
+    assert "KV MiB" in table and "snapshot" in table

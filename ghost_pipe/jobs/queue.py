@@ -142,8 +142,10 @@ def job_status(run_dir: Path) -> dict[str, Any]:
                            "backend": state.get("backend") or "local", "retries": state.get("retries") or 0,
                            "retry": retry_allowed(state) if status == "failed" else None}
     if is_live and holder:
-        row.update({k: holder.get(k) for k in ("stage", "frames_done", "frames_total", "rate_fps", "eta_s")
-                    if holder.get(k) is not None})
+        row.update({k: holder.get(k) for k in ("stage", "frames_done", "frames_total", "rate_fps", "eta_s",
+                                                "kv_mib", "kv_tokens") if holder.get(k) is not None})
+        if holder.get("last_snapshot"):
+            row["snapshot_age_s"] = round(max(0.0, time.time() - float(holder["last_snapshot"])), 1)
         row["pid"], row["host"] = holder.get("pid"), holder.get("host")
         if holder.get("node"):              # a stage running as a task elsewhere: the node it runs on
             row["node"] = holder["node"]

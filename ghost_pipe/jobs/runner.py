@@ -135,6 +135,7 @@ class Runner:
         self.progress: dict[str, Any] = {}
         self._rate_origin: dict[str, tuple[float, int]] = {}
         self._probe: dict[str, Any] | None = None
+        self._last_snapshot: float | None = None      # when the stream last wrote one (the heartbeat shows its age)
 
     # ---- validation and keys ---------------------------------------------------------------------------
     def validate(self) -> dict[str, Any]:
@@ -294,17 +295,21 @@ class Runner:
         self.events.emit(event, **fields)
         if event == "chunk_done":
             write_state(self.run_dir, frames_done=fields["frames_done"], frames_total=fields["frames_total"])
+        elif event == "snapshot":
+            self._last_snapshot = time.time()
+            self.progress["last_snapshot"] = self._last_snapshot
         if self.on_event is not None:
             self.on_event(event, fields)
 
-    def _on_progress(self, stage: str, done: int, total: int) -> None:
+    def _on_progress(self, stage: str, done: int, total: int, **live: Any) -> None:
         now = time.time()
         origin = self._rate_origin.setdefault(stage, (now, done))
         elapsed = now - origin[0]
         rate = (done - origin[1]) / elapsed if elapsed > 0.5 and done > origin[1] else None
         eta = (total - done) / rate if rate and total else None
         self.progress = {"stage": stage, "frames_done": done, "frames_total": total,
-                         "rate_fps": round(rate, 3) if rate else None, "eta_s": round(eta, 1) if eta else None}
+                         "rate_fps": round(rate, 3) if rate else None, "eta_s": round(eta, 1) if eta else None,
+                         **live, "last_snapshot": self._last_snapshot}
 
     def _context(self) -> StageContext:
         return StageContext(self.run_dir, emit=self._emit, stop_requested=lambda: cancel_requested(self.run_dir),

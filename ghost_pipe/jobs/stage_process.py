@@ -170,11 +170,11 @@ def _child_main(call, conn, env: dict[str, str], cwd: str, show_progress: bool |
 
     last_progress = [0.0]
 
-    def on_progress(stage: str, done: int, total: int) -> None:
+    def on_progress(stage: str, done: int, total: int, **live: Any) -> None:
         now = time.monotonic()
         if now - last_progress[0] >= PROGRESS_EVERY_S or done == total:
             last_progress[0] = now
-            send(("progress", stage, done, total))
+            send(("progress", stage, done, total, live))
 
     run_dir = Path(call.run_dir)
     ctx = StageContext(run_dir, emit=emit, stop_requested=lambda: cancel_requested(run_dir),
@@ -290,7 +290,8 @@ class _Supervisor:
             return None
         if kind == "progress":
             self.last_sign = time.monotonic()
-            self.ctx.on_progress(*message[1:])
+            _, stage, done, total, live = message
+            self.ctx.on_progress(stage, done, total, **live)
             return None
         if kind == "warn":
             self.ctx.warn(message[1])

@@ -36,7 +36,8 @@ class StageContext:
     emit: Callable[..., None] = _no_event                 # emit(event, **fields): one line of events.jsonl
     stop_requested: Callable[[], bool] = _no_stop         # polled between frames
     show_progress: bool | None = None                    # None: a bar only on a terminal (tqdm's rule)
-    on_progress: Callable[[str, int, int], None] = field(default=lambda stage, done, total: None)
+    # on_progress(stage, done, total, **live): live figures beside the counts (the stream: kv_mib, kv_tokens)
+    on_progress: Callable[..., None] = field(default=lambda stage, done, total, **live: None)
     warn: Callable[[str], None] = field(default=lambda message: None)
 
     def progress(self, iterable: Iterable | None = None, *, total: int | None = None, desc: str = "",

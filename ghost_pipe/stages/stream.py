@@ -369,7 +369,9 @@ class _StreamRun:
                 poses[1][r] = out.intrinsic.detach().double().cpu().numpy()
                 rows.append(row)
                 bar.update(1)
-                ctx.on_progress("stream", done + r + 1, self.n)
+                kv_mib = row["kv_bytes"] / 2**20
+                bar.set_postfix_str(f"KV {kv_mib:,.1f} MiB, {row['kv_tokens']:,} tokens", refresh=False)
+                ctx.on_progress("stream", done + r + 1, self.n, kv_mib=round(kv_mib, 2), kv_tokens=row["kv_tokens"])
             for name in FRAME_ARRAYS:
                 arrays[name].close()
             arrays.clear()

@@ -91,6 +91,7 @@ class _ProgressFile:
                      "token": token}
         self._origin: tuple[float, int] | None = None
         self._last = 0.0
+        self.last_snapshot: float | None = None
         self._write({})
 
     def _write(self, fields: dict[str, Any]) -> None:
@@ -99,7 +100,7 @@ class _ProgressFile:
         except OSError:
             pass
 
-    def update(self, stage: str, done: int, total: int) -> None:
+    def update(self, stage: str, done: int, total: int, **live: Any) -> None:
         now = time.time()
         if self._origin is None:
             self._origin = (now, done)
@@ -110,7 +111,8 @@ class _ProgressFile:
         rate = (done - self._origin[1]) / elapsed if elapsed > 0.5 and done > self._origin[1] else None
         eta = (total - done) / rate if rate and total else None
         self._write({"frames_done": done, "frames_total": total, "rate_fps": round(rate, 3) if rate else None,
-                     "eta_s": round(eta, 1) if eta else None})
+                     "eta_s": round(eta, 1) if eta else None,
+                     **live, "last_snapshot": self.last_snapshot})
 
     def clear(self) -> None:
         """Remove the file if it is still this task's (a successor's is left alone)."""
@@ -164,6 +166,8 @@ def run_stage_task(call: StageCall, attempt: int, fault: str, token: str = "") -
 
     def emit(event: str, **fields: Any) -> None:
         events.emit(event, **fields)
+        if event == "snapshot":
+            progress.last_snapshot = time.time()
         if event == "chunk_done":
             write_state(run_dir, frames_done=fields["frames_done"], frames_total=fields["frames_total"])
 
