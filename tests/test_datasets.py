@@ -239,9 +239,67 @@ def test_long3d_reader_and_gt_cloud(tmp_path):
 
     other = tmp_path / "library"
     other.mkdir()
-    (other / "images.7z").write_bytes(b"7z")
-    with pytest.raises(DatasetError, match=r"extract images\.7z"):
+    with pytest.raises(DatasetError, match=r"no images\.7z or image\.7z"):
         Long3DScene(other)
+    (other / "images.7z").write_bytes(b"7z")
+    with pytest.raises(DatasetError, match=r"images\.7z: cannot be extracted .*truncated or corrupt"):
+        Long3DScene(other)
+
+
+def _long3d_archive(folder: Path, name: str, frames: int) -> Path:
+    """A scene as Long3D ships it: dense_cloud_map.pcd and images.7z holding images/scan_images/*.png."""
+    import py7zr
+    staging = folder.parent / f"{name}-staging"
+    for i in range(frames):
+        write_color(staging / "images" / "scan_images" / f"{i:06d}.png", solid(10 + 20 * i, 12, 16))
+    scene = folder / name
+    scene.mkdir(parents=True)
+    with py7zr.SevenZipFile(scene / "images.7z", "w") as archive:
+        archive.writeall(staging / "images", "images")
+    cloud = o3d.geometry.PointCloud(o3d.utility.Vector3dVector(np.random.default_rng(1).uniform(-1, 1, (50, 3))))
+    assert o3d.io.write_point_cloud(str(scene / "dense_cloud_map.pcd"), cloud)
+    return scene
+
+
+def test_long3d_archive_is_extracted_once_and_its_count_checked(tmp_path):
+    scene = _long3d_archive(tmp_path, "Classroom", 3)
+    reader = Long3DScene(scene)
+    assert reader.image_dir == scene / "images" / "scan_images" and len(reader) == 3
+    assert reader[2].rgb[0, 0, 0] == 50                         # the pixels of the archived frame
+    assert reader.warnings == ["Long3D Classroom: 3 readable images, the protocol's 2128: metrics will not "
+                               "be comparable with the paper's"]
+    record = reader.image_dir / ".extracted.json"
+    stamp = record.stat().st_mtime_ns
+    again = Long3DScene(scene)                                  # complete extraction: not done twice
+    assert again.image_dir == reader.image_dir and record.stat().st_mtime_ns == stamp
+    assert not list(scene.glob(".extract.tmp-*"))
+
+
+def test_long3d_truncated_archive_is_refused_and_leaves_nothing(tmp_path):
+    scene = _long3d_archive(tmp_path, "library", 4)
+    data = (scene / "images.7z").read_bytes()
+    (scene / "images.7z").write_bytes(data[: len(data) // 2])
+    with pytest.raises(DatasetError, match="truncated or corrupt"):
+        Long3DScene(scene)
+    assert not (scene / "images").exists() and not list(scene.glob(".extract.tmp-*"))
+
+
+def test_long3d_archive_on_a_read_only_mount_goes_to_the_cache(tmp_path, monkeypatch):
+    import subprocess
+    mount = tmp_path / "ro"
+    mount.mkdir()
+    done = subprocess.run(["mount", "-t", "tmpfs", "-o", "size=8m", "tmpfs", str(mount)], capture_output=True)
+    if done.returncode:
+        pytest.skip("cannot mount a tmpfs here (needs root)")
+    try:
+        scene = _long3d_archive(mount, "dormitory", 2)
+        subprocess.run(["mount", "-o", "remount,ro", str(mount)], check=True)
+        monkeypatch.setenv("GHOST_PIPE_CACHE", str(tmp_path / "cache"))
+        reader = Long3DScene(scene)
+        assert reader.image_dir.is_relative_to(tmp_path / "cache") and len(reader) == 2
+        assert Long3DScene(scene).image_dir == reader.image_dir        # found again, not re-extracted
+    finally:
+        subprocess.run(["umount", "-l", str(mount)], capture_output=True)
 
 
 # ---------------------------------------------------------------- image folders and videos

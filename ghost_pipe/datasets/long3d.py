@@ -4,7 +4,10 @@
     ROOT/<scene>/images/scan_images/*.jpg|jpeg|png  the image stream, frames in sorted-name order
 
 No per-frame depth, poses or intrinsics exist. The images ship as `images.7z` (GHOST) or `image.7z`
-(InfiniteVGGT README); this reader asks for them to be extracted rather than depending on py7zr.
+(InfiniteVGGT README): without `images/scan_images/`, the archive is extracted once (datasets/archives.py:
+beside it, or into the cache on a read-only mount). The frame count is checked against the protocol's
+(EVALUATION.md section 4: Classroom 2,128 ... Academic Building 9,545); a scene with another count is read,
+with a warning (`warnings`), since the metrics would not be the paper's.
 """
 
 from __future__ import annotations
@@ -20,6 +23,15 @@ from ghost_pipe.datasets.sampling import select_frames
 
 LONG3D_SUFFIXES = (".jpg", ".jpeg", ".png")
 GT_CLOUD_NAME = "dense_cloud_map.pcd"
+IMAGE_DIR = "images/scan_images"
+ARCHIVES = ("images.7z", "image.7z")
+# Frames per scene in the GHOST paper (EVALUATION.md section 4), by scene name without case, spaces or '_'.
+PROTOCOL_FRAMES = {"classroom": 2128, "dormitory": 4208, "library": 4726, "badmintoncourt": 6067,
+                   "academicbuilding": 9545}
+
+
+def protocol_frames(scene_name: str) -> int | None:
+    return PROTOCOL_FRAMES.get("".join(ch for ch in scene_name.lower() if ch.isalnum()))
 
 
 class Long3DScene(IndexedFrameSource):
@@ -30,17 +42,26 @@ class Long3DScene(IndexedFrameSource):
         if not self.scene_dir.is_dir():
             raise DatasetError(self.scene_dir, "Long3D scene folder does not exist")
         self.name = self.scene_dir.name
-        image_dir = self.scene_dir / "images" / "scan_images"
+        self.warnings: list[str] = []
+        image_dir = self.scene_dir / IMAGE_DIR
         if not image_dir.is_dir():
-            archives = [a for a in ("images.7z", "image.7z") if (self.scene_dir / a).exists()]
-            hint = f"; extract {archives[0]} there first (7z x {archives[0]})" if archives else ""
-            raise DatasetError(image_dir, f"Long3D image folder does not exist{hint}")
+            archives = [self.scene_dir / a for a in ARCHIVES if (self.scene_dir / a).is_file()]
+            if not archives:
+                raise DatasetError(image_dir, f"Long3D image folder does not exist, and no {' or '.join(ARCHIVES)} "
+                                              "beside it to extract it from")
+            from ghost_pipe.datasets.archives import extract_once
+            image_dir = extract_once(archives[0], IMAGE_DIR, self.name)
         # GHOST skips empty and unreadable images; a header check keeps listing cheap (no decoding).
         candidates = sorted(p for p in image_dir.iterdir() if p.suffix.lower() in LONG3D_SUFFIXES)
         self.image_paths = [p for p in candidates if p.stat().st_size > 0 and looks_like_image(p)]
         self.skipped_paths = [p for p in candidates if p not in set(self.image_paths)]
         if not self.image_paths:
             raise DatasetError(image_dir, "no readable images")
+        self.image_dir = image_dir
+        expected = protocol_frames(self.name)
+        if expected is not None and len(self.image_paths) != expected:
+            self.warnings.append(f"Long3D {self.name}: {len(self.image_paths)} readable images, the protocol's "
+                                 f"{expected}: metrics will not be comparable with the paper's")
         self.source_indices = select_frames(len(self.image_paths), sampling, max_frames)
         self.gt_cloud_path = self.scene_dir / GT_CLOUD_NAME
 

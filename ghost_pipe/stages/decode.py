@@ -241,6 +241,9 @@ def run_decode(ctx: StageContext, input_path: str | Path, kind: str, p: DecodePa
     """Write frames/ (PNG per frame + frames.parquet). Returns a summary for the stage manifest."""
     p.validate()
     source, kind = open_source(input_path, kind)
+    for message in getattr(source, "warnings", ()):      # e.g. a benchmark scene of another length
+        ctx.warn(message)
+        ctx.emit("input_warning", message=message)
     final = ctx.path(FRAMES_DIR)
     tmp = ctx.path(f".{FRAMES_DIR}.tmp-{os.getpid()}")
     if tmp.exists():
