@@ -53,6 +53,15 @@ def cli_subprocess(*args: str, env: dict | None = None, timeout: float = 120) ->
                           capture_output=True, text=True, env=full_env, timeout=timeout)
 
 
+def uninterrupted_run(root: Path, data: dict, timeout: float = 120) -> Path:
+    """The reference a fault test compares against: `data` run once, start to end, in its own process."""
+    name = data["job"]["name"]
+    job = write_job(root / f"{name}.toml", data)
+    done = cli_subprocess("run", str(job), "--root", str(root / "out"), timeout=timeout)
+    assert done.returncode == 0, done.stderr
+    return root / "out" / name
+
+
 def output_files(run_dir: Path) -> list[str]:
     """Every product of a run (not its bookkeeping: events, state, lock, manifests, job.toml)."""
     names = []

@@ -12,7 +12,8 @@ from pathlib import Path
 
 import pytest
 
-from tests.pipeline_support import BUILDING, assert_same_outputs, cli_subprocess, job_dict, write_job
+from tests.pipeline_support import (BUILDING, assert_same_outputs, cli_subprocess, job_dict, uninterrupted_run,
+                                    write_job)
 
 JOB = job_dict("disk", BUILDING, decode={"max_frames": 6})
 
@@ -38,11 +39,7 @@ def mount_point(tmp_path):
 
 @pytest.fixture(scope="module")
 def reference(tmp_path_factory):
-    root = tmp_path_factory.mktemp("reference")
-    job = write_job(root / "disk.toml", JOB)
-    done = cli_subprocess("run", str(job), "--root", str(root / "out"))
-    assert done.returncode == 0, done.stderr
-    return root / "out" / "disk"
+    return uninterrupted_run(tmp_path_factory.mktemp("reference"), JOB)
 
 
 def _one_line_error(result, *needles: str) -> str:

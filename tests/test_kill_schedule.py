@@ -20,7 +20,7 @@ from pathlib import Path
 
 import pytest
 
-from tests.pipeline_support import assert_same_outputs, cli_subprocess, job_dict, write_job
+from tests.pipeline_support import assert_same_outputs, cli_subprocess, job_dict, uninterrupted_run, write_job
 
 
 def _events(run_dir: Path) -> list[dict]:
@@ -92,14 +92,12 @@ def test_three_random_kills_then_resume_equal_an_uninterrupted_run(tmp_path):
                     stream={"chunk_size": 8, "policy": "ghost", "budget": 8000}, evaluate={"max_frames": 6})
     from ghost_pipe.datasets.synthetic import write_scene
     write_scene(tmp_path / "scene", 40, seed=5, width=168, height=126, gt_stride=4)
-    reference = write_job(tmp_path / "ref" / "kills.toml", data)
-    done = cli_subprocess("run", str(reference), "--root", str(tmp_path / "ref-out"))
-    assert done.returncode == 0, done.stderr
+    reference = uninterrupted_run(tmp_path / "ref", data)
     job = write_job(tmp_path / "kills.toml", data)
     schedule = schedule_for(seed, [("stream", 1.5), ("stream", 1.5), ("mesh", 0.3)])
     killed_in = run_with_kills(job, tmp_path / "out", schedule)
     assert any(k == "stream" for k in killed_in), (schedule, killed_in)
-    assert_same_outputs(tmp_path / "ref-out" / "kills", tmp_path / "out" / "kills")
+    assert_same_outputs(reference, tmp_path / "out" / "kills")
 
 
 @pytest.mark.slow
@@ -109,12 +107,10 @@ def test_five_random_kills_over_a_3000_frame_run(tmp_path):
     write_scene(tmp_path / "scene", 3000, seed=7, width=168, height=126, gt_stride=8)
     data = job_dict("long", tmp_path / "scene" / "seq-01", "7scenes", decode={"width": 126},
                     stream={"chunk_size": 256, "policy": "ghost", "budget": 20000}, evaluate={"max_frames": 16})
-    reference = write_job(tmp_path / "ref" / "long.toml", data)
-    done = cli_subprocess("run", str(reference), "--root", str(tmp_path / "ref-out"), timeout=3600)
-    assert done.returncode == 0, done.stderr
+    reference = uninterrupted_run(tmp_path / "ref", data, timeout=3600)
     job = write_job(tmp_path / "long.toml", data)
     schedule = schedule_for(seed, [("decode", 3.0), ("stream", 20.0), ("stream", 60.0), ("stream", 90.0),
                                    ("fuse", 3.0), ("mesh", 5.0), ("evaluate", 1.0)])
     killed_in = run_with_kills(job, tmp_path / "out", schedule, timeout=3600)
     assert killed_in.count("stream") >= 2, (schedule, killed_in)
-    assert_same_outputs(tmp_path / "ref-out" / "long", tmp_path / "out" / "long")
+    assert_same_outputs(reference, tmp_path / "out" / "long")

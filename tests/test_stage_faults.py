@@ -14,18 +14,15 @@ import pytest
 
 from ghost_pipe.jobs.events import read_events
 from ghost_pipe.jobs.queue import pid_alive
-from tests.pipeline_support import BUILDING, assert_same_outputs, cli_subprocess, job_dict, write_job
+from tests.pipeline_support import (BUILDING, assert_same_outputs, cli_subprocess, job_dict, uninterrupted_run,
+                                    write_job)
 
 JOB = job_dict("faults", BUILDING, decode={"max_frames": 6}, limits={"grace_s": 1.0})
 
 
 @pytest.fixture(scope="module")
 def reference(tmp_path_factory):
-    root = tmp_path_factory.mktemp("reference")
-    job = write_job(root / "faults.toml", JOB)
-    done = cli_subprocess("run", str(job), "--root", str(root / "out"))
-    assert done.returncode == 0, done.stderr
-    return root / "out" / "faults"
+    return uninterrupted_run(tmp_path_factory.mktemp("reference"), JOB)
 
 
 def _state(run_dir: Path) -> dict:
