@@ -32,7 +32,8 @@ class FuseParams:
     conf_threshold: float = 1.5       # for "absolute" (confidences are 1 + exp(x) >= 1)
     voxel_size: float = 0.0           # model units; 0 = voxel_fraction x the median frame depth
     voxel_fraction: float = 1 / 256
-    merge_points: int = 4_000_000     # points gathered before a merge (bounds the working memory)
+    merge_points: int = 1_000_000     # points gathered before a merge (bounds the working memory: 1 M points
+                                      # kept the 3,000-frame benchmark's fuse at 1.75 GB peak RSS, 4 M at 2.7 GB)
     max_points: int = 4_000_000       # the cloud's cap: past it the voxel doubles (exactly: the grids nest), so
                                       # memory and file size are bounded by the grid, not by the frame count
 
