@@ -344,20 +344,20 @@ def submit_cmd(job_file: str, root: str | None, backend: str, address: str | Non
     from ghost_pipe.jobs.executor import make_executor
     from ghost_pipe.jobs.queue import submit
     spec = _spec_from(job_file, spec_options)
-    if dry_run:
-        _print_plan(spec, root)
-        return
     with make_executor(backend, address=address) as executor:
+        if dry_run:
+            _print_plan(spec, root, executor=executor)
+            return
         run_dir = submit(_root(root, spec), spec, executor=executor)
     click.echo(f"queued {run_dir.name} ({run_dir})" + (f" for the {backend} backend" if backend != "local" else ""))
 
 
 def _print_plan(spec, root: str | None, *, force=(), until: str | None = None, calibrate_steps: int = 3,
-                show_spec: bool = True) -> None:
+                show_spec: bool = True, executor=None) -> None:
     from ghost_pipe.jobs.plan import format_plan, make_plan
     run_dir = _root(root, spec) / spec.name
-    click.echo(format_plan(make_plan(run_dir, spec, force=force, until=until, calibrate_steps=calibrate_steps),
-                           show_spec=show_spec))
+    click.echo(format_plan(make_plan(run_dir, spec, force=force, until=until, calibrate_steps=calibrate_steps,
+                                     executor=executor), show_spec=show_spec))
 
 
 @main.command("plan")

@@ -113,3 +113,20 @@ def test_full_cache_that_cannot_fit_is_refused_before_the_stream_with_a_budget_t
     fits = int(0.25 * 2**20 // (2 * get_config("tiny").embed_dim * 4))
     assert "failed in stream" in line and 'policy "full" would hold' in line and f"budget <= {fits:,}" in line, line
     assert not (tmp_path / "out" / "plan" / "stream").exists()
+
+
+def test_forcing_a_stage_re_runs_every_stage_after_it(tmp_path):
+    """--force fuse: fuse re-runs, and so do mesh and evaluate (their outputs go when fuse starts over),
+    decode and stream are kept; the job ends with every output there."""
+    job = write_job(tmp_path / "plan.toml", JOB)
+    root = tmp_path / "out"
+    assert cli("run", str(job), "--root", str(root)).exit_code == 0
+    plan = _stage_lines(cli("plan", str(job), "--root", str(root), "--force", "fuse", "--calibrate", "0",
+                            "--no-spec").output)
+    assert plan == {"decode": ("skip", "up to date"), "stream": ("skip", "up to date"),
+                    "fuse": ("run", "forced (--force)"), "mesh": ("run", "the fuse stage before it re-runs"),
+                    "evaluate": ("run", "the fuse stage before it re-runs")}
+    assert cli("run", str(job), "--root", str(root), "--force", "fuse").exit_code == 0
+    starts = [e["stage"] for e in read_events(root / "plan") if e["event"] == "stage_start"]
+    assert starts[-3:] == ["fuse", "mesh", "evaluate"]
+    assert (root / "plan" / "mesh.ply").is_file() and json.loads((root / "plan" / "state.json").read_text())["state"] == "done"

@@ -66,3 +66,9 @@ def test_spec_validation_is_each_sections_own(tmp_path):
     with pytest.raises(JobSpecError, match="oracle"):
         parse({**base, "model": {"predictor": "oracle"}, "stream": {"policy": "ghost", "budget": 10}}, "job.toml",
               tmp_path)
+
+
+def test_recent_takes_the_cosine_temperature_as_ghost_does():
+    recent = make_policy("recent", 40_000, 24, "cosine", tau=0.3)
+    ghost = make_policy("ghost", 40_000, 24, "cosine", tau=0.3)
+    assert recent.budgets == ghost.budgets != make_policy("recent", 40_000, 24, "cosine").budgets

@@ -9,7 +9,9 @@ extracting to `images/scan_images/`. The archive is extracted (py7zr, the option
 
 into a temporary folder first, renamed when complete, with a record of the archive's size and mtime beside
 it: a killed extraction leaves only a temporary folder (removed on the next try), and a replaced archive is
-extracted again. A truncated or corrupt archive is a DatasetError saying so.
+extracted again into the cache (a folder found beside the archive, ours or extracted by hand, is used as it
+is). Two processes extracting at once take turns (a file lock). A truncated or corrupt archive is a
+DatasetError saying so.
 """
 
 from __future__ import annotations
@@ -62,8 +64,18 @@ def extract_once(archive: Path, inner: str, scene_name: str) -> Path:
                                     f"(7z x {archive.name}) so that {inner}/ exists beside it") from None
     base = archive.parent if _writable(archive.parent) else cache_root() / "long3d" / f"{scene_name}-{archive.stat().st_size}"
     base.mkdir(parents=True, exist_ok=True)
+    import fcntl
+    with open(base / ".extract.lock", "w") as lock:
+        fcntl.flock(lock, fcntl.LOCK_EX)          # another process extracting the same archive: wait for it
+        done = extracted_folder(archive, inner, scene_name)
+        if done is not None:
+            return done
+        return _extract(py7zr, archive, inner, base)
+
+
+def _extract(py7zr, archive: Path, inner: str, base: Path) -> Path:
     tmp = base / f".extract.tmp-{os.getpid()}"
-    for stale in base.glob(".extract.tmp-*"):
+    for stale in base.glob(".extract.tmp-*"):     # left by a killed extraction (never a live one: the lock)
         shutil.rmtree(stale, ignore_errors=True)
     try:
         with py7zr.SevenZipFile(archive, mode="r") as z:

@@ -58,8 +58,10 @@ def _keysim(budget: int, num_layers: int, allocation, params: dict) -> EvictionP
 
 
 def _recent(budget: int, num_layers: int, allocation, params: dict) -> EvictionPolicy:
+    params = dict(params)
+    tau = params.pop("tau", None)             # the cosine allocation's temperature, as for ghost
     _no_params("recent", params)
-    return RecentCache(layer_budgets(allocation, budget, num_layers))
+    return RecentCache(layer_budgets(allocation, budget, num_layers, tau))
 
 
 REGISTRY: dict[str, PolicyEntry] = {entry.name: entry for entry in (

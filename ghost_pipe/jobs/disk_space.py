@@ -9,7 +9,8 @@ resolution and the job's settings:
   plus `keep_snapshots` snapshots of the KV cache at the end of the run (the budget, or for the full cache
   every frame's tokens), less what the run folder already holds of a stream being resumed
 
-The later stages write a fraction of that (a voxel cloud, a mesh, a JSON file) and are not checked.
+The later stages write a fraction of that (a voxel cloud, a mesh, a JSON file) and are not checked. Not
+counted: the camera head's cache in the snapshots (256 KiB a frame at full size with `camera_frames = 0`).
 """
 
 from __future__ import annotations
@@ -19,7 +20,7 @@ from pathlib import Path
 
 import numpy as np
 
-from ghost_pipe.io.run_folder import STREAM_DIR
+from ghost_pipe.io.run_folder import SNAPSHOT_DIR, STREAM_DIR
 
 PNG_FRACTION = 0.5                 # PNG of a rendered or natural frame: about half the raw bytes, or less
 ROW_BYTES = 4096                   # a frame's Parquet rows (stream, signals) and pose arrays, generously
@@ -87,7 +88,8 @@ def space_shortfall(stage: str, spec, run_dir: Path, height: int, width: int, fr
     """None when the file system of `run_dir` has room for what `stage` will write; else the message."""
     need = predicted_bytes(stage, spec, height, width, frames)
     if stage == "stream":
-        need -= folder_bytes(run_dir / STREAM_DIR)            # a resumed stream has written part of it
+        # A resumed stream has written part of it, and its snapshots are on the disk already.
+        need -= folder_bytes(run_dir / STREAM_DIR) + folder_bytes(run_dir / SNAPSHOT_DIR)
     if need <= 0:
         return None
     try:

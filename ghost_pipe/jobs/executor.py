@@ -88,6 +88,15 @@ class Executor:
         from ghost_pipe.model.device import resolve_device
         return resolve_device(spec.data["model"]["device"])
 
+    def device_memory(self, spec: JobSpec) -> tuple[str, int] | None:
+        """(what, bytes) of the GPU the stream stage will use, where this process can see it; None when not."""
+        import torch
+        device = self.stream_device(spec)
+        if not device.startswith("cuda") or not torch.cuda.is_available():
+            return None
+        props = torch.cuda.get_device_properties(torch.device(device))
+        return f"{props.name} memory", int(props.total_memory)
+
     def run_stage(self, call: StageCall, ctx: StageContext) -> dict[str, Any]:
         """Run `call` to completion and return its summary; StageError, StopRequested, KeyboardInterrupt and
         JobSpecError propagate as from a local call."""

@@ -4,7 +4,8 @@ For a job file and its run folder: which stages run and which are kept, and for 
 that changed (old -> new) or the stage before it that re-runs; the frames to decode; the per-layer KV
 budgets; the predicted peak KV memory against the device's memory and against the full cache; the disk the
 run will write against the free space; and an ETA from a few measured model steps on the first frames.
-Nothing is written: not the run folder, not the checkpoint's hash record.
+Nothing is written to the run folder (not even the checkpoint's hash record); reading a Long3D scene may
+extract its archive once, as any reader of it would. The ETA is measured on this machine.
 """
 
 from __future__ import annotations
@@ -36,12 +37,11 @@ def layer_budgets(spec: JobSpec, height: int, width: int) -> list[int] | None:
     return list(policy.budgets)
 
 
-def device_memory(device: str) -> tuple[str, int | None]:
-    """(what, bytes) of the memory the KV cache lives in on `device`."""
-    if device.startswith("cuda"):
-        import torch
-        props = torch.cuda.get_device_properties(torch.device(device))
-        return f"{props.name} memory", int(props.total_memory)
+def device_memory(runner: Runner) -> tuple[str, int | None]:
+    """(what, bytes) of the memory the KV cache lives in: the GPU's where the executor knows it, else RAM."""
+    if runner.stream_device().startswith("cuda"):
+        known = runner.executor.device_memory(runner.spec)
+        return known if known else ("GPU memory (not known here)", None)
     return "RAM", physical_memory_bytes()
 
 
@@ -75,14 +75,14 @@ def calibrate(spec: JobSpec, steps: int) -> dict[str, Any] | None:
 
 
 def make_plan(run_dir: Path, spec: JobSpec, *, force=(), until: str | None = None,
-              calibrate_steps: int = 3) -> dict[str, Any]:
-    runner = Runner(run_dir, spec, force=force, until=until)
+              calibrate_steps: int = 3, executor=None) -> dict[str, Any]:
+    runner = Runner(run_dir, spec, force=force, until=until, executor=executor)
     info = runner.validate()
     height, width, frames = info["height"], info["width"], info["frames_estimate"]
     exists = (run_dir / JOB_FILE).is_file()
     stages = runner.plan(record=False)
-    device = runner.executor.stream_device(spec)
-    what, memory = device_memory(device)
+    device = runner.stream_device()
+    what, memory = device_memory(runner)
     kv_peak = kv_bytes_at_end(spec, height, width, frames)
     full = JobSpec({**spec.data, "stream": {**spec.data["stream"], "policy": "full"}}, spec.origin)
     kv_full = kv_bytes_at_end(full, height, width, frames)

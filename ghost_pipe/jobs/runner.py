@@ -136,6 +136,13 @@ class Runner:
         self._rate_origin: dict[str, tuple[float, int]] = {}
         self._probe: dict[str, Any] | None = None
         self._last_snapshot: float | None = None      # when the stream last wrote one (the heartbeat shows its age)
+        self._device: str | None = None
+
+    def stream_device(self) -> str:
+        """The stream stage's device, resolved where it runs (asked of the executor once: a Ray task)."""
+        if self._device is None:
+            self._device = self.executor.stream_device(self.spec)
+        return self._device
 
     # ---- validation and keys ---------------------------------------------------------------------------
     def validate(self) -> dict[str, Any]:
@@ -215,7 +222,7 @@ class Runner:
                  "seed": d["model"]["seed"] if not d["model"]["checkpoint"] else None,
                  "checkpoint_sha256": self._checkpoint_sha256(record),
                  # Numerics differ between devices: a resume on another device starts the stream over.
-                 "device": self.executor.stream_device(self.spec)}
+                 "device": self.stream_device()}
         return {"decode": {"path": d["input"]["path"], "kind": d["input"]["kind"],
                            "fingerprint": input_fingerprint(self.spec.input_path)},
                 "stream": model}
@@ -278,6 +285,9 @@ class Runner:
             changes: list = []
             if done and stage in self.force:
                 done, reason = False, FORCED
+            elif done and upstream:
+                # Its key is unchanged, but running the earlier stage removes this one's outputs first.
+                done, reason = False, f"the {upstream} stage before it re-runs"
             elif not done and manifest:
                 changes = stage_changes(manifest, self._stage_params(stage), ident.get(stage, {}),
                                         STAGES[stage].version)
@@ -460,15 +470,19 @@ class Runner:
         return space_shortfall(stage, self.spec, self.run_dir, info["height"], info["width"], frames)
 
     def _memory_shortfall(self, height: int, width: int, frames: int) -> str | None:
-        """The full cache's predicted size against the memory it lives in: the GPU's, or on a CPU the stage
-        process's memory limit ([limits] memory_gb, by default 90 % of RAM)."""
+        """The full cache's predicted size against the memory it lives in: the GPU's (as the executor knows
+        it), or on a CPU the stage process's memory limit ([limits] memory_gb, by default 90 % of RAM)."""
         from ghost_pipe.jobs.disk_space import full_cache_shortfall
-        device = self.executor.stream_device(self.spec)
+        if self.spec.data["stream"]["policy"] != "full":
+            return None
+        device = self.stream_device()
         if device.startswith("cuda"):
-            import torch
-            props = torch.cuda.get_device_properties(torch.device(device))
-            return full_cache_shortfall(self.spec, height, width, frames, int(props.total_memory),
-                                        f"{props.name} memory", element_size=2)   # K, V under bf16/fp16 autocast
+            memory = self.executor.device_memory(self.spec)
+            if memory is None:
+                return None                   # not known here (a Ray driver without the GPU)
+            what, total = memory
+            return full_cache_shortfall(self.spec, height, width, frames, total, what,
+                                        element_size=2)   # K, V under bf16/fp16 autocast
         limit = self.spec.params("limits").memory_limit_gb()
         return full_cache_shortfall(self.spec, height, width, frames, int(limit * 2**30) if limit else None,
                                     "memory a stage may use ([limits] memory_gb)")

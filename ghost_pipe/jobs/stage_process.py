@@ -8,7 +8,7 @@ back over a pipe: events are written by the parent, in order, each acknowledged 
 warnings are passed on as they come. The parent watches the child:
 
 - exit by a signal or a non-zero status without a reply: `StageCrashed` (SIGSEGV, SIGKILL from the OOM killer...)
-- past the stage's time limit, or no progress for `stall_minutes`: SIGTERM, then SIGKILL after a grace
+- past the stage's time limit, or no event, progress or stop check for `stall_minutes`: SIGTERM, then SIGKILL after a grace
   period: `StageCrashed` naming the limit
 - resident memory over the limit: SIGKILL at once (a stage that swaps helps no one): `StageCrashed`
 - Ctrl-C / SIGTERM of the parent: passed on as SIGINT, the child stops as a stage stops at Ctrl-C
@@ -38,6 +38,7 @@ from ghost_pipe.stages.context import StageContext, StageError, StopRequested
 
 POLL_S = 0.2
 PROGRESS_EVERY_S = 0.5
+BEAT_EVERY_S = 5.0
 # Imported once by the fork server, so a stage process starts with them loaded (open3d and the metrics take
 # ~0.7 s to import; none of them starts a thread at import, so forking after them is safe).
 PRELOAD = ["ghost_pipe.stages.registry", "ghost_pipe.jobs.executor", "ghost_pipe.stages.metrics", "open3d",
@@ -165,7 +166,8 @@ def _child_main(call, conn, env: dict[str, str], cwd: str, show_progress: bool |
             reply = conn.recv()                # written (or the parent failed writing it) before going on
         except (EOFError, OSError):
             os._exit(1)
-        if reply != "ack":
+        if reply != "ack" and not handler.fired:
+            handler.fired = True               # a signal that follows must not cut the clean-up short
             raise KeyboardInterrupt()          # the parent is stopping this stage
 
     last_progress = [0.0]
@@ -176,8 +178,18 @@ def _child_main(call, conn, env: dict[str, str], cwd: str, show_progress: bool |
             last_progress[0] = now
             send(("progress", stage, done, total, live))
 
+    last_beat = [0.0]
+
+    def stop_requested() -> bool:
+        # Every stop check (per frame, in every stage's loops) is also a sign of life for the stall limit.
+        now = time.monotonic()
+        if now - last_beat[0] >= BEAT_EVERY_S:
+            last_beat[0] = now
+            send(("beat",))
+        return cancel_requested(run_dir)
+
     run_dir = Path(call.run_dir)
-    ctx = StageContext(run_dir, emit=emit, stop_requested=lambda: cancel_requested(run_dir),
+    ctx = StageContext(run_dir, emit=emit, stop_requested=stop_requested,
                        show_progress=show_progress, on_progress=on_progress,
                        warn=lambda message: send(("warn", message)))
     _injected_fault(call.job, call.stage)
@@ -216,9 +228,9 @@ def run_stage_process(call, ctx: StageContext, limits: Limits) -> dict[str, Any]
                       args=(call, child_conn, dict(os.environ), os.getcwd(), ctx.show_progress))
     proc.start()
     child_conn.close()
-    ctx.emit("stage_process", stage=call.stage, pid=proc.pid)
     supervisor = _Supervisor(call, ctx, limits, proc, parent_conn)
     try:
+        ctx.emit("stage_process", stage=call.stage, pid=proc.pid)
         return supervisor.run()
     finally:
         parent_conn.close()
@@ -295,6 +307,9 @@ class _Supervisor:
             return None
         if kind == "warn":
             self.ctx.warn(message[1])
+            return None
+        if kind == "beat":
+            self.last_sign = time.monotonic()
             return None
         if kind == "done":
             peak = message[2] if len(message) > 2 else None

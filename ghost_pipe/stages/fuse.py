@@ -46,8 +46,9 @@ class FuseParams:
             raise ValueError(f"[fuse] conf_percentile must be in [0, 100), got {self.conf_percentile}")
         if self.voxel_size < 0 or self.voxel_fraction <= 0:
             raise ValueError("[fuse] voxel_size must be >= 0 and voxel_fraction > 0")
-        if self.merge_points < 1 or self.max_points < 1:
-            raise ValueError("[fuse] merge_points and max_points must be >= 1")
+        if self.merge_points < 1 or self.max_points < 8:
+            # 8: the voxels around the origin (indices -1 and 0 on each axis) never merge by doubling.
+            raise ValueError("[fuse] merge_points must be >= 1 and max_points >= 8")
 
 
 def frame_mask(conf: np.ndarray, p: FuseParams) -> tuple[np.ndarray, float]:
@@ -137,8 +138,11 @@ def run_fuse(ctx: StageContext, p: FuseParams) -> dict:
         acc.add(uniq, sums, np.bincount(inverse, minlength=len(uniq)).astype(np.int64))
         pending, pending_n = [], 0
         while len(acc) > p.max_points:
+            before = len(acc)
             acc.coarsen()
             voxel_now[0] *= 2
+            if len(acc) == before:
+                break                 # nothing left to merge (a few voxels about the origin)
 
     n = len(table)
     bar = ctx.progress(total=n, desc="fuse")

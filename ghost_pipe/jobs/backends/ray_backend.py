@@ -283,6 +283,10 @@ class RayExecutor(Executor):
             self._remote[name] = self.connect().remote(func)
         return self._remote[name]
 
+    def device_memory(self, spec: JobSpec) -> tuple[str, int] | None:
+        """Not known on the driver (the GPU is a node's): the full-cache check before the stream is skipped."""
+        return None
+
     def stream_device(self, spec: JobSpec) -> str:
         device = spec.data["model"]["device"]
         if device != "auto":
