@@ -106,7 +106,8 @@ def test_five_random_kills_over_a_3000_frame_run(tmp_path):
     from ghost_pipe.datasets.synthetic import write_scene
     write_scene(tmp_path / "scene", 3000, seed=7, width=168, height=126, gt_stride=8)
     data = job_dict("long", tmp_path / "scene" / "seq-01", "7scenes", decode={"width": 126},
-                    stream={"chunk_size": 256, "policy": "ghost", "budget": 20000}, evaluate={"max_frames": 16})
+                    # 12 frames a layer (68 tokens a frame, 4 layers), as the long-run benchmark
+                    stream={"chunk_size": 256, "policy": "ghost", "budget": 3264}, evaluate={"max_frames": 16})
     reference = uninterrupted_run(tmp_path / "ref", data, timeout=3600)
     job = write_job(tmp_path / "long.toml", data)
     schedule = schedule_for(seed, [("decode", 3.0), ("stream", 20.0), ("stream", 60.0), ("stream", 90.0),
