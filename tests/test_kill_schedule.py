@@ -4,8 +4,8 @@ uninterrupted run's, byte for byte (timing columns aside).
 The kill schedule comes from a seeded generator (the seed is in the test, so a failure replays): for each
 kill, the stage to kill in and a delay after that stage started. The runner's whole process group is
 SIGKILLed (the runner and its stage process), as the OOM killer or a power cut would. The default suite
-runs a short job with three kills; the slow suite a 3,000-frame job with seven (decode, three in the
-stream, then fuse, mesh and evaluate)."""
+runs a short job with three kills; `pytest -m long` a 3,000-frame job with seven (decode, three in the
+stream, then fuse, mesh and evaluate), 30+ minutes on two cores, not run by CI."""
 
 from __future__ import annotations
 
@@ -101,7 +101,8 @@ def test_three_random_kills_then_resume_equal_an_uninterrupted_run(tmp_path):
 
 
 @pytest.mark.slow
-def test_five_random_kills_over_a_3000_frame_run(tmp_path):
+@pytest.mark.long
+def test_seven_random_kills_over_a_3000_frame_run(tmp_path):
     seed = 3000
     from ghost_pipe.datasets.synthetic import write_scene
     write_scene(tmp_path / "scene", 3000, seed=7, width=168, height=126, gt_stride=8)
