@@ -33,6 +33,7 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
+from ghost_pipe.io.process_memory import resident_bytes
 from ghost_pipe.jobs.spec import JobSpecError
 from ghost_pipe.stages.context import StageContext, StageError, StopRequested
 
@@ -79,15 +80,6 @@ def _context():
     if ctx.get_start_method() == "forkserver":
         ctx.set_forkserver_preload(PRELOAD)
     return ctx
-
-
-def rss_bytes(pid: int) -> int | None:
-    """Resident set size of `pid` (Linux /proc); None where it cannot be read."""
-    try:
-        with open(f"/proc/{pid}/statm", encoding="ascii") as handle:
-            return int(handle.read().split()[1]) * os.sysconf("SC_PAGE_SIZE")
-    except (OSError, ValueError, IndexError):
-        return None
 
 
 def signal_name(number: int) -> str:
@@ -277,7 +269,7 @@ class _Supervisor:
         elif lim.stall_minutes and now - self.last_sign > lim.stall_minutes * 60:
             self._stop("stalled", f"made no progress for {lim.stall_minutes:g} min (hung?)")
         elif lim.memory_gb:
-            rss = rss_bytes(self.proc.pid)
+            rss = resident_bytes(self.proc.pid)
             if rss is not None and rss > lim.memory_gb * 2**30:
                 # Over memory, waiting helps no one: stop it before the machine starts to swap.
                 self.stopping = ("memory_limit", f"used {rss / 2**30:.1f} GiB, over its memory limit of "
@@ -398,4 +390,4 @@ class _Supervisor:
         return False
 
 
-__all__ = ["Limits", "StageCrashed", "StageRaised", "rss_bytes", "run_stage_process", "signal_name"]
+__all__ = ["Limits", "StageCrashed", "StageRaised", "run_stage_process", "signal_name"]

@@ -36,6 +36,7 @@ from ghost_pipe.eviction.signals import SignalTable, compute_frame_signals
 from ghost_pipe.io.atomic import commit_dir
 from ghost_pipe.model.device import resolve_device
 from ghost_pipe.io.npy_rows import NpyRowWriter
+from ghost_pipe.io.process_memory import resident_bytes
 from ghost_pipe.io.parquet_schemas import (RETENTION_SCHEMA, SIGNALS_SCHEMA, STREAM_SCHEMA, make_table,
                                            write_table_atomic)
 from ghost_pipe.io.snapshot import latest_valid_snapshot, prune_snapshots, write_snapshot
@@ -137,13 +138,8 @@ def new_state(model, p: StreamParams, image_size: tuple[int, int] | None = None)
         raise StageError(f"eviction settings rejected: {exc}") from None
 
 
-def _rss_mib() -> float | None:
-    """This process's resident memory now (Linux /proc), for the chunk_done event: memory over a long run."""
-    try:
-        with open("/proc/self/statm", encoding="ascii") as handle:
-            return round(int(handle.read().split()[1]) * os.sysconf("SC_PAGE_SIZE") / 2**20, 1)
-    except (OSError, ValueError, IndexError):
-        return None
+def _mib(n: int | None) -> float | None:
+    return None if n is None else round(n / 2**20, 1)
 
 
 def _kv_tokens(state) -> int:
@@ -431,7 +427,7 @@ class _StreamRun:
                 self._write_parts(c, rows, signal_rows, meta)
                 chunk_s = time.perf_counter() - t_chunk
                 ctx.emit("chunk_done", chunk=c, frames_done=done, frames_total=n, seconds=round(chunk_s, 4),
-                         rss_mib=_rss_mib())
+                         rss_mib=_mib(resident_bytes()))
                 self._snapshot(c, done, chunk_s)
         finally:
             bar.close()
