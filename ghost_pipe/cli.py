@@ -613,6 +613,45 @@ def demo_cmd(out_dir: str, frames: int, checkpoint: str | None, video: str | Non
         click.echo(line)
 
 
+@main.command("fetch-checkpoint")
+@click.argument("name", default="streamvggt", metavar="[streamvggt|vggt-1b|hf://OWNER/REPO/FILE]")
+@click.option("--out", "out_dir", type=click.Path(file_okay=False, path_type=str), default=None,
+              help="Put the file in this folder [default: the Hugging Face cache, where hf:// names find it].")
+@click.option("--cache-dir", type=click.Path(file_okay=False, path_type=str), default=None,
+              help="The Hugging Face cache [default: HF_HUB_CACHE, or HF_HOME/hub, or ~/.cache/huggingface/hub].")
+@click.option("--offline", is_flag=True, help="Never touch the network: check the file already in the cache "
+              "(also with HF_HUB_OFFLINE=1).")
+@click.option("--preset", type=click.Choice(["vggt-1b", "demo", "small", "tiny"]), default="vggt-1b", show_default=True,
+              help="The architecture the file is loaded into once, strictly, to confirm it.")
+@click.option("--no-load", is_flag=True, help="Check size and SHA-256 only, skip the strict load (~5 GB of RAM).")
+def fetch_checkpoint_cmd(name: str, out_dir: str | None, cache_dir: str | None, offline: bool, preset: str,
+                         no_load: bool) -> None:
+    """Download the official StreamVGGT checkpoint (or VGGT-1B) from the Hugging Face Hub, check its size and
+    SHA-256, load it once strictly; prints the path and the `[model] checkpoint` line for a job file."""
+    from ghost_pipe.model import CheckpointError, load_streamvggt
+    from ghost_pipe.model.hub import HubError, fetch, parse_ref
+    try:
+        ref = parse_ref(name)
+    except ValueError as exc:
+        raise click.UsageError(str(exc)) from None
+    try:
+        fetched = fetch(ref, cache_dir=cache_dir, out_dir=out_dir, offline=offline)
+    except HubError as exc:
+        raise click.ClickException(str(exc)) from None
+    click.echo(f"{ref.uri}: {fetched.path}")
+    click.echo(f"  {fetched.size:,} bytes, SHA-256 {fetched.sha256} (checked against {fetched.checked_against})")
+    if not no_load:
+        try:
+            model = load_streamvggt(fetched.path, preset=preset)
+        except CheckpointError as exc:
+            raise click.ClickException(f"{fetched.path}: does not load as preset {preset}: {exc}") from None
+        count = sum(p.numel() for p in model.parameters())
+        del model
+        click.echo(f"  loaded strictly as preset {preset}: {count:,} parameters, every key and shape as expected")
+    line = f'checkpoint = "{ref.uri}"' if out_dir is None else f'checkpoint = "{fetched.path}"'
+    click.echo(f"job file, [model]:  {line}")
+
+
 # ---- evaluation and benchmarks: eval / bench -------------------------------------------------------------
 
 @main.command("eval")

@@ -380,7 +380,12 @@ def validate_cells(matrix: Matrix, out: Path) -> None:
     from ghost_pipe.jobs.queue import check_run_dir
     from ghost_pipe.stages.decode import probe
     origin = str(matrix.path)
+    from ghost_pipe.model.hub import HubError, resolve_checkpoint
     checkpoint = matrix.cells[0].spec.data["model"]["checkpoint"] if matrix.cells else ""
+    try:
+        checkpoint = resolve_checkpoint(checkpoint) if checkpoint else ""
+    except HubError as exc:
+        raise MatrixError(f"{origin}: [model] checkpoint {exc}") from None
     if checkpoint and not Path(checkpoint).is_file():
         raise MatrixError(f"{origin}: [model] checkpoint {checkpoint}: file not found")
     sizes: dict[str, dict] = {}

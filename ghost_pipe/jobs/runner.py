@@ -159,7 +159,7 @@ class Runner:
         except ValueError as exc:
             raise JobSpecError(f"{self.spec.origin}: {exc}") from None
         check_budget(self.spec, info["height"], info["width"])
-        checkpoint = self.spec.data["model"]["checkpoint"]
+        checkpoint = self._checkpoint_path()
         if checkpoint and not Path(checkpoint).is_file():
             raise JobSpecError(f"{self.spec.origin}: [model] checkpoint {checkpoint}: file not found")
         if checkpoint and not self._checkpoint_checked():
@@ -176,11 +176,21 @@ class Runner:
         self._probe = info
         return info
 
+    def _checkpoint_path(self) -> str:
+        """The job's checkpoint as a local file ("" for none): an hf:// name is looked up in the Hugging Face
+        cache (never downloaded here; JobSpecError saying how to fetch it)."""
+        from ghost_pipe.model.hub import HubError, resolve_checkpoint
+        checkpoint = self.spec.data["model"]["checkpoint"]
+        try:
+            return resolve_checkpoint(checkpoint) if checkpoint else ""
+        except HubError as exc:
+            raise JobSpecError(f"{self.spec.origin}: [model] checkpoint {exc}") from None
+
     def _checkpoint_checked(self) -> bool:
         """Whether the stream stage of this run already loaded this very checkpoint file (same size and
         mtime as hashed before): then its schema is known to be right and a re-run need not read it again."""
         import json
-        checkpoint = Path(self.spec.data["model"]["checkpoint"])
+        checkpoint = Path(self._checkpoint_path())
         try:
             cached = json.loads((self.run_dir / CHECKPOINT_RECORD).read_text())
             st = checkpoint.stat()
@@ -194,7 +204,7 @@ class Runner:
         (so a new built-in model re-runs the stream of an old run folder); None for random weights."""
         from ghost_pipe.model.builtin import builtin_weights
         model = self.spec.data["model"]
-        checkpoint = model["checkpoint"] or builtin_weights(model["preset"])
+        checkpoint = self._checkpoint_path() or builtin_weights(model["preset"])
         if not checkpoint:
             return None
         path = Path(checkpoint)

@@ -162,7 +162,13 @@ def parse(data: dict, origin: str, base_dir: Path, default_name: str = "") -> Jo
         job["root"] = str((base_dir / job["root"]).resolve())
     if inp["kind"] not in INPUT_KINDS:
         raise JobSpecError(f"{origin}: [input] kind {inp['kind']!r} is unknown; known: {', '.join(INPUT_KINDS)}")
-    if model["checkpoint"]:
+    if model["checkpoint"].startswith("hf://"):        # a Hugging Face name (model/hub.py), looked up at run time
+        from ghost_pipe.model.hub import parse_ref
+        try:
+            parse_ref(model["checkpoint"])
+        except ValueError as exc:
+            raise JobSpecError(f"{origin}: [model] checkpoint {exc}") from None
+    elif model["checkpoint"]:
         model["checkpoint"] = str((base_dir / model["checkpoint"]).resolve())
     spec = JobSpec(data, origin)
     for section in TABLES:                 # each section's own checks (its params class's validate())

@@ -1,0 +1,109 @@
+"""Checkpoints from the Hugging Face Hub (issue 16): `ghost-pipe fetch-checkpoint` and hf:// names in job
+files, against a local cache laid out exactly as huggingface_hub lays it out, offline: never the network.
+
+The layout (huggingface_hub's cache): models--OWNER--REPO/blobs/<sha256 of the content> holds the bytes,
+refs/main the commit hash, snapshots/<commit>/<file> a relative symlink to the blob."""
+
+from __future__ import annotations
+
+import hashlib
+import json
+import os
+from pathlib import Path
+
+import numpy as np
+import pytest
+import torch
+
+pytest.importorskip("huggingface_hub")
+
+from ghost_pipe.datasets.synthetic import write_scene  # noqa: E402
+from ghost_pipe.model import load_streamvggt  # noqa: E402
+from tests.pipeline_support import cli, cli_subprocess, job_dict, write_job  # noqa: E402
+
+COMMIT = "0123456789abcdef0123456789abcdef01234567"
+
+
+def hub_cache(cache: Path, repo_id: str, filename: str, content: bytes, blob_name: str | None = None) -> Path:
+    """Lay out one file of `repo_id` as huggingface_hub's cache does; returns the snapshot path."""
+    repo = cache / ("models--" + repo_id.replace("/", "--"))
+    digest = blob_name or hashlib.sha256(content).hexdigest()
+    (repo / "blobs").mkdir(parents=True)
+    (repo / "blobs" / digest).write_bytes(content)
+    (repo / "refs").mkdir()
+    (repo / "refs" / "main").write_text(COMMIT)
+    snapshot = repo / "snapshots" / COMMIT / filename
+    snapshot.parent.mkdir(parents=True)
+    os.symlink(os.path.relpath(repo / "blobs" / digest, snapshot.parent), snapshot)
+    return snapshot
+
+
+@pytest.fixture(scope="module")
+def tiny_checkpoint(tmp_path_factory) -> bytes:
+    """The tiny preset's weights (seed 5) as a flat .pth, as the official checkpoints.pth is laid out."""
+    path = tmp_path_factory.mktemp("weights") / "checkpoints.pth"
+    torch.save(load_streamvggt(None, preset="tiny", seed=5).state_dict(), path)
+    return path.read_bytes()
+
+
+def test_fetch_checkpoint_finds_checks_and_loads_the_cached_file(tmp_path, tiny_checkpoint):
+    cache = tmp_path / "hub"
+    snapshot = hub_cache(cache, "lch01/StreamVGGT", "checkpoints.pth", tiny_checkpoint)
+    result = cli("fetch-checkpoint", "streamvggt", "--cache-dir", str(cache), "--offline", "--preset", "tiny")
+    assert result.exit_code == 0, result.output
+    sha = hashlib.sha256(tiny_checkpoint).hexdigest()
+    assert str(snapshot) in result.output and sha in result.output
+    assert f"{len(tiny_checkpoint):,} bytes" in result.output
+    assert "cached blob's name" in result.output and "loaded strictly as preset tiny" in result.output
+    assert 'checkpoint = "hf://lch01/StreamVGGT/checkpoints.pth"' in result.output
+
+
+def test_fetch_checkpoint_refuses_a_corrupt_blob_and_a_wrong_architecture(tmp_path, tiny_checkpoint):
+    cache = tmp_path / "hub"
+    hub_cache(cache, "lch01/StreamVGGT", "checkpoints.pth", tiny_checkpoint[:-100], blob_name="ab" * 32)
+    result = cli("fetch-checkpoint", "streamvggt", "--cache-dir", str(cache), "--offline", "--preset", "tiny")
+    assert result.exit_code == 1 and "corrupt" in result.output and "ab" * 32 in result.output
+    assert "Traceback" not in result.output
+
+    other = tmp_path / "hub2"
+    hub_cache(other, "facebook/VGGT-1B", "model.pt", tiny_checkpoint)
+    result = cli("fetch-checkpoint", "vggt-1b", "--cache-dir", str(other), "--offline", "--preset", "small")
+    assert result.exit_code == 1 and "does not load as preset small" in result.output
+
+
+def test_without_network_or_cache_the_error_says_where_to_put_the_file(tmp_path):
+    result = cli("fetch-checkpoint", "hf://lch01/StreamVGGT/checkpoints.pth", "--cache-dir", str(tmp_path),
+                 "--offline", "--no-load")
+    assert result.exit_code == 1
+    assert "https://huggingface.co/lch01/StreamVGGT/resolve/main/checkpoints.pth" in result.output
+    assert "by hand" in result.output and "[model] checkpoint" in result.output
+    assert len(result.output.strip().splitlines()) == 1
+    result = cli("fetch-checkpoint", "hf://lch01", "--offline")
+    assert result.exit_code == 2 and "OWNER/REPO/FILE" in result.output
+
+
+def test_a_job_names_the_checkpoint_by_hub_path(tmp_path, tiny_checkpoint):
+    """The same weights by hf:// name and by local path: the same stream, and the manifest's SHA-256 is the
+    blob's. Not in the cache: the job fails before any work, saying how to fetch it."""
+    write_scene(tmp_path / "scene", 4, seed=2, width=168, height=126)
+    cache = tmp_path / "hub"
+    snapshot = hub_cache(cache, "lch01/StreamVGGT", "checkpoints.pth", tiny_checkpoint)
+    env = {"HF_HUB_CACHE": str(cache), "HF_HUB_OFFLINE": "1"}
+    runs = {}
+    for name, checkpoint in (("byname", "hf://lch01/StreamVGGT/checkpoints.pth"), ("bypath", str(snapshot))):
+        job = write_job(tmp_path / f"{name}.toml", job_dict(name, tmp_path / "scene" / "seq-01", "7scenes",
+                                                             model={"checkpoint": checkpoint}))
+        done = cli_subprocess("run", str(job), "--root", str(tmp_path / "out"), "--until", "stream", env=env)
+        assert done.returncode == 0, done.stderr
+        runs[name] = tmp_path / "out" / name
+    a = np.load(runs["byname"] / "stream" / "chunk-00000" / "depth.npy")
+    b = np.load(runs["bypath"] / "stream" / "chunk-00000" / "depth.npy")
+    assert np.array_equal(a, b)
+    manifest = json.loads((runs["byname"] / "manifests" / "stream.json").read_text())
+    assert hashlib.sha256(tiny_checkpoint).hexdigest() in json.dumps(manifest)
+
+    missing = write_job(tmp_path / "missing.toml", job_dict("missing", tmp_path / "scene" / "seq-01", "7scenes",
+                                                            model={"checkpoint": "hf://facebook/VGGT-1B/model.pt"}))
+    done = cli_subprocess("plan", str(missing), "--root", str(tmp_path / "out"), env=env)
+    assert done.returncode == 2 and "ghost-pipe fetch-checkpoint hf://facebook/VGGT-1B/model.pt" in done.stderr
+    assert "Traceback" not in done.stderr
