@@ -629,7 +629,7 @@ def fetch_checkpoint_cmd(name: str, out_dir: str | None, cache_dir: str | None, 
     """Download the official StreamVGGT checkpoint (or VGGT-1B) from the Hugging Face Hub, check its size and
     SHA-256, load it once strictly; prints the path and the `[model] checkpoint` line for a job file."""
     from ghost_pipe.model import CheckpointError, load_streamvggt
-    from ghost_pipe.model.hub import HubError, fetch, parse_ref
+    from ghost_pipe.io.hub import HubError, fetch, parse_ref
     try:
         ref = parse_ref(name)
     except ValueError as exc:

@@ -380,7 +380,7 @@ def validate_cells(matrix: Matrix, out: Path) -> None:
     from ghost_pipe.jobs.queue import check_run_dir
     from ghost_pipe.stages.decode import probe
     origin = str(matrix.path)
-    from ghost_pipe.model.hub import HubError, resolve_checkpoint
+    from ghost_pipe.io.hub import HubError, resolve_checkpoint
     checkpoint = matrix.cells[0].spec.data["model"]["checkpoint"] if matrix.cells else ""
     try:
         checkpoint = resolve_checkpoint(checkpoint) if checkpoint else ""

@@ -179,7 +179,7 @@ class Runner:
     def _checkpoint_path(self) -> str:
         """The job's checkpoint as a local file ("" for none): an hf:// name is looked up in the Hugging Face
         cache (never downloaded here; JobSpecError saying how to fetch it)."""
-        from ghost_pipe.model.hub import HubError, resolve_checkpoint
+        from ghost_pipe.io.hub import HubError, resolve_checkpoint
         checkpoint = self.spec.data["model"]["checkpoint"]
         try:
             return resolve_checkpoint(checkpoint) if checkpoint else ""

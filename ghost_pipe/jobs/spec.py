@@ -162,8 +162,8 @@ def parse(data: dict, origin: str, base_dir: Path, default_name: str = "") -> Jo
         job["root"] = str((base_dir / job["root"]).resolve())
     if inp["kind"] not in INPUT_KINDS:
         raise JobSpecError(f"{origin}: [input] kind {inp['kind']!r} is unknown; known: {', '.join(INPUT_KINDS)}")
-    if model["checkpoint"].startswith("hf://"):        # a Hugging Face name (model/hub.py), looked up at run time
-        from ghost_pipe.model.hub import parse_ref
+    if model["checkpoint"].startswith("hf://"):        # a Hugging Face name (io/hub.py), looked up at run time
+        from ghost_pipe.io.hub import parse_ref
         try:
             parse_ref(model["checkpoint"])
         except ValueError as exc:

@@ -54,7 +54,7 @@ RETENTION_BINS = 64
 class ModelParams:
     preset: str = "vggt-1b"
     predictor: str = "model"      # model: the preset's network; oracle: the input's ground truth (stages/oracle.py)
-    checkpoint: str = ""          # official checkpoints.pth / model.pt / .safetensors, or hf://OWNER/REPO/FILE (model/hub.py); "" = the preset's shipped
+    checkpoint: str = ""          # official checkpoints.pth / model.pt / .safetensors, or hf://OWNER/REPO/FILE (io/hub.py); "" = the preset's shipped
                                   # weights (demo) or, for a preset without any, fixed random weights
     device: str = "auto"          # auto = cuda, then mps, then cpu
     seed: int = 0                 # random-weight seed (only without a checkpoint)
@@ -105,7 +105,7 @@ def load_model(m: ModelParams):
     """The model of a job; CheckpointError (wrong keys, unreadable file) becomes a one-line StageError."""
     from ghost_pipe.model import CheckpointError, load_streamvggt
     from ghost_pipe.model.builtin import builtin_weights
-    from ghost_pipe.model.hub import HubError, resolve_checkpoint
+    from ghost_pipe.io.hub import HubError, resolve_checkpoint
     try:
         path = resolve_checkpoint(m.checkpoint) if m.checkpoint else builtin_weights(m.preset)
         return load_streamvggt(path, preset=m.preset, device=resolve_device(m.device), seed=m.seed)
