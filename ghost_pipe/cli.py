@@ -714,6 +714,36 @@ def bench_cmd(matrix_file: str, out_dir: str | None, dry_run: bool, progress: bo
 
 # ---- report -----------------------------------------------------------------------------------------------
 
+@main.command("view")
+@click.argument("job")
+@_root_option
+@click.option("--host", default="127.0.0.1", show_default=True, help="Address to serve on (0.0.0.0: every interface).")
+@click.option("--port", type=click.IntRange(1, 65535), default=8080, show_default=True)
+@click.option("--max-points", type=click.IntRange(min=1), default=300_000, show_default=True,
+              help="Points of the fused cloud sent to the browser (a random subset past this).")
+@click.option("--max-frustums", type=click.IntRange(min=1), default=400, show_default=True,
+              help="Camera frustums drawn (evenly spaced frames past this).")
+@_job_errors
+def view_cmd(job: str, root: str | None, host: str, port: int, max_points: int, max_frustums: int) -> None:
+    """Look at JOB's run in a browser (viser): the fused cloud, the mesh (a toggle), the cameras coloured by
+    time, each frame's image and depth, and which frames each layer holds at each chunk end. Serves until
+    Ctrl-C. Needs the [view] extra: pip install 'ghost-pipe[view]'."""
+    import time
+
+    from ghost_pipe.jobs.queue import run_dir_of
+    from ghost_pipe.report.viewer import build_scene
+    scene = build_scene(run_dir_of(_root(root), job), host=host, port=port, max_points=max_points,
+                        max_frustums=max_frustums)
+    shown = "localhost" if host in ("127.0.0.1", "0.0.0.0") else host
+    click.echo(f"viewer: http://{shown}:{port}  ({scene.cloud_points:,} points, {len(scene.frustums)} cameras"
+               f"{f', mesh {scene.mesh_faces:,} faces' if scene.mesh_faces else ''}); Ctrl-C stops it", )
+    try:
+        while True:
+            time.sleep(3600)
+    except KeyboardInterrupt:
+        scene.server.stop()
+
+
 @main.command("report")
 @click.argument("job")
 @_root_option
