@@ -47,7 +47,7 @@ def plain_run(tmp_path_factory):
     """Photographs (no GT), policy `recent`, stopped after the stream stage (no fused cloud, no metrics)."""
     tmp = tmp_path_factory.mktemp("report_plain")
     job = write_job(tmp / "plain.toml", job_dict("plain", BUILDING, stream={"chunk_size": 4, "policy": "recent",
-                                                                            "budget": BUDGET}))
+                                                                            "budget": BUDGET, "camera_frames": 3}))
     run_dir, _ = run_job(tmp / "outputs", load_job(job), until="stream")
     result = cli("report", str(run_dir), "--no-progress")
     assert result.exit_code == 0, result.output
@@ -114,6 +114,10 @@ def test_page_content_follows_the_run(ghost_run, plain_run):
     plain = (plain_run / REPORT_DIR / INDEX).read_text(encoding="utf-8")
     assert "Not evaluated" in plain and "no GT trajectory" in plain
     assert "This run used policy &#x27;recent&#x27;" in plain
+    # The camera-head cache's caption: the default bound (2,048) never reached; a bound of 3 passed, with the
+    # benchmark's measured cost of the nearest measured bound.
+    assert "never reached the bound" in ghost and "newest 2048 frames" in ghost
+    assert "newest 3 frames" in plain and "the nearest measured bound, 256 frames, moved the rotations" in plain
 
 
 def test_retention_record_and_signals_equal_a_direct_run(ghost_run):

@@ -10,7 +10,8 @@ resolution and the job's settings:
   every frame's tokens), less what the run folder already holds of a stream being resumed
 
 The later stages write a fraction of that (a voxel cloud, a mesh, a JSON file) and are not checked. Not
-counted: the camera head's cache in the snapshots (256 KiB a frame at full size with `camera_frames = 0`).
+counted: the camera head's cache in the snapshots (256 KiB a frame at full size, at most `camera_frames` + 1
+frames: 512 MiB by default).
 """
 
 from __future__ import annotations

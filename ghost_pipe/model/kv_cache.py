@@ -159,9 +159,10 @@ class LayerKVCache:
         if self._k is not None and needed <= self.capacity:
             return
         if self.budget is not None:
-            # Bounded: allocate the budget itself (the store never holds more after an append), not a
-            # doubling that could reserve up to twice the memory the budget promises.
-            new_cap = max(needed, self.budget, self.initial_capacity)
+            # Bounded: grow in the same fixed blocks, but never past the budget (the store never holds more
+            # after an append), so a large bound a short run never reaches (the camera head's 2,048 frames)
+            # costs only what is held, and no doubling reserves twice what the budget promises.
+            new_cap = max(needed, min(self.budget, needed + GROWTH_FRAMES * incoming), self.initial_capacity)
         else:
             # Fixed blocks: the need plus GROWTH_FRAMES more appends of this size (0 on a restore: exact).
             new_cap = max(needed + GROWTH_FRAMES * incoming, self.initial_capacity)

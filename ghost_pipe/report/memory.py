@@ -9,6 +9,7 @@ from matplotlib.cm import ScalarMappable
 from matplotlib.colors import Normalize
 from matplotlib.ticker import MaxNLocator
 
+from ghost_pipe.eviction.camera import measured_cost
 from ghost_pipe.report.data import RunData
 from ghost_pipe.report.plotting import MIB, Plot, Skipped, frame_axis, new_figure, rolling_median, styled
 
@@ -165,4 +166,10 @@ def camera_cache(run: RunData) -> Plot:
     growth = (cam[-1] - cam[0]) / max(len(f) - 1, 1) / 2 ** 10
     rule = (f"bounded to the anchor frame + the newest {bound} frames" if bound else
             "unbounded (official): every refinement iteration of every frame is kept")
-    return Plot(fig, f"{rule}; final {cam[-1] / 2 ** 10:,.0f} KiB, {growth:,.1f} KiB per frame on average.")
+    caption = f"{rule}; final {cam[-1] / 2 ** 10:,.0f} KiB, {growth:,.1f} KiB per frame on average."
+    cost = measured_cost(bound)
+    if bound and len(f) > bound + 1 and cost:
+        caption += " " + cost
+    elif bound:
+        caption += f" This run ({len(f):,} frames) never reached the bound: its poses are the unbounded ones."
+    return Plot(fig, caption)

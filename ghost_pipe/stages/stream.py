@@ -80,7 +80,10 @@ class StreamParams:
     budget: int = 0               # total KV positions over all global layers (B_total); 0 with policy full
     allocation: str = ""          # how the budget is split over layers: uniform, cosine, a profile path,
                                   # dynamic (keysim); "" = the policy's default
-    camera_frames: int = 0        # camera-head cache: 0 = keep all (official), N = anchor + newest N frames
+    # Camera-head cache: anchor + newest N frames; 0 keeps all (the official code). The default changes nothing
+    # up to 2,048 frames and bounds longer runs (256 KiB a frame for vggt-1b: 2.3 GiB at 9,545 frames unbounded);
+    # its measured cost on a 3,000-frame run: eviction/profiles/camera_cache_cost.json (bench_camera_cache.py).
+    camera_frames: int = 2048
     policy_params: dict = field(default_factory=dict)   # extra keyword arguments of the policy (weights, tau)
     array_dtype: str = "float32"  # float32 (exact) or float16 (half the disk) for the per-frame maps
     keep_snapshots: int = 2

@@ -1,7 +1,7 @@
 """What bounding the camera head's cache costs in pose accuracy on a long synthetic run.
 
     OMP_NUM_THREADS=2 .venv/bin/python tests/benchmarks/bench_camera_cache.py --frames 3000 --bounds 256 1024 \
-        --json ghost_pipe/weights/camera_cache_cost.json
+        --json ghost_pipe/eviction/profiles/camera_cache_cost.json
 
 The built-in demo model streams one long synthetic camera path (the scene generator, 378x294 preprocessed to
 126x98 as the demo does) with GHOST at the demo's budget. The camera head's trunk cache only feeds the pose
@@ -13,7 +13,8 @@ differences are the bound's alone.
 Figures per bound: relative rotation error against the ground truth (all pairs on an evenly spaced sample,
 consecutive pairs over all frames), the median and 95th-percentile angle between the bounded and the unbounded
 prediction of each frame's rotation, and the same for the camera centres (relative to the path's extent).
-`--json` writes them where the run report reads them (report/memory.py).
+`--json` writes them where the run report reads them (report/memory.py) and the default bound is chosen from
+(`[stream] camera_frames`, stages/stream.py).
 """
 
 from __future__ import annotations
@@ -83,7 +84,7 @@ def main() -> None:
         if (t + 1) % 250 == 0:
             print(f"frame {t + 1}/{args.frames}, {(time.perf_counter() - t0) / (t + 1):.3f} s a frame", flush=True)
     gt = torch.from_numpy(scene.cam_from_world(np.arange(args.frames))).double()
-    result = {"frames": args.frames, "resolution": [W, H], "model": "demo (built-in weights)",
+    result = {"frames": args.frames, "resolution": [W, H], "model": "the built-in demo model",
               "policy": f"ghost, {BUDGET_FRAMES_PER_LAYER} frames a layer", "seed": args.seed,
               "command": "tests/benchmarks/bench_camera_cache.py", "bounds": {}}
     full = torch.stack(poses[0])
