@@ -121,7 +121,7 @@ def test_shipped_matrices_expand(tmp_path, monkeypatch):
     for scene in ("Classroom", "Library"):
         (data / "long3d" / scene).mkdir(parents=True)
     monkeypatch.setenv("GHOST_PIPE_DATA", str(data))
-    expected = {"7scenes-main": (4, 12), "7scenes-ablation-frame-only": (2, 6), "7scenes-ablation-token-only": (2, 6),
+    expected = {"7scenes-main": (6, 18), "7scenes-ablation-frame-only": (2, 6), "7scenes-ablation-token-only": (2, 6),
                 "7scenes-ablation-no-boost": (2, 6), "7scenes-ablation-weights": (17, 51),
                 "7scenes-ablation-tau": (6, 18), "7scenes-ablation-budget": (2, 18), "long3d-main": (3, 6)}
     files = {p.stem: p for p in (REPO / "configs" / "bench").glob("*.toml")}

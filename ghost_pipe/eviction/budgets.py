@@ -71,3 +71,31 @@ def check_budgets(budgets: list[int], tokens_per_frame: int) -> None:
             f"KV budget too small: layer {l} gets {b} tokens but needs at least {2 * tokens_per_frame} (anchor frame + "
             f"one frame of {tokens_per_frame} tokens); {len(bad)} layer(s) affected. Raise the budget to at least "
             f"{2 * tokens_per_frame * len(budgets)} in total, or lower the resolution")
+
+
+# ---- the authors' code's arithmetic (ghost-reference, keysim-reference; spec/GHOST_REFERENCE_CODE.md s.6-7) ----
+def reference_dynamic_budgets(last_scores: torch.Tensor, total: int, tau: float = 0.5) -> list[int]:
+    """B_l = int(softmax((1 - last_scores) / tau)_l * total) in float32, truncated, no residual, no floor
+    (InfiniteVGGT's rule, GHOST's without a budget file), recomputed before every frame."""
+    pi = torch.softmax((1.0 - last_scores.to(torch.float32)) / tau, dim=0)
+    return (pi * total).int().tolist()
+
+
+def reference_proportion_budgets(proportions: list[float], total: int) -> list[int]:
+    """B_l = int(float32(prop_l) * total), no residual: how GHOST's code reads its budget file (the file's
+    own budgets_per_layer, with the residual, is never read)."""
+    return (torch.tensor(proportions, dtype=torch.float32) * total).int().tolist()
+
+
+def profile_proportions(allocation: str | Path, num_layers: int, tau: float | None = None) -> list[float]:
+    """The `proportions` of a layer profile ("cosine": the shipped one), or softmax(importance / tau) in
+    float32 (how the authors' profiler writes them) where a profile has none."""
+    profile = load_profile(DEFAULT_PROFILE if allocation == "cosine" else Path(allocation))
+    if len(profile["importance_per_layer"]) != num_layers:
+        raise BudgetError(f"the layer profile has {len(profile['importance_per_layer'])} layers, the model "
+                          f"{num_layers}; profile this preset with `ghost-pipe profile-layers`")
+    if "proportions" in profile and tau is None:
+        return [float(p) for p in profile["proportions"]]
+    a = torch.tensor(profile["importance_per_layer"], dtype=torch.float32)
+    t = tau if tau is not None else float(profile.get("temperature", 0.5))
+    return torch.softmax(a / t, dim=0).tolist()

@@ -2,7 +2,8 @@
 
 A policy is bound to one StreamState. The model calls `begin_frame` before a frame's aggregator pass and
 `end_frame` after its heads; the store calls `select` when a layer would exceed its budget. Order per layer at
-frame t (GHOST.md "Step order"): evict from frames < t down to B_l - P, append frame t, attend.
+frame t (GHOST.md "Step order"): evict from frames < t down to B_l - P, append frame t, attend; a policy with
+`append_first` (the reference policies) is called after the append instead, down to B_l, frame t a candidate.
 """
 
 from __future__ import annotations
@@ -16,6 +17,7 @@ from ghost_pipe.model.kv_cache import LayerKVCache
 class EvictionPolicy:
     name = "base"
     per_head = False
+    append_first = False      # True: evict after the frame's append (the authors' code order; model/kv_cache.py)
 
     def __init__(self, budgets: list[int] | None) -> None:
         self.budgets = budgets
@@ -25,7 +27,7 @@ class EvictionPolicy:
     def attach(self, state) -> None:
         self.state = state
         for layer, budget in zip(state.cache.layers, self.budgets or [None] * len(state.cache.layers)):
-            layer.bind(budget, per_head=self.per_head, evict=self._hook)
+            layer.bind(budget, per_head=self.per_head, evict=self._hook, append_first=self.append_first)
         self.validate_if_known()
 
     def set_tokens_per_frame(self, tokens: int) -> None:
@@ -38,6 +40,10 @@ class EvictionPolicy:
 
     def begin_frame(self, state, frame_index: int) -> None:
         """Before the aggregator runs frame `frame_index`."""
+
+    def frame_encoded(self, state, frame_index: int, patch_tokens: torch.Tensor, grid: tuple[int, int]) -> None:
+        """After the patch encoder, before the first block: patch_tokens [N_p, dim] of frame `frame_index`
+        on its (rows, columns) patch grid."""
 
     def end_frame(self, state, out) -> None:
         """After the heads of a frame ran (signals are computed here)."""

@@ -10,10 +10,12 @@ from __future__ import annotations
 from collections.abc import Callable
 from dataclasses import dataclass
 
-from ghost_pipe.eviction.budgets import BudgetError, layer_budgets
+from ghost_pipe.eviction.budgets import BudgetError, layer_budgets, profile_proportions
 from ghost_pipe.eviction.full import FullCache
 from ghost_pipe.eviction.ghost import GhostCache, GhostWeights
+from ghost_pipe.eviction.ghost_reference import GhostReference
 from ghost_pipe.eviction.keysim import KeySimCache
+from ghost_pipe.eviction.keysim_reference import KeySimReference
 from ghost_pipe.eviction.policy import EvictionPolicy
 from ghost_pipe.eviction.recent import RecentCache
 
@@ -47,14 +49,33 @@ def _ghost(budget: int, num_layers: int, allocation, params: dict) -> EvictionPo
                       GhostWeights(**{k: float(v) for k, v in params.items()}))
 
 
-def _keysim(budget: int, num_layers: int, allocation, params: dict) -> EvictionPolicy:
+def _ghost_reference(budget: int, num_layers: int, allocation, params: dict) -> EvictionPolicy:
     params = dict(params)
-    dynamic = allocation in (None, "dynamic")
-    budgets = layer_budgets("uniform" if dynamic else allocation, budget, num_layers)
-    tau = float(params.pop("tau", 0.5))
-    if params:
-        raise BudgetError(f"unknown keysim parameter(s) {', '.join(sorted(params))}; known: tau")
-    return KeySimCache(budgets, total=budget, dynamic=dynamic, tau=tau)
+    tau = params.pop("tau", None)
+    unknown = set(params) - set(GhostWeights.__dataclass_fields__)
+    if unknown:
+        raise BudgetError(f"unknown ghost-reference parameter(s) {', '.join(sorted(unknown))}; "
+                          f"known: {', '.join(GhostWeights.__dataclass_fields__)}, tau")
+    weights = GhostWeights(**{k: float(v) for k, v in params.items()})
+    if allocation in (None, "dynamic"):          # the code's rule without a budget file
+        return GhostReference(budget, num_layers, None, weights, tau=0.5 if tau is None else float(tau))
+    if allocation == "uniform":
+        proportions = [1.0 / num_layers] * num_layers
+    else:
+        proportions = profile_proportions(allocation, num_layers, None if tau is None else float(tau))
+    return GhostReference(budget, num_layers, proportions, weights)
+
+
+def _keysim_with(cls):
+    def build(budget: int, num_layers: int, allocation, params: dict) -> EvictionPolicy:
+        params = dict(params)
+        dynamic = allocation in (None, "dynamic")
+        budgets = layer_budgets("uniform" if dynamic else allocation, budget, num_layers)
+        tau = float(params.pop("tau", 0.5))
+        if params:
+            raise BudgetError(f"unknown {cls.name} parameter(s) {', '.join(sorted(params))}; known: tau")
+        return cls(budgets, total=budget, dynamic=dynamic, tau=tau)
+    return build
 
 
 def _recent(budget: int, num_layers: int, allocation, params: dict) -> EvictionPolicy:
@@ -70,8 +91,14 @@ REGISTRY: dict[str, PolicyEntry] = {entry.name: entry for entry in (
                 "frame-level (pose change, depth-gradient variance, recency) + token-level (DINOv2 saliency, "
                 "depth and point confidence) importance, special-token boost, anchor frame 0, TopK per layer, "
                 "one index set for all heads (`../shared/spec/GHOST.md`)"),
-    PolicyEntry("keysim", _keysim,
+    PolicyEntry("ghost-reference", _ghost_reference,
+                "GHOST as the authors' code runs it: append then evict (the new frame a candidate), scores frozen "
+                "when first made, the new frame scored by saliency alone, `int()` budgets, dynamic by default"),
+    PolicyEntry("keysim", _keysim_with(KeySimCache),
                 "InfiniteVGGT: per head, keep the keys least similar to the mean key; dynamic layer budget"),
+    PolicyEntry("keysim-reference", _keysim_with(KeySimReference),
+                "InfiniteVGGT as its code runs it: append then evict (the new frame a candidate and in the mean "
+                "key), float32 `int()` budgets without residual or floor"),
     PolicyEntry("recent", _recent, "anchor frame + newest positions"),
 )}
 

@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+from collections.abc import Callable
+
 import torch
 from torch import nn
 
@@ -48,12 +50,17 @@ class Aggregator(nn.Module):
         frame_index: int,
         first_frame: bool,
         keep_layers: set[int] | None = None,
+        on_encoded: Callable[[torch.Tensor], None] | None = None,
     ) -> tuple[dict[int, torch.Tensor], torch.Tensor]:
         """image [1, 3, H, W] in [0, 1] -> ({layer: tokens [1, P, 2*dim]}, encoder patch tokens [1, N, dim]).
 
         `keep_layers` limits which layers' outputs are returned (the heads need four); None keeps all.
+        `on_encoded(patch_tokens)` runs before the first block (a policy that scores the new frame by its
+        encoder tokens before its global layers evict: ghost-reference).
         """
         tokens, patch_tokens, rope, _ = self._embed(image, [0 if first_frame else 1])
+        if on_encoded is not None:
+            on_encoded(patch_tokens)
         outputs: dict[int, torch.Tensor] = {}
         for i in range(self.cfg.depth):
             tokens = self.frame_blocks[i](tokens, rope=rope)

@@ -24,8 +24,9 @@ GROWTH_FRAMES = 16     # an unbounded store grows by this many appends' position
 
 class EvictionHook(Protocol):
     def __call__(self, layer: "LayerKVCache", incoming: int, frame_index: int) -> torch.Tensor | None:
-        """Called before `incoming` positions of `frame_index` are appended. Returns the positions to keep
-        ([n], or [heads, n] for a per-head policy), or None to keep everything."""
+        """Called before `incoming` positions of `frame_index` are appended (or, bound with append_first,
+        after they were, with incoming = 0: the new positions are candidates too). Returns the positions to
+        keep ([n], or [heads, n] for a per-head policy), or None to keep everything."""
 
 
 class LayerKVCache:
@@ -40,6 +41,7 @@ class LayerKVCache:
         self.per_head = per_head          # per-head index sets (keysim)
         self.initial_capacity = capacity
         self.evict: EvictionHook | None = None
+        self.append_first = False         # the authors' code order: append, evict (new positions too), attend
         self.length = 0
         self._k: torch.Tensor | None = None
         self._v: torch.Tensor | None = None
@@ -92,13 +94,16 @@ class LayerKVCache:
             return 0
         return 2 * self.capacity * self.num_heads * self.head_dim * self._k.element_size()
 
-    def bind(self, budget: int | None, per_head: bool = False, evict: EvictionHook | None = None) -> None:
+    def bind(self, budget: int | None, per_head: bool = False, evict: EvictionHook | None = None,
+             append_first: bool = False) -> None:
         """The one way a policy meets the store: its budget (None = unbounded), whether index sets are per
-        head, and the hook `append` calls when the budget would be exceeded. Re-binding (a dynamic budget
-        that changes per frame) is allowed."""
+        head, the hook `append` calls when the budget would be exceeded, and when: before the append (GHOST.md,
+        the paper's Alg. 1) or after it (`append_first`, the GHOST and InfiniteVGGT code: the new frame's
+        positions are candidates, and its queries attend to what survives). Re-binding is allowed."""
         self.budget = budget
         self.per_head = per_head
         self.evict = evict
+        self.append_first = append_first
 
     def set_budget(self, budget: int | None) -> None:
         """A new budget for the bound policy (keysim's dynamic allocation moves budgets between frames)."""
@@ -109,10 +114,12 @@ class LayerKVCache:
         """Add one frame's (or one camera iteration's) positions. k, v: [1, heads, n, head_dim].
 
         With a budget, the eviction hook runs first so that the cache never holds more than the budget
-        after the append (GHOST.md "Step order").
+        after the append (GHOST.md "Step order"); bound with append_first, it runs after the append instead,
+        on every position held (the buffers then hold up to budget + n between the two).
         """
         n = k.shape[2]
-        if self.evict is not None and self.budget is not None and self.length + n > self.budget and self.length:
+        if (self.evict is not None and self.budget is not None and not self.append_first
+                and self.length + n > self.budget and self.length):
             kept = self.evict(self, n, frame_index)
             if kept is not None:
                 self.keep(kept)
@@ -127,6 +134,10 @@ class LayerKVCache:
         self._frame[..., self.length:end] = frame_index
         self._token[..., self.length:end] = torch.arange(first, first + n, device=self._token.device)
         self.length = end
+        if self.append_first and self.evict is not None and self.budget is not None and self.length > self.budget:
+            kept = self.evict(self, 0, frame_index)
+            if kept is not None:
+                self.keep(kept)
 
     def keep(self, indices: torch.Tensor) -> None:
         """Retain only `indices` (positions into the current cache; [n], or [heads, n] for a per-head cache).

@@ -102,7 +102,9 @@ class StreamVGGT(nn.Module):
             policy.begin_frame(state, t)
         with self._autocast():
             tokens, patch_tokens = self.aggregator.step(
-                img, state.cache.layers, frame_index=t, first_frame=(t == 0), keep_layers=keep)
+                img, state.cache.layers, frame_index=t, first_frame=(t == 0), keep_layers=keep,
+                on_encoded=None if policy is None else (
+                    lambda pt: policy.frame_encoded(state, t, pt[0], (H // cfg.patch_size, W // cfg.patch_size))))
             # Heads in full precision, as the official inference (autocast disabled around them).
             with torch.autocast(self.device.type, enabled=False) if self.device.type == "cuda" else contextlib.nullcontext():
                 tokens = {k: v.to(param_dtype) for k, v in tokens.items()}
