@@ -255,3 +255,26 @@ def test_where_ghost_and_ghost_reference_part(tiny_model, frames, P):
     ghost_kept = {f for f, _ in runs["ghost"][3][1][0]}
     assert all(((3, j) in runs["ghost"][3][1][0]) for j in range(P)) and ghost_kept >= {0, 3}
     assert not all(((3, j) in runs["ghost-reference"][3][1][0]) for j in range(P))
+
+
+def test_a_job_file_runs_a_reference_policy_and_resumes_it(tmp_path):
+    """Selectable in a job file like any policy: SIGKILLed after its second snapshot, the run resumes from it
+    and its outputs equal an uninterrupted run's, byte for byte (ghost-reference: the larger state; both
+    policies' states round-trip in test_snapshot_mid_eviction_resumes_bit_identically)."""
+    policy = "ghost-reference"
+    import signal
+
+    from tests.pipeline_support import BUILDING, assert_same_outputs, cli_subprocess, job_dict, uninterrupted_run
+    from tests.pipeline_support import write_job
+    P = 5 + 7 * 9                       # tiny preset at 126 x 98
+    data = job_dict("ref", BUILDING, stream={"chunk_size": 2, "policy": policy, "budget": 4 * 3 * P,
+                                             "allocation": "dynamic"}, evaluate={"run": "off"})
+    reference = uninterrupted_run(tmp_path / "ref", data)
+    job = write_job(tmp_path / "ref.toml", data)
+    killed = cli_subprocess("run", str(job), "--root", str(tmp_path / "out"), env={"GHOST_PIPE_FAULT": "snapshot:2"})
+    assert killed.returncode == -signal.SIGKILL, killed.stderr
+    done = cli_subprocess("resume", "ref", "--root", str(tmp_path / "out"))
+    assert done.returncode == 0, done.stderr
+    events = (tmp_path / "out" / "ref" / "events.jsonl").read_text()
+    assert '"from_snapshot": "snap-00001"' in events
+    assert_same_outputs(reference, tmp_path / "out" / "ref")
