@@ -89,9 +89,16 @@ def stream_cmd(images: str, preset: str, checkpoint: str | None, device: str | N
 @click.option("--max-frames", type=int, default=64, show_default=True, help="Frames per sequence.")
 @click.option("--width", type=int, default=518, show_default=True, help="Model input width (multiple of 14).")
 @click.option("--device", default=None)
-def profile_layers_cmd(inputs, out_path, preset, checkpoint, total_budget, tau, max_frames, width, device) -> None:
-    """Measure each global layer's input/output cosine similarity over image folders or videos (no eviction)
-    and write a layer profile for `allocation = PATH` budgets."""
+@click.option("--policy", default="full", show_default=True,
+              help="Stream under this policy at --total-budget while measuring (the GHOST authors profiled "
+                   "under ghost-reference); full: no eviction.")
+@click.option("--cosine", type=click.Choice(["token", "channel"]), default="token", show_default=True,
+              help="token: per token over channels (GHOST.md); channel: per channel along the tokens, as the "
+                   "authors' profiler.")
+def profile_layers_cmd(inputs, out_path, preset, checkpoint, total_budget, tau, max_frames, width, device,
+                       policy, cosine) -> None:
+    """Measure each global layer's input/output cosine similarity over image folders or videos (no eviction
+    unless --policy) and write a layer profile for `allocation = PATH` budgets."""
     import json
     from pathlib import Path
 
@@ -123,7 +130,8 @@ def profile_layers_cmd(inputs, out_path, preset, checkpoint, total_budget, tau, 
         raise click.ClickException(str(exc)) from exc
     with tqdm(desc="profile", unit="frame", disable=None) as bar:
         try:
-            profile = profile_layers(model, (frames_of(p) for p in inputs), total_budget, tau, progress=bar.update)
+            profile = profile_layers(model, (frames_of(p) for p in inputs), total_budget, tau, progress=bar.update,
+                                     policy=policy, cosine=cosine)
         except ValueError as exc:
             raise click.ClickException(str(exc)) from exc
     profile["preset"] = preset

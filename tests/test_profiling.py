@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import json
 
+import numpy as np
 import torch
 
 from ghost_pipe.eviction import new_state
@@ -28,3 +29,33 @@ def test_identity_layer_has_cosine_one_and_profile_drives_budgets(tmp_path):
     path.write_text(json.dumps(prof))
     state = new_state(model, policy="ghost", budget=4000, allocation=str(path))
     assert [layer.budget for layer in state.cache.layers] == prof["budgets_per_layer"]
+
+
+def test_the_authors_profiling_per_channel_under_their_eviction(tiny_model):
+    """cosine="channel" under ghost-reference: rho_l = mean over frames of the mean over channels of the
+    cosine between the token columns of x_l and y_l (checked with numpy on the very tensors the blocks saw),
+    and the stream really evicts while profiling."""
+    from ghost_pipe.eviction.profiling import profile_layers
+    from tests.conftest import random_frames
+    frames = random_frames(5, height=28, width=28, seed=6)
+    P = tiny_model.cfg.tokens_per_frame(28, 28)
+    seen: dict[int, list[float]] = {}
+
+    def record(layer):
+        def fn(module, args, kwargs, output):
+            x, y = args[0][0].double().numpy(), output[0].double().numpy()       # [N, C]
+            cos = (x * y).sum(0) / (np.linalg.norm(x, axis=0) * np.linalg.norm(y, axis=0))
+            seen.setdefault(layer, []).append(float(cos.mean()))
+        return fn
+
+    handles = [b.register_forward_hook(record(i), with_kwargs=True) for i, b in enumerate(tiny_model.aggregator.global_blocks)]
+    try:
+        profile = profile_layers(tiny_model, [frames], total_budget=4 * 2 * P, policy="ghost-reference", cosine="channel")
+    finally:
+        for h in handles:
+            h.remove()
+    np.testing.assert_allclose(profile["cos_sim_per_layer"], [np.mean(seen[l]) for l in range(4)], rtol=1e-5)
+    assert profile["profiled_with"] == {"policy": "ghost-reference", "cosine": "channel"}
+    # Under eviction the blocks see other inputs than with the full cache: the profiles differ.
+    full = profile_layers(tiny_model, [frames], total_budget=4 * 2 * P, cosine="channel")
+    assert not np.allclose(full["cos_sim_per_layer"], profile["cos_sim_per_layer"], rtol=1e-6, atol=0)
