@@ -233,6 +233,8 @@ class Runner:
                  "checkpoint_sha256": self._checkpoint_sha256(record),
                  # Numerics differ between devices: a resume on another device starts the stream over.
                  "device": self.stream_device()}
+        if self.stream_device() == "cpu" and self.spec.params("model").cpu_dtype() != "fp32":
+            model["cpu_dtype"] = self.spec.params("model").cpu_dtype()    # absent for fp32: older keys hold
         return {"decode": {"path": d["input"]["path"], "kind": d["input"]["kind"],
                            "fingerprint": input_fingerprint(self.spec.input_path)},
                 "stream": model}

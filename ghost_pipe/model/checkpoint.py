@@ -147,13 +147,32 @@ def load_streamvggt(
     seed: int = 0,
 ) -> StreamVGGT:
     """The model with weights from `path` (official `checkpoints.pth`, VGGT-1B `model.pt`, or safetensors), or,
-    with `path=None`, a fixed random initialisation (rule "parity init v1" with `seed`). Weights are fp32 unless
-    `dtype` is given; on CUDA the step runs under autocast regardless (bf16, fp16 where the GPU has no bf16)."""
+    with `path=None`, a fixed random initialisation (rule "parity init v1" with `seed`).
+
+    dtype: None or torch.float32, fp32 weights and compute (on CUDA the step runs under bf16 autocast
+    regardless, fp16 where the GPU has no bf16, as the official inference); torch.bfloat16, the same autocast
+    on the CPU too (the aggregator in bf16, its weights held in bf16; the heads in fp32 with fp32 weights:
+    fast where the CPU has AMX or AVX512-BF16); any other dtype casts every weight (heads included)."""
     model = build_model(preset, device="cpu")
     if path is None:
         parity_init(model, seed)
     else:
         check_and_load(model, read_state_dict(path), source=str(path))
-    if dtype is not None:
+    if dtype == torch.bfloat16:
+        model.cpu_autocast = torch.bfloat16
+        if torch.device(device).type == "cpu":
+            # The trunk's weights held in bf16: autocast would round each fp32 weight to bf16 on every
+            # step (no grad, so its cast cache is off), the same values at several times the memory traffic.
+            model.aggregator.to(torch.bfloat16)
+    elif dtype not in (None, torch.float32):
         model = model.to(dtype)
     return model.to(device).eval()
+
+
+def cpu_has_bf16() -> bool:
+    """Whether this CPU multiplies bf16 natively (AMX or AVX512-BF16; Linux's /proc/cpuinfo flags)."""
+    try:
+        flags = Path("/proc/cpuinfo").read_text()
+    except OSError:
+        return False
+    return any(f" {flag}" in flags for flag in ("amx_bf16", "avx512_bf16"))

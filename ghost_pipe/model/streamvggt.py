@@ -44,6 +44,9 @@ class StreamVGGT(nn.Module):
                    patch_size=cfg.patch_size)
         self.point_head = DPTHead(dim2, 4, "inv_log", **dpt)
         self.depth_head = DPTHead(dim2, 2, "exp", **dpt)
+        # bf16 autocast on the CPU (AMX / AVX512-BF16), as the official inference on CUDA: fp32 weights, the
+        # trunk in bf16, the heads in fp32. None: fp32 throughout (the CPU default).
+        self.cpu_autocast: torch.dtype | None = None
 
     @property
     def device(self) -> torch.device:
@@ -74,12 +77,24 @@ class StreamVGGT(nn.Module):
             device=str(self.device),
         )
 
+    @property
+    def compute_dtype(self) -> str:
+        """In words, for the outputs' metadata: what the step computes in."""
+        if self.device.type == "cuda":
+            return "bf16 autocast (heads fp32)" if torch.cuda.is_bf16_supported() else "fp16 autocast (heads fp32)"
+        if self.device.type == "cpu" and self.cpu_autocast is not None:
+            return "bf16 autocast (heads fp32)"
+        return str(self.aggregator.camera_token.dtype).replace("torch.", "")
+
     def _autocast(self) -> contextlib.AbstractContextManager:
-        # As the official inference: bf16 autocast on CUDA where supported (fp16 below sm80), fp32 elsewhere.
+        # As the official inference: bf16 autocast on CUDA where supported (fp16 below sm80); on the CPU bf16
+        # autocast when asked for (`cpu_autocast`), fp32 otherwise.
         dev = self.device
         if dev.type == "cuda":
             dt = torch.bfloat16 if torch.cuda.is_bf16_supported() else torch.float16
             return torch.autocast("cuda", dtype=dt)
+        if dev.type == "cpu" and self.cpu_autocast is not None:
+            return torch.autocast("cpu", dtype=self.cpu_autocast)
         return contextlib.nullcontext()
 
     @torch.no_grad()
@@ -91,8 +106,8 @@ class StreamVGGT(nn.Module):
         _, H, W = image.shape
         if H % cfg.patch_size or W % cfg.patch_size:
             raise ValueError(f"image size {H}x{W} is not a multiple of the patch size {cfg.patch_size}")
-        param_dtype = self.aggregator.camera_token.dtype
-        img = image.to(self.device, param_dtype)[None]
+        param_dtype = self.camera_head.token_norm.weight.dtype       # the heads' (bf16 keeps them fp32)
+        img = image.to(self.device, self.aggregator.camera_token.dtype)[None]
         t = state.frames_seen
         keep = set(cfg.head_layers) | {cfg.depth - 1}
         policy = state.policy
@@ -106,7 +121,8 @@ class StreamVGGT(nn.Module):
                 on_encoded=None if policy is None else (
                     lambda pt: policy.frame_encoded(state, t, pt[0], (H // cfg.patch_size, W // cfg.patch_size))))
             # Heads in full precision, as the official inference (autocast disabled around them).
-            with torch.autocast(self.device.type, enabled=False) if self.device.type == "cuda" else contextlib.nullcontext():
+            autocast = torch.is_autocast_enabled(self.device.type)
+            with torch.autocast(self.device.type, enabled=False) if autocast else contextlib.nullcontext():
                 tokens = {k: v.to(param_dtype) for k, v in tokens.items()}
                 pose_enc = self.camera_head.step(tokens[cfg.depth - 1][:, :1], state.camera_cache.layers, frame_index=t)
                 pose_enc = pose_enc.reshape(9)

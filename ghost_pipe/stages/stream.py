@@ -60,6 +60,8 @@ class ModelParams:
     seed: int = 0                 # random-weight seed (only without a checkpoint)
     threads: int = 0              # CPU threads for torch; 0 = torch's default. Not part of the stage key:
                                   # bit-identical resume on a CPU also needs the same thread count
+    dtype: str = "fp32"           # CPU compute: fp32, bf16 (autocast, heads fp32, as on CUDA), auto (bf16
+                                  # where the CPU has AMX / AVX512-BF16); CUDA always runs the official autocast
 
     def validate(self) -> None:
         from ghost_pipe.model import get_config
@@ -71,6 +73,15 @@ class ModelParams:
             raise ValueError(f"[model] predictor must be \"model\" or \"oracle\", got {self.predictor!r}")
         if self.threads < 0:
             raise ValueError(f"[model] threads must be >= 0 (0: torch's default), got {self.threads}")
+        if self.dtype not in ("fp32", "bf16", "auto"):
+            raise ValueError(f"[model] dtype must be \"fp32\", \"bf16\" or \"auto\", got {self.dtype!r}")
+
+    def cpu_dtype(self) -> str:
+        """fp32 or bf16: what a CPU step computes in ("auto": bf16 where the CPU multiplies it natively)."""
+        if self.dtype != "auto":
+            return self.dtype
+        from ghost_pipe.model.checkpoint import cpu_has_bf16
+        return "bf16" if cpu_has_bf16() else "fp32"
 
 
 @dataclass(frozen=True)
@@ -111,7 +122,8 @@ def load_model(m: ModelParams):
     from ghost_pipe.io.hub import HubError, resolve_checkpoint
     try:
         path = resolve_checkpoint(m.checkpoint) if m.checkpoint else builtin_weights(m.preset)
-        return load_streamvggt(path, preset=m.preset, device=resolve_device(m.device), seed=m.seed)
+        dtype = torch.bfloat16 if m.cpu_dtype() == "bf16" else None
+        return load_streamvggt(path, preset=m.preset, device=resolve_device(m.device), seed=m.seed, dtype=dtype)
     except (CheckpointError, HubError) as exc:
         raise StageError(str(exc)) from None
 
@@ -418,7 +430,7 @@ class _StreamRun:
         meta = {"model_preset": m.preset, "policy": p.policy, "budget": p.budget,
                 "allocation": p.allocation or "default", "camera_frames": p.camera_frames,
                 "device": device, "array_dtype": p.array_dtype, "cpu_threads": torch.get_num_threads(),
-                "compute_dtype": "bf16/fp16 autocast (heads fp32)" if device.startswith("cuda") else "float32",
+                "compute_dtype": self.model.compute_dtype,
                 **table_meta}
         done = start_chunk * p.chunk_size
         session_start = time.perf_counter()
