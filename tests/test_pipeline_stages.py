@@ -129,3 +129,29 @@ def test_fused_cloud_past_max_points_equals_fusing_at_the_coarser_voxel(small_ru
     b = np.asarray(o3d.io.read_point_cloud(str(direct_dir / "fused.ply")).points)
     order = lambda p: np.lexsort(np.floor(p / capped["voxel_size"]).astype(np.int64).T[::-1])  # noqa: E731
     np.testing.assert_allclose(a[order(a)], b[order(b)], rtol=1e-5, atol=1e-6)
+
+
+def test_block_count_equals_a_plain_union_of_each_views_blocks(monkeypatch):
+    """The mesh stage's memory check counts the distinct TSDF blocks of all views, merging in batches; the
+    same count as a set union of Open3D's per-view blocks, with batches forced small so merges happen."""
+    import open3d as o3d
+
+    from ghost_pipe.stages import mesh
+    rng = np.random.default_rng(3)
+    K = np.array([[60.0, 0, 32], [0, 60.0, 24], [0, 0, 1]])
+    views = []
+    for _ in range(25):
+        depth = rng.uniform(0.5, 3.0, (48, 64)).astype(np.float32)
+        pose = np.eye(4)
+        pose[:3, 3] = rng.normal(0, 0.5, 3)
+        views.append((depth, K, pose))
+    probe = o3d.t.geometry.VoxelBlockGrid(attr_names=("tsdf",), attr_dtypes=(o3d.core.float32,), attr_channels=((1),),
+                                          voxel_size=0.05, block_resolution=8, block_count=16,
+                                          device=o3d.core.Device("CPU:0"))
+    union = set()
+    for depth, k, pose in views:
+        blocks = probe.compute_unique_block_coordinates(o3d.t.geometry.Image(o3d.core.Tensor(depth)),
+                                                        o3d.core.Tensor(k), o3d.core.Tensor(pose), 1.0, 4.0, 4.0)
+        union |= {tuple(b) for b in blocks.numpy().tolist()}
+    monkeypatch.setattr(mesh, "MERGE_KEYS", 50)
+    assert mesh.count_blocks(views, 0.05, 4.0, 4.0, 8) == len(union) > 200

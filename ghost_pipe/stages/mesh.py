@@ -93,6 +93,9 @@ BLOCK_OVERHEAD = 100
 FACE_BYTES = 200
 
 
+MERGE_KEYS = 1 << 20       # count_blocks merges its pending block keys past this many (or the distinct ones)
+
+
 def grid_bytes(blocks: int, block_resolution: int) -> int:
     """Peak bytes of meshing `blocks` voxel blocks: the grid, and the mesh extracted from it."""
     per_block = block_resolution ** 3 * VOXEL_BYTES + BLOCK_OVERHEAD + 2 * block_resolution ** 2 * FACE_BYTES
@@ -108,6 +111,8 @@ def count_blocks(views: Iterable[tuple[np.ndarray, np.ndarray, np.ndarray]], vox
         attr_names=("tsdf",), attr_dtypes=(o3d.core.float32,), attr_channels=((1),), voxel_size=voxel,
         block_resolution=block_resolution, block_count=16, device=o3d.core.Device("CPU:0"))
     seen = np.empty(0, dtype=np.int64)
+    pending: list[np.ndarray] = []
+    pending_n = 0
     for depth, K, cam_from_world in views:
         depth_img = o3d.t.geometry.Image(o3d.core.Tensor(np.ascontiguousarray(depth, dtype=np.float32)))
         blocks = probe.compute_unique_block_coordinates(
@@ -116,7 +121,16 @@ def count_blocks(views: Iterable[tuple[np.ndarray, np.ndarray, np.ndarray]], vox
         if len(blocks):
             keys = ((blocks[:, 0].astype(np.int64) & 0x1FFFFF) << 42 | (blocks[:, 1].astype(np.int64) & 0x1FFFFF) << 21
                     | (blocks[:, 2].astype(np.int64) & 0x1FFFFF))
-            seen = np.union1d(seen, keys)
+            pending.append(keys)
+            pending_n += len(keys)
+            # Merge once the pending keys outnumber the distinct ones so far: a merge per frame (union1d) re-sorts
+            # millions of keys every frame (minutes at 3,000 frames); this is O(n log n) over the run, and the
+            # pending keys never take more memory than the distinct ones (or 1 M keys).
+            if pending_n > max(len(seen), MERGE_KEYS):
+                seen = np.unique(np.concatenate([seen, *pending]))
+                pending, pending_n = [], 0
+    if pending:
+        seen = np.unique(np.concatenate([seen, *pending]))
     return int(len(seen))
 
 
