@@ -4,8 +4,8 @@ uninterrupted run's, byte for byte (timing columns aside).
 The kill schedule comes from a seeded generator (the seed is in the test, so a failure replays): for each
 kill, the stage to kill in and a delay after that stage started. The runner's whole process group is
 SIGKILLed (the runner and its stage process), as the OOM killer or a power cut would. The default suite
-runs a short job with three kills; `pytest -m long` a 3,000-frame job with seven (decode, three in the
-stream, then fuse, mesh and evaluate), 30+ minutes on two cores, not run by CI."""
+runs a short job with three kills; the slow suite (CI) a 3,000-frame job with seven (decode, three in the
+stream, then fuse, mesh and evaluate): 14 minutes on two cores, one of them busy (`pytest -m long`)."""
 
 from __future__ import annotations
 
