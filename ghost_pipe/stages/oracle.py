@@ -52,6 +52,7 @@ class OraclePredictor:
         self.height, self.width = table[0]["height_px"], table[0]["width_px"]
         self.first_from_world = self._pose(0)
         self.device = torch.device("cpu")
+        self.compute_dtype = "ground truth (no model)"
 
     def _pose(self, frame_index: int) -> np.ndarray:
         pose = self.source[self.source_index[frame_index]].cam_from_world
