@@ -9,6 +9,7 @@ from __future__ import annotations
 import hashlib
 import json
 import os
+import socket
 from pathlib import Path
 
 import numpy as np
@@ -107,3 +108,17 @@ def test_a_job_names_the_checkpoint_by_hub_path(tmp_path, tiny_checkpoint):
     done = cli_subprocess("plan", str(missing), "--root", str(tmp_path / "out"), env=env)
     assert done.returncode == 2 and "ghost-pipe fetch-checkpoint hf://facebook/VGGT-1B/model.pt" in done.stderr
     assert "Traceback" not in done.stderr
+
+
+def test_an_unreachable_hub_falls_back_to_the_cache(tmp_path, tiny_checkpoint):
+    """Without --offline the Hub is asked first; here its endpoint is a closed local port (no network is
+    touched): the refusal is a one-line note and the cached file is found and checked."""
+    cache = tmp_path / "hub"
+    hub_cache(cache, "lch01/StreamVGGT", "checkpoints.pth", tiny_checkpoint)
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        port = s.getsockname()[1]          # closed once the block ends: connections are refused
+    done = cli_subprocess("fetch-checkpoint", "--preset", "tiny", env={
+        "HF_HUB_CACHE": str(cache), "HF_ENDPOINT": f"http://127.0.0.1:{port}", "HF_HUB_ETAG_TIMEOUT": "2"})
+    assert done.returncode == 0, done.stderr
+    assert "out of reach" in done.stdout and "loaded strictly as preset tiny" in done.stdout

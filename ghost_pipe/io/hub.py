@@ -76,6 +76,7 @@ def parse_ref(ref: str) -> HubFile:
 def _hub():
     try:
         import huggingface_hub
+        import huggingface_hub.constants  # noqa: F401  (a submodule: not loaded by the package's lazy import)
     except ImportError as e:
         raise HubError("hf:// checkpoints need huggingface_hub: pip install huggingface_hub") from e
     return huggingface_hub

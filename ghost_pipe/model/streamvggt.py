@@ -44,8 +44,8 @@ class StreamVGGT(nn.Module):
                    patch_size=cfg.patch_size)
         self.point_head = DPTHead(dim2, 4, "inv_log", **dpt)
         self.depth_head = DPTHead(dim2, 2, "exp", **dpt)
-        # bf16 autocast on the CPU (AMX / AVX512-BF16), as the official inference on CUDA: fp32 weights, the
-        # trunk in bf16, the heads in fp32. None: fp32 throughout (the CPU default).
+        # bf16 autocast on the CPU (AMX / AVX512-BF16), as the official inference on CUDA: the trunk in bf16
+        # (load_streamvggt also holds its weights in bf16), the heads in fp32. None: fp32 (the CPU default).
         self.cpu_autocast: torch.dtype | None = None
 
     @property
