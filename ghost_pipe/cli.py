@@ -198,13 +198,45 @@ def _root(root: str | None, spec=None):
 
 
 def _backend_options(func):
-    """--backend local|ray and --address."""
+    """--backend local|ray|slurm and --address."""
     func = click.option("--address", default=None, metavar="ADDR",
                         help="Ray cluster address (host:port, ray://host:port or auto) [default: $RAY_ADDRESS, "
                              "a running local cluster, else a new local Ray instance]. Ray backend only.")(func)
-    return click.option("--backend", type=click.Choice(["local", "ray"]), default="local", show_default=True,
-                        help="Where stages run: in this process, or as Ray tasks on a cluster "
-                             "(pip install 'ghost-pipe[ray]'; the run root must be on storage every node sees).")(func)
+    return click.option("--backend", type=click.Choice(["local", "ray", "slurm"]), default="local", show_default=True,
+                        help="Where stages run: in this process, as Ray tasks on a cluster (pip install "
+                             "'ghost-pipe[ray]'), or each job as a Slurm batch job (pip install 'ghost-pipe[slurm]'); "
+                             "for ray and slurm the run root must be on storage every node sees.")(func)
+
+
+def _slurm_options(func):
+    """Shortcuts for [slurm] settings (--set slurm.KEY=VALUE reaches every one)."""
+    options = [
+        click.option("--partition", default=None, help="slurm.partition: the Slurm partition."),
+        click.option("--account", default=None, help="slurm.account: the Slurm account to charge."),
+        click.option("--time-limit", "time_minutes", type=click.IntRange(min=1), default=None,
+                     help="slurm.time_minutes: the allocation's time limit in minutes (longer runs requeue)."),
+        click.option("--gpus", type=click.IntRange(min=0), default=None, help="slurm.gpus: GPUs per job."),
+        click.option("--cpus", type=click.IntRange(min=1), default=None, help="slurm.cpus: CPUs per task."),
+        click.option("--mem-gb", type=click.FloatRange(min=0), default=None, help="slurm.mem_gb: memory per job."),
+        click.option("--sbatch", "sbatch_options", multiple=True, metavar="--NAME[=VALUE]",
+                     help="slurm.sbatch: one more sbatch option (repeatable), e.g. --sbatch=--constraint=a100."),
+    ]
+    for option in reversed(options):
+        func = option(func)
+    return func
+
+
+def _slurm_overrides(kwargs: dict) -> tuple[str, ...]:
+    """The --partition ... --sbatch shortcuts as --set overrides (removed from kwargs)."""
+    import json
+    out = [f"slurm.{key}={kwargs.pop(key)}" for key in ("partition", "account", "time_minutes", "gpus", "cpus",
+                                                        "mem_gb") if kwargs.get(key) is not None]
+    for key in ("partition", "account", "time_minutes", "gpus", "cpus", "mem_gb"):
+        kwargs.pop(key, None)
+    sbatch = kwargs.pop("sbatch_options", ())
+    if sbatch:
+        out.append(f"slurm.sbatch={json.dumps(list(sbatch))}")
+    return tuple(out)
 
 
 # What an interrupted command can do next: commands that stream resume from a snapshot; the others start over.
@@ -224,7 +256,7 @@ def _job_errors(func):
     @functools.wraps(func)
     def wrapper(*args, **kwargs):
         from ghost_pipe.jobs.lock import JobLockedError
-        from ghost_pipe.jobs.runner import JobCancelled, JobFailed
+        from ghost_pipe.jobs.runner import JobCancelled, JobCheckpointed, JobFailed
         from ghost_pipe.jobs.spec import JobSpecError
         from ghost_pipe.stages.context import StageError
         import signal
@@ -245,6 +277,9 @@ def _job_errors(func):
             if exc.errno not in DISK_ERRNOS:
                 raise
             raise click.ClickException(disk_error_message(exc, Path.cwd())) from None
+        except JobCheckpointed as exc:
+            click.echo(str(exc), err=True)
+            raise SystemExit(130) from None
         except KeyboardInterrupt:
             click.echo(interrupted, err=True)
             raise SystemExit(130) from None
@@ -344,19 +379,32 @@ def run_cmd(job_file: str, root: str | None, force: tuple[str, ...], until: str 
 @_backend_options
 @click.option("--dry-run", is_flag=True, help="Print the plan (`ghost-pipe plan`) and queue nothing.")
 @_spec_options
+@_slurm_options
 @_job_errors
 def submit_cmd(job_file: str, root: str | None, backend: str, address: str | None, dry_run: bool,
                **spec_options) -> None:
     """Validate JOB_FILE and queue it for `ghost-pipe worker` (of the same --backend). With --backend ray the
-    cluster is first checked for the resources every stage asks for (a GPU for the stream stage)."""
+    cluster is first checked for the resources every stage asks for (a GPU for the stream stage); with
+    --backend slurm the job is submitted with sbatch at once (its [slurm] settings, or the options here)."""
     from ghost_pipe.jobs.executor import make_executor
     from ghost_pipe.jobs.queue import submit
+    slurm = _slurm_overrides(spec_options)
+    if slurm and backend != "slurm":
+        raise click.UsageError("--partition, --account, --time-limit, --gpus, --cpus, --mem-gb and --sbatch "
+                               "are for --backend slurm")
+    spec_options["overrides"] = tuple(spec_options.get("overrides", ())) + slurm
     spec = _spec_from(job_file, spec_options)
     with make_executor(backend, address=address) as executor:
         if dry_run:
             _print_plan(spec, root, executor=executor)
             return
         run_dir = submit(_root(root, spec), spec, executor=executor)
+    if backend == "slurm":
+        from ghost_pipe.jobs.state import read_state
+        state = read_state(run_dir)
+        click.echo(f"submitted {run_dir.name} ({run_dir}) as Slurm job {state.get('slurm_job_id')}; "
+                   f"log: {state.get('slurm_log')}")
+        return
     click.echo(f"queued {run_dir.name} ({run_dir})" + (f" for the {backend} backend" if backend != "local" else ""))
 
 
@@ -407,8 +455,20 @@ def worker_cmd(root: str | None, watch: bool, poll_s: float, max_jobs: int | Non
     runs the jobs queued for ray, each stage a Ray task (the stream stage holding one GPU)."""
     from ghost_pipe.jobs.executor import make_executor
     from ghost_pipe.jobs.queue import run_worker
-    if backend == "local" and parallel > 1:
+    if backend != "ray" and parallel > 1:
         raise click.UsageError("--parallel is for --backend ray; the local worker runs one job at a time")
+    if backend == "slurm":
+        # Slurm runs the jobs; the worker only hands it those that no Slurm job holds.
+        import time
+        from ghost_pipe.jobs.backends.slurm_backend import submit_waiting
+        with make_executor("slurm", address=address) as executor:
+            while True:
+                count = submit_waiting(_root(root), executor, _log)
+                if not watch:
+                    break
+                time.sleep(poll_s)
+        click.echo(f"worker: {count} job{'s' if count != 1 else ''} submitted to Slurm")
+        return
     options = {"max_retries": max_retries} if backend == "ray" else {}
     with make_executor(backend, address=address, **options) as executor:
         counts = run_worker(_root(root), watch=watch, poll_s=poll_s, log=_log, show_progress=progress,
@@ -452,6 +512,10 @@ def status_cmd(job: str | None, root: str | None, as_json: bool) -> None:
         click.echo(f"{r['job']:<24} {r['state']:<12} {r.get('backend') or 'local':<7} {r.get('stage') or '-':<9} "
                    f"{frames:>13} {rate:>8} {_duration(r.get('eta_s')):>9} {kv:>9} {snapshot:>12} "
                    f"{r.get('retries') or 0:>7}  {error}")
+    for r in rows:
+        if r.get("slurm_job_id"):
+            click.echo(f"{r['job']}: Slurm job {r['slurm_job_id']} {r.get('slurm_state') or '-'}"
+                       + (f" on {r['node']}" if r.get("node") else "") + f"; log: {r.get('slurm_log')}")
     # Why each failed job failed, in full, and whether a worker will take it again.
     for r in rows:
         if r["state"] == "failed" and r.get("error"):
@@ -463,10 +527,18 @@ def status_cmd(job: str | None, root: str | None, as_json: bool) -> None:
 @click.argument("job")
 @_root_option
 @click.option("--progress/--no-progress", default=None, help="tqdm bars [default: only on a terminal].")
+@click.option("--backend", type=click.Choice(["local", "slurm"]), default="local", show_default=True,
+              help="local: continue here, in the foreground; slurm: submit it to Slurm again (sbatch).")
 @_job_errors
-def resume_cmd(job: str, root: str | None, progress: bool | None) -> None:
+def resume_cmd(job: str, root: str | None, progress: bool | None, backend: str) -> None:
     """Continue JOB (a name under the root, or a run folder) from where it stopped, with its job.toml."""
-    from ghost_pipe.jobs.queue import resume_job
+    from ghost_pipe.jobs.queue import resume_job, run_dir_of
+    if backend == "slurm":
+        from ghost_pipe.jobs.backends.slurm_backend import SlurmExecutor, resubmit
+        run_dir = run_dir_of(_root(root), job)
+        job_id = resubmit(run_dir, SlurmExecutor())
+        click.echo(f"submitted {run_dir.name} to Slurm again as job {job_id}; it resumes from its last snapshot")
+        return
     run_dir, summaries = resume_job(_root(root), job, show_progress=progress, log=_log)
     _print_summary(run_dir, summaries)
 

@@ -17,15 +17,35 @@ import numpy as np
 class NpyRowWriter:
     """`rows` arrays of `row_shape` and `dtype`, appended in order; `close()` checks that all were written."""
 
-    def __init__(self, path: str | Path, dtype, rows: int, row_shape: tuple[int, ...]) -> None:
+    def __init__(self, path: str | Path, dtype, rows: int, row_shape: tuple[int, ...], *, written: int = 0) -> None:
+        """A new file; with `written` > 0, the file a `suspend()` left, continued after its first `written`
+        rows (its header must declare the same rows, shape and dtype; anything after those rows is cut)."""
         self.path = Path(path)
         self.dtype = np.dtype(dtype)
         self.rows, self.row_shape = rows, tuple(row_shape)
-        self.written = 0
-        self._file = open(self.path, "wb")
+        self.written = written
         header = {"descr": np.lib.format.dtype_to_descr(self.dtype), "fortran_order": False,
                   "shape": (rows, *self.row_shape)}
-        np.lib.format.write_array_header_1_0(self._file, header)
+        if not written:
+            self._file = open(self.path, "wb")
+            np.lib.format.write_array_header_1_0(self._file, header)
+            return
+        self._file = open(self.path, "r+b")
+        try:
+            version = np.lib.format.read_magic(self._file)
+            if version != (1, 0):
+                raise ValueError(f"{self.path}: .npy format {version}, expected 1.0")
+            shape, fortran, dtype = np.lib.format.read_array_header_1_0(self._file)
+            if (shape, fortran, dtype) != (header["shape"], False, self.dtype):
+                raise ValueError(f"{self.path}: holds {shape} {dtype}, expected {header['shape']} {self.dtype}")
+            end = self._file.tell() + written * self.dtype.itemsize * int(np.prod(self.row_shape, dtype=np.int64))
+            if os.fstat(self._file.fileno()).st_size < end:
+                raise ValueError(f"{self.path}: shorter than its {written} written rows")
+            self._file.truncate(end)
+            self._file.seek(end)
+        except BaseException:
+            self._file.close()
+            raise
 
     def write(self, row: np.ndarray) -> None:
         row = np.ascontiguousarray(row, dtype=self.dtype)
@@ -47,6 +67,17 @@ class NpyRowWriter:
             self._file.close()
         if self.written != self.rows:
             raise ValueError(f"{self.path}: {self.written} of {self.rows} rows written")
+
+    def suspend(self) -> int:
+        """Flush, fsync and close with rows still missing (to be continued by `NpyRowWriter(..., written=n)`);
+        returns the rows written."""
+        if not self._file.closed:
+            try:
+                self._file.flush()
+                os.fsync(self._file.fileno())
+            finally:
+                self._file.close()
+        return self.written
 
     def abort(self) -> None:
         if not self._file.closed:

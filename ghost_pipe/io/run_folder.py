@@ -28,6 +28,9 @@ JOB_FILE = "job.toml"
 EVENTS_FILE = "events.jsonl"
 STATE_FILE = "state.json"
 CANCEL_FILE = "cancel.request"
+# A request to checkpoint now and stop (SIGUSR1: Slurm's warning before a time limit or a preemption): the stream
+# saves its unfinished chunk as a partial snapshot, the job ends `interrupted`, and resume loses nothing.
+CHECKPOINT_FILE = "checkpoint.request"
 LOCK_FILE = "lock"
 HOLDER_FILE = "lock.json"
 MANIFEST_DIR = "manifests"

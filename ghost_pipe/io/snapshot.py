@@ -77,12 +77,15 @@ def _separate(state: dict[str, Any]) -> tuple[dict[str, torch.Tensor], dict[str,
     return tensors, values
 
 
-def write_snapshot(root: str | Path, index: int, state: dict[str, Any], meta: dict[str, Any] | None = None) -> Path:
-    """Write `state` (flat dict: str -> tensor or JSON value) as snapshot `index` under `root`."""
+def write_snapshot(root: str | Path, index: int, state: dict[str, Any], meta: dict[str, Any] | None = None,
+                   *, name: str | None = None) -> Path:
+    """Write `state` (flat dict: str -> tensor or JSON value) as snapshot `index` under `root` (folder `name`
+    when given: a partial snapshot, which `list_snapshots` does not list)."""
     root = Path(root)
     root.mkdir(parents=True, exist_ok=True)
-    final = root / snapshot_name(index)
-    tmp = root / f".{snapshot_name(index)}.tmp-{os.getpid()}"
+    name = name or snapshot_name(index)
+    final = root / name
+    tmp = root / f".{name}.tmp-{os.getpid()}"
     if tmp.exists():
         shutil.rmtree(tmp)
     tmp.mkdir()

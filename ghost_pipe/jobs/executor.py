@@ -8,6 +8,8 @@ picklable description (run folder, resolved spec, stage, stage key). Backends:
   child process (`ghost_pipe.jobs.stage_process`, the job's `[limits]`), or with `isolate = false` in this one.
 - `ray` (`ghost_pipe.jobs.backends.ray_backend`, extra `ghost-pipe[ray]`): the stage is a Ray task with its
   resources declared (`stage_resources`); the run folder must be on storage every node sees.
+- `slurm` (`ghost_pipe.jobs.backends.slurm_backend`, extra `ghost-pipe[slurm]`): the whole job is one Slurm
+  batch job (`enqueue` submits it); inside the allocation its stages run as the local backend runs them.
 
 Either way the stage function is `execute_stage`, so a stage's outputs do not depend on the backend.
 """
@@ -21,7 +23,7 @@ from typing import Any
 from ghost_pipe.jobs.spec import JobSpec, JobSpecError
 from ghost_pipe.stages.context import StageContext
 
-BACKENDS = ("local", "ray")
+BACKENDS = ("local", "ray", "slurm")
 RAY_MISSING = "the ray backend needs Ray, which is not installed: pip install 'ghost-pipe[ray]'"
 
 
@@ -83,6 +85,10 @@ class Executor:
     def check(self, spec: JobSpec) -> None:
         """Raise BackendError when this backend cannot run `spec` (called before a job is queued or run)."""
 
+    def enqueue(self, run_dir: Path, spec: JobSpec) -> str | None:
+        """Hand a queued job to the backend's own scheduler (Slurm's sbatch); None where a worker takes it."""
+        return None
+
     def stream_device(self, spec: JobSpec) -> str:
         """The device the stream stage will run on (part of its stage key): resolved where it runs."""
         from ghost_pipe.model.device import resolve_device
@@ -134,6 +140,11 @@ def make_executor(backend: str = "local", *, address: str | None = None, **optio
     if backend == "ray":
         from ghost_pipe.jobs.backends.ray_backend import RayExecutor
         return RayExecutor(address=address, **options)
+    if backend == "slurm":
+        if address:
+            raise BackendError("--address is for --backend ray; Slurm is found through its own configuration")
+        from ghost_pipe.jobs.backends.slurm_backend import SlurmExecutor
+        return SlurmExecutor()
     raise BackendError(f"unknown backend {backend!r}; known: {', '.join(BACKENDS)}")
 
 

@@ -20,7 +20,7 @@ from typing import Any
 from ghost_pipe.jobs.lock import STALE_AFTER_S, JobLock, JobLockedError, heartbeat_age, read_holder
 from ghost_pipe.jobs.executor import Executor
 from ghost_pipe.io.run_folder import CANCEL_FILE, JOB_FILE
-from ghost_pipe.jobs.runner import JobCancelled, JobFailed, Runner
+from ghost_pipe.jobs.runner import JobCancelled, JobCheckpointed, JobFailed, Runner
 from ghost_pipe.jobs.spec import JobSpec, JobSpecError, load_job
 from ghost_pipe.jobs.state import read_state, retry_allowed, write_state
 from ghost_pipe.io.atomic import write_text_atomic
@@ -84,6 +84,8 @@ def submit(root: Path, spec: JobSpec, executor: Executor | None = None) -> Path:
         write_text_atomic(run_dir / JOB_FILE, spec.to_toml())
         (run_dir / CANCEL_FILE).unlink(missing_ok=True)
         write_state(run_dir, state="queued", submitted=time.time(), error=None, backend=backend)
+    if executor is not None:
+        executor.enqueue(run_dir, spec)      # Slurm: sbatch now (a worker is not needed)
     return run_dir
 
 
@@ -141,6 +143,9 @@ def job_status(run_dir: Path) -> dict[str, Any]:
                            "updated": state.get("updated"), "submitted": state.get("submitted"), "path": str(run_dir),
                            "backend": state.get("backend") or "local", "retries": state.get("retries") or 0,
                            "retry": retry_allowed(state) if status == "failed" else None}
+    if row["backend"] == "slurm":
+        from ghost_pipe.jobs.backends.slurm_backend import reconcile
+        row = reconcile(row, state)
     if is_live and holder:
         row.update({k: holder.get(k) for k in ("stage", "frames_done", "frames_total", "rate_fps", "eta_s",
                                                 "kv_mib", "kv_tokens") if holder.get(k) is not None})
@@ -165,6 +170,9 @@ def cancel(root: Path, job: str) -> str:
     state = read_state(run_dir).get("state")
     if state in ("done", "failed", "cancelled"):
         return f"job {run_dir.name} is already {state}"
+    if read_state(run_dir).get("backend") == "slurm":
+        from ghost_pipe.jobs.backends.slurm_backend import cancel_slurm
+        return cancel_slurm(run_dir)
     if live(run_dir):
         (run_dir / CANCEL_FILE).write_text(str(time.time()))
         return f"job {run_dir.name}: cancel requested; it stops after the current frame"
@@ -209,6 +217,8 @@ def run_worker(root: Path, *, watch: bool = False, poll_s: float = 10.0, log: Ca
         except JobLockedError:
             tried_locked.add(row["job"])   # another worker has it
             return None
+        except JobCheckpointed:
+            raise                          # SIGUSR1: this machine is going away; the worker stops too
         except JobCancelled as exc:
             log(f"worker: {exc}")
             return "cancelled"

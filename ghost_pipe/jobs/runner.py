@@ -17,6 +17,8 @@ from __future__ import annotations
 import errno
 import os
 import shutil
+import signal
+import threading
 import time
 import traceback
 from collections.abc import Callable, Iterable
@@ -29,11 +31,12 @@ from ghost_pipe.jobs.events import EventLog
 from ghost_pipe.jobs.executor import Executor, StageCall
 from ghost_pipe.jobs.lock import JobLock
 from ghost_pipe.jobs.spec import JobSpec, JobSpecError, check_budget
-from ghost_pipe.io.run_folder import (CANCEL_FILE, CHECKPOINT_RECORD, FRAMES_TABLE, JOB_FILE, MANIFEST_DIR,
+from ghost_pipe.io.run_folder import (CANCEL_FILE, CHECKPOINT_FILE, CHECKPOINT_RECORD, FRAMES_TABLE, JOB_FILE, MANIFEST_DIR,
                                       TEMP_FOLDERS, is_temporary, manifest_file)
 from ghost_pipe.jobs.stage_process import StageCrashed, StageRaised
-from ghost_pipe.jobs.state import cancel_requested, record_process_failure, write_state
-from ghost_pipe.stages.context import StageContext, StageError, StopRequested
+from ghost_pipe.jobs.state import (cancel_requested, checkpoint_request, record_process_failure, request_checkpoint,
+                                   write_state)
+from ghost_pipe.stages.context import CheckpointStop, StageContext, StageError, StopRequested
 from ghost_pipe.stages.registry import STAGE_NAMES, STAGES
 
 FORCED = "forced (--force)"
@@ -46,6 +49,11 @@ class JobFailed(RuntimeError):
 
 class JobCancelled(RuntimeError):
     pass
+
+
+class JobCheckpointed(RuntimeError):
+    """The job saved its progress and stopped at a checkpoint request (SIGUSR1: a scheduler's warning before
+    a preemption or a time limit); its state is `interrupted` and resume continues from the saved frame."""
 
 
 def input_fingerprint(path: Path) -> dict[str, Any]:
@@ -136,6 +144,7 @@ class Runner:
         self._rate_origin: dict[str, tuple[float, int]] = {}
         self._probe: dict[str, Any] | None = None
         self._last_snapshot: float | None = None      # when the stream last wrote one (the heartbeat shows its age)
+        self._saved_frames: int | None = None         # frames the newest snapshot holds
         self._device: str | None = None
 
     def stream_device(self) -> str:
@@ -318,6 +327,7 @@ class Runner:
         if event == "chunk_done":
             write_state(self.run_dir, frames_done=fields["frames_done"], frames_total=fields["frames_total"])
         elif event == "snapshot":
+            self._saved_frames = fields.get("frames_done")
             self._last_snapshot = time.time()
             self.progress["last_snapshot"] = self._last_snapshot
         if self.on_event is not None:
@@ -335,6 +345,7 @@ class Runner:
 
     def _context(self) -> StageContext:
         return StageContext(self.run_dir, emit=self._emit, stop_requested=lambda: cancel_requested(self.run_dir),
+                            checkpoint_requested=lambda: checkpoint_request(self.run_dir),
                             show_progress=self.show_progress, on_progress=self._on_progress,
                             warn=lambda message: self.log(f"warning: {message}"))
 
@@ -348,16 +359,29 @@ class Runner:
         # The heartbeat's live numbers: this process's, or those a stage running elsewhere reports.
         lock = JobLock(self.run_dir, info=lambda: {**self.progress, **self.executor.live_progress(self.run_dir)})
         lock.acquire()
+        previous = self._catch_checkpoint_signal()
         try:
             return self._run_locked(lock)
         finally:
+            if previous is not None:
+                signal.signal(signal.SIGUSR1, previous)
             lock.release()
+
+    def _catch_checkpoint_signal(self):
+        """SIGUSR1 -> a checkpoint request for this run (main thread only); returns the previous handler."""
+        if threading.current_thread() is not threading.main_thread():
+            return None
+
+        def on_signal(signum, frame) -> None:
+            request_checkpoint(self.run_dir, signal.Signals(signum).name)
+        return signal.signal(signal.SIGUSR1, on_signal)
 
     def _run_locked(self, lock: JobLock) -> dict[str, Any]:
         if lock.previous:
             self._emit("lock_recovered", previous_pid=lock.previous.get("pid"), previous_host=lock.previous.get("host"))
             self.log(f"recovered the lock of a dead run (pid {lock.previous.get('pid')} on {lock.previous.get('host')})")
         (self.run_dir / CANCEL_FILE).unlink(missing_ok=True)
+        (self.run_dir / CHECKPOINT_FILE).unlink(missing_ok=True)    # an earlier session's request is done
         removed = remove_leftovers(self.run_dir)
         if removed:
             self._emit("leftovers_removed", paths=removed)
@@ -384,6 +408,10 @@ class Runner:
                     self.log(f"{stage}: up to date, skipped")
                     summaries[stage] = (self.read_manifest(stage) or {}).get("summary")
                     continue
+                request = checkpoint_request(self.run_dir)
+                if request:
+                    self._emit("checkpoint_request", stage=stage, **request)
+                    raise CheckpointStop()
                 self._invalidate_from(stage, include_self=reason == FORCED)
                 write_state(self.run_dir, stage=stage)
                 self._emit("stage_start", stage=stage, reason=reason)
@@ -408,6 +436,16 @@ class Runner:
             self._emit("job_cancelled", stage=stage)
             raise JobCancelled(f"job {self.spec.name} cancelled during {stage}; `ghost-pipe resume "
                                f"{self.spec.name}` continues it") from None
+        except CheckpointStop:
+            request = checkpoint_request(self.run_dir) or {}
+            (self.run_dir / CHECKPOINT_FILE).unlink(missing_ok=True)
+            saved = self._saved_frames if stage == "stream" else None
+            write_state(self.run_dir, state="interrupted", stage=stage, **({"frames_done": saved} if saved else {}),
+                        error=f"checkpointed at a request (SIGUSR1) during {stage}; resume continues")
+            self._emit("job_checkpointed", stage=stage, frames_done=saved, signal=request.get("signal"))
+            raise JobCheckpointed(f"job {self.spec.name} checkpointed during {stage}"
+                                  + (f" after frame {saved}" if saved is not None else "")
+                                  + f"; `ghost-pipe resume {self.spec.name}` continues it") from None
         except KeyboardInterrupt:
             write_state(self.run_dir, state="interrupted", stage=stage, error="interrupted (SIGINT/SIGTERM)")
             self._emit("job_interrupted", stage=stage)

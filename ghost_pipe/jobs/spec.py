@@ -6,6 +6,7 @@
     [input]    path (relative to the job file), kind (auto | video | images | 7scenes | nrgbd | bonn | long3d)
     [decode]   [model]   [stream] (+ [stream.policy_params])   [fuse]   [mesh]   [evaluate]   (the stages')
     [limits]   how each stage's process is supervised: time, stall and memory limits (jobs/limits.py)
+    [slurm]    partition, account, time limit, GPUs, CPUs, memory, sbatch options (jobs/slurm_params.py)
 
 Defaults come from the parameter dataclasses (the stage registry's and LimitsParams), so a spec can be as short as `[input] path = ...`.
 Unknown sections or keys, wrong types and impossible values are `JobSpecError`s with one line naming the
@@ -23,11 +24,13 @@ from ghost_pipe.io.run_folder import NAME_PATTERN, NAME_RULE
 from ghost_pipe.io.toml_writer import dumps
 from ghost_pipe.stages.decode import INPUT_KINDS
 from ghost_pipe.jobs.limits import LimitsParams
+from ghost_pipe.jobs.slurm_params import SlurmParams
 from ghost_pipe.stages.registry import SECTIONS as PARAMS
 
 SPEC_VERSION = 1
-# Every table with a parameter class: the stages' sections, and [limits] (how the runner supervises them).
-TABLES = {**PARAMS, "limits": LimitsParams}
+# Every table with a parameter class: the stages' sections, [limits] (how the runner supervises them) and
+# [slurm] (what the slurm backend asks the cluster for).
+TABLES = {**PARAMS, "limits": LimitsParams, "slurm": SlurmParams}
 
 
 class JobSpecError(ValueError):

@@ -13,12 +13,15 @@ warnings are passed on as they come. The parent watches the child:
 - resident memory over the limit: SIGKILL at once (a stage that swaps helps no one): `StageCrashed`
 - Ctrl-C / SIGTERM of the parent: passed on as SIGINT, the child stops as a stage stops at Ctrl-C
   (temporary files removed), and KeyboardInterrupt is raised here when it has.
+- SIGUSR1 to the child (a scheduler signals every process of a job): a checkpoint request (run_folder's
+  CHECKPOINT_FILE); the stage saves what it has and ends with CheckpointStop, raised here too.
 
 The child dies with its parent (PR_SET_PDEATHSIG on Linux, and a check of the pipe): a SIGKILLed runner never
 leaves a stage running that would write into the run folder beside the next run.
 
 Test hook: `GHOST_PIPE_STAGE_FAULT=<job>/<stage>:<segv|hang|exit>` makes that stage's process crash natively
-(SIGSEGV), hang ignoring SIGTERM, or exit with status 3 as soon as it starts.
+(SIGSEGV), hang ignoring SIGTERM, or exit with status 3 as soon as it starts; `...:usr1@N` sends it a real
+SIGUSR1 once it reports N frames done (a checkpoint request at an exact frame).
 """
 
 from __future__ import annotations
@@ -35,7 +38,7 @@ from typing import Any
 
 from ghost_pipe.io.process_memory import resident_bytes
 from ghost_pipe.jobs.spec import JobSpecError
-from ghost_pipe.stages.context import StageContext, StageError, StopRequested
+from ghost_pipe.stages.context import CheckpointStop, StageContext, StageError, StopRequested
 
 POLL_S = 0.2
 PROGRESS_EVERY_S = 0.5
@@ -117,6 +120,14 @@ def _injected_fault(job: str, stage: str) -> None:
         os._exit(3)
 
 
+def _signal_frame(job: str, stage: str) -> int | None:
+    """N of `GHOST_PIPE_STAGE_FAULT=<job>/<stage>:usr1@N` (see the module's test hook), else None."""
+    target, _, action = os.environ.get("GHOST_PIPE_STAGE_FAULT", "").rpartition(":")
+    if target == f"{job}/{stage}" and action.startswith("usr1@"):
+        return int(action[5:])
+    return None
+
+
 class _InterruptOnce:
     """SIGINT / SIGTERM handler: KeyboardInterrupt the first time (the stage stops at a consistent point and
     removes its temporary files), ignored after that, so a second signal cannot cut that clean-up short."""
@@ -135,16 +146,18 @@ def _child_main(call, conn, env: dict[str, str], cwd: str, show_progress: bool |
     os.environ.clear()
     os.environ.update(env)              # the parent's environment now, not the fork server's at its start
     os.chdir(cwd)
+    from ghost_pipe.jobs.state import cancel_requested, checkpoint_request, request_checkpoint
     handler = _InterruptOnce()
     signal.signal(signal.SIGTERM, handler)
     signal.signal(signal.SIGINT, handler)
+    # SIGUSR1 (a scheduler's warning to every process of the job): checkpoint at the next frame, then stop.
+    signal.signal(signal.SIGUSR1, lambda signum, frame: request_checkpoint(call.run_dir, "SIGUSR1"))
     # tqdm's default lock is a multiprocessing semaphore; one made here would be reported as leaked when the
     # process ends by os._exit. Bars of one stage process need only a thread lock.
     import threading
     from tqdm import tqdm
     tqdm.set_lock(threading.RLock())
     from ghost_pipe.jobs.executor import execute_stage
-    from ghost_pipe.jobs.state import cancel_requested
 
     def send(message) -> None:
         try:
@@ -163,8 +176,11 @@ def _child_main(call, conn, env: dict[str, str], cwd: str, show_progress: bool |
             raise KeyboardInterrupt()          # the parent is stopping this stage
 
     last_progress = [0.0]
+    usr1_at = _signal_frame(call.job, call.stage)
 
     def on_progress(stage: str, done: int, total: int, **live: Any) -> None:
+        if done == usr1_at:
+            os.kill(os.getpid(), signal.SIGUSR1)
         now = time.monotonic()
         if now - last_progress[0] >= PROGRESS_EVERY_S or done == total:
             last_progress[0] = now
@@ -182,6 +198,7 @@ def _child_main(call, conn, env: dict[str, str], cwd: str, show_progress: bool |
 
     run_dir = Path(call.run_dir)
     ctx = StageContext(run_dir, emit=emit, stop_requested=stop_requested,
+                       checkpoint_requested=lambda: checkpoint_request(run_dir),
                        show_progress=show_progress, on_progress=on_progress,
                        warn=lambda message: send(("warn", message)))
     _injected_fault(call.job, call.stage)
@@ -189,6 +206,8 @@ def _child_main(call, conn, env: dict[str, str], cwd: str, show_progress: bool |
         summary = execute_stage(call, ctx)
     except StopRequested:
         send(("stop",))
+    except CheckpointStop:
+        send(("checkpointed",))
     except KeyboardInterrupt:
         send(("interrupted",))
     except (StageError, JobSpecError) as exc:
@@ -210,6 +229,21 @@ def _child_main(call, conn, env: dict[str, str], cwd: str, show_progress: bool |
 
 # ---- the parent ----------------------------------------------------------------------------------------------
 
+def _start_ignoring_usr1(proc) -> None:
+    """Start `proc` with SIGUSR1 ignored meanwhile, so that a fork server (and its resource tracker) started now
+    inherits the ignore through exec: a scheduler signals every process of a job, and a fork server killed by
+    SIGUSR1 would take the stage with it (PR_SET_PDEATHSIG) before the stage could checkpoint."""
+    import threading
+    if threading.current_thread() is not threading.main_thread():
+        proc.start()
+        return
+    previous = signal.signal(signal.SIGUSR1, signal.SIG_IGN)
+    try:
+        proc.start()
+    finally:
+        signal.signal(signal.SIGUSR1, previous)
+
+
 def run_stage_process(call, ctx: StageContext, limits: Limits) -> dict[str, Any]:
     """Run `call` in a child process and return its summary; the stage's own errors are raised here as they
     would be in-process (StageError, StopRequested, KeyboardInterrupt, JobSpecError, OSError), a death of
@@ -218,7 +252,7 @@ def run_stage_process(call, ctx: StageContext, limits: Limits) -> dict[str, Any]
     parent_conn, child_conn = mp.Pipe()
     proc = mp.Process(target=_child_main, name=f"ghost-pipe {call.job} {call.stage}",
                       args=(call, child_conn, dict(os.environ), os.getcwd(), ctx.show_progress))
-    proc.start()
+    _start_ignoring_usr1(proc)
     child_conn.close()
     supervisor = _Supervisor(call, ctx, limits, proc, parent_conn)
     try:
@@ -311,6 +345,8 @@ class _Supervisor:
             return {"summary": message[1]}
         if kind == "stop":
             raise StopRequested()
+        if kind == "checkpointed":
+            raise CheckpointStop()
         if kind == "interrupted":
             if self.stopping is not None:
                 raise self._crashed(self.stopping[1], self.stopping[0])
@@ -379,7 +415,7 @@ class _Supervisor:
                     message = self.conn.recv()
                     if message[0] == "event":
                         self._handle(message)
-                    elif message[0] in ("interrupted", "stop", "done", "error", "oserror", "raised"):
+                    elif message[0] in ("interrupted", "stop", "checkpointed", "done", "error", "oserror", "raised"):
                         return True
                 elif not self.proc.is_alive():
                     return True

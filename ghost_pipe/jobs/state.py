@@ -10,12 +10,14 @@ is shown as `interrupted`: its process died, and `resume` (or a worker) continue
 from __future__ import annotations
 
 import json
+import os
+import socket
 import time
 from pathlib import Path
 from typing import Any
 
 from ghost_pipe.io.atomic import write_json_atomic
-from ghost_pipe.io.run_folder import CANCEL_FILE, STATE_FILE
+from ghost_pipe.io.run_folder import CANCEL_FILE, CHECKPOINT_FILE, STATE_FILE
 
 STATES = ("queued", "running", "done", "stopped", "failed", "cancelled", "interrupted")
 
@@ -38,6 +40,32 @@ def write_state(run_dir: str | Path, **changes: Any) -> dict[str, Any]:
 
 def cancel_requested(run_dir: str | Path) -> bool:
     return (Path(run_dir) / CANCEL_FILE).exists()
+
+
+def checkpoint_request(run_dir: str | Path) -> dict[str, Any] | None:
+    """The pending checkpoint request of a run ({signal, received, pid, host}), or None."""
+    path = Path(run_dir) / CHECKPOINT_FILE
+    try:
+        text = path.read_text()
+    except OSError:
+        return None
+    try:
+        return dict(json.loads(text))
+    except (ValueError, TypeError):
+        return {"signal": "unknown"}        # being written, or written by hand: still a request
+
+
+def request_checkpoint(run_dir: str | Path, signal_name: str) -> None:
+    """Ask the job running in `run_dir` to save its progress and stop. Called from signal handlers (in the
+    runner and in a stage's process, whichever the signal reaches): one small write, the first one kept."""
+    path = Path(run_dir) / CHECKPOINT_FILE
+    if path.exists():
+        return
+    try:
+        path.write_text(json.dumps({"signal": signal_name, "received": round(time.time(), 3), "pid": os.getpid(),
+                                    "host": socket.gethostname()}))
+    except OSError:
+        pass
 
 
 # ---- process failures and the retry rule ---------------------------------------------------------------------

@@ -22,6 +22,11 @@ class StopRequested(Exception):
     """Raised inside a stage when the job was cancelled; the stage stops at a consistent point."""
 
 
+class CheckpointStop(Exception):
+    """Raised inside a stage asked to checkpoint and stop (a preemption or time-limit warning): what it had
+    done is saved (the stream: a partial snapshot of its unfinished chunk), and resume continues from there."""
+
+
 def _no_event(event: str, **fields: Any) -> None:
     return None
 
@@ -35,6 +40,8 @@ class StageContext:
     run_dir: Path
     emit: Callable[..., None] = _no_event                 # emit(event, **fields): one line of events.jsonl
     stop_requested: Callable[[], bool] = _no_stop         # polled between frames
+    # polled between frames: a pending request to save progress and stop ({signal, received, ...}) or None
+    checkpoint_requested: Callable[[], dict | None] = lambda: None
     show_progress: bool | None = None                    # None: a bar only on a terminal (tqdm's rule)
     # on_progress(stage, done, total, **live): live figures beside the counts (the stream: kv_mib, kv_tokens)
     on_progress: Callable[..., None] = field(default=lambda stage, done, total, **live: None)
@@ -48,6 +55,8 @@ class StageContext:
     def check_stop(self) -> None:
         if self.stop_requested():
             raise StopRequested()
+        if self.checkpoint_requested():
+            raise CheckpointStop()
 
     def path(self, *parts: str) -> Path:
         return self.run_dir.joinpath(*parts)

@@ -14,6 +14,9 @@ Order per chunk: arrays (temporary folder, renamed), then its Parquet parts, the
 therefore implies its chunk's outputs; a kill anywhere leaves at most a chunk to recompute. Resume loads
 the newest valid snapshot made with the same stage key, deletes outputs of later chunks, and continues; the
 model is deterministic and the state round-trips bit-exactly, so the outputs equal an uninterrupted run's.
+A checkpoint request (`ctx.checkpoint_requested`: SIGUSR1, a scheduler's warning before a preemption or a time
+limit) saves the unfinished chunk's frames and state as a partial snapshot (stages/stream_partial.py) before
+the stage stops, so that resume continues from the last finished frame instead of the chunk's start.
 """
 
 from __future__ import annotations
@@ -41,11 +44,12 @@ from ghost_pipe.io.parquet_schemas import (RETENTION_SCHEMA, SIGNALS_SCHEMA, STR
                                            write_table_atomic)
 from ghost_pipe.io.snapshot import latest_valid_snapshot, prune_snapshots, write_snapshot
 from ghost_pipe.model.pose_encoding import rotation_to_quat
-from ghost_pipe.stages.context import StageContext, StageError
+from ghost_pipe.stages.context import CheckpointStop, StageContext, StageError
 from ghost_pipe.io.run_folder import (FRAMES_TABLE, PART_DIRS, PARTS_DIR, RETENTION_DIR, SIGNALS_DIR, SNAPSHOT_DIR,
                                       STREAM_DIR, chunk_dir, chunk_name, is_temporary, part_name)
 from ghost_pipe.stages.decode import load_frame
 from ghost_pipe.stages.stream_outputs import FRAME_ARRAYS, POSE_ARRAYS, nonfinite_camera_frames
+from ghost_pipe.stages.stream_partial import PartialChunk, discard_partials, load_partial, partial_name, save_partial
 
 RETENTION_BINS = 64
 
@@ -294,6 +298,7 @@ class _StreamRun:
         self.model = _predictor(ctx, m, oracle_input)
         self.state = new_state(self.model, p, self.size)
         self.prev_pose_enc: torch.Tensor | None = None
+        self.partial: PartialChunk | None = None      # the first chunk's frames a partial snapshot holds
         self.step_total = 0.0
 
     # ---- resume ------------------------------------------------------------------------------------------
@@ -327,16 +332,40 @@ class _StreamRun:
             else:
                 start_chunk = index + 1
                 self.ctx.emit("resume", from_snapshot=f"snap-{index:05d}", frames_done=meta["frames_done"])
-        if found is None:
-            shutil.rmtree(self.stream_dir, ignore_errors=True)
-            shutil.rmtree(self.snap_dir, ignore_errors=True)
+        if found is None:       # a fresh start: every earlier output goes, but for chunk 0's partial snapshot
+            for folder in (self.stream_dir, self.snap_dir):
+                for child in list(folder.iterdir()) if folder.is_dir() else []:
+                    if child.name != partial_name(0):
+                        shutil.rmtree(child) if child.is_dir() else child.unlink()
         _clear_after(self.stream_dir, start_chunk - 1)
         prune_snapshots(self.snap_dir, keep=self.p.keep_snapshots, above=start_chunk - 1)
         for sub in PART_DIRS:
             (self.stream_dir / sub).mkdir(parents=True, exist_ok=True)
         if start_chunk:
             self.prev_pose_enc = _last_pose_enc(self.stream_dir, start_chunk - 1, self.model.device)
+        if start_chunk < self.n_chunks:
+            self._resume_partial(start_chunk, found[1] if found is not None else None)
         return start_chunk
+
+    def _resume_partial(self, c: int, full_state: dict | None) -> None:
+        """Continue chunk `c` from its partial snapshot, when it has a usable one."""
+        chunk_rows = len(self.frames[c * self.p.chunk_size: (c + 1) * self.p.chunk_size])
+        partial = load_partial(self.stream_dir, self.snap_dir, c, self.stage_key, chunk_rows, self._skip_snapshot)
+        if partial is None:
+            return
+        try:
+            self.state.load_state_dict(partial.state)
+        except Exception as exc:  # noqa: BLE001 - as for a full snapshot: not this model's; use the full one
+            self._skip_snapshot(self.snap_dir / partial_name(c), f"does not load into this model ({exc})")
+            discard_partials(self.stream_dir, self.snap_dir)
+            self.state = new_state(self.model, self.p, self.size)
+            if full_state is not None:
+                self.state.load_state_dict(full_state)
+            return
+        self.partial = partial
+        self.prev_pose_enc = torch.tensor(partial.rows[-1]["pose_enc"], dtype=torch.float32, device=self.model.device)
+        self.ctx.emit("resume", from_snapshot=partial_name(c), partial=True,
+                      frames_done=c * self.p.chunk_size + partial.count)
 
     # ---- one chunk -----------------------------------------------------------------------------------------
     def _stream_chunk(self, c: int, bar, done: int) -> tuple[list[dict], list[dict]]:
@@ -349,16 +378,37 @@ class _StreamRun:
         tmp = self.stream_dir / f".{chunk_name(c)}.tmp-{os.getpid()}"
         if tmp.exists():
             shutil.rmtree(tmp)
-        tmp.mkdir()
         shapes = {"depth": (height, width), "depth_conf": (height, width),
                   "points": (height, width, 3), "points_conf": (height, width)}
+        poses = np.zeros((k, 4, 4)), np.zeros((k, 3, 3))
+        partial, self.partial = (self.partial if self.partial and self.partial.chunk == c else None), None
+        start = partial.count if partial else 0
+        if partial:
+            # The partial snapshot's frames become this chunk's first rows; the snapshot goes first (it is
+            # what implies the frames), so a kill from here on resumes from the full snapshot instead.
+            shutil.rmtree(self.snap_dir / partial_name(c))
+            os.replace(partial.folder, tmp)
+            for name in POSE_ARRAYS:
+                (tmp / f"{name}.npy").unlink()
+            (tmp / "rows.parquet").unlink()
+            (tmp / "signals.parquet").unlink()
+            poses[0][:start], poses[1][:start] = partial.cam_from_world, partial.intrinsic
+        else:
+            tmp.mkdir()
+        rows, signal_rows = (partial.rows, partial.signal_rows) if partial else ([], [])
         # Rows appended with plain writes: a chunk never needs to fit in RAM, and a full disk is an
         # OSError (ENOSPC) the runner reports, not the SIGBUS a memory-mapped store would raise.
-        arrays = {name: NpyRowWriter(tmp / f"{name}.npy", self.dtype, k, shape) for name, shape in shapes.items()}
-        poses = np.zeros((k, 4, 4)), np.zeros((k, 3, 3))
-        rows, signal_rows = [], []
+        arrays = {name: NpyRowWriter(tmp / f"{name}.npy", self.dtype, k, shape, written=start)
+                  for name, shape in shapes.items()}
         try:
-            for r, frame in enumerate(chunk_frames):
+            for r in range(start, k):
+                frame = chunk_frames[r]
+                request = ctx.checkpoint_requested()
+                if request:
+                    ctx.emit("checkpoint_request", stage="stream", frame=done + r, **request)
+                    if r:
+                        self._save_partial(c, tmp, arrays, rows, signal_rows, poses, done)
+                    raise CheckpointStop()     # at a chunk's start the last full snapshot holds it all
                 ctx.check_stop()
                 image = load_frame(ctx.path(frame["image_path"]))
                 if tuple(image.shape[1:]) != (height, width):
@@ -397,6 +447,18 @@ class _StreamRun:
             raise
         return rows, signal_rows
 
+    def _save_partial(self, c: int, tmp: Path, arrays: dict, rows: list[dict], signal_rows: list[dict],
+                      poses: tuple[np.ndarray, np.ndarray], done: int) -> None:
+        t0 = time.perf_counter()
+        for writer in arrays.values():
+            writer.suspend()
+        snap = save_partial(self.stream_dir, self.snap_dir, c, tmp, rows, signal_rows, poses[0], poses[1],
+                            self.state.state_dict(), {"stage_key": self.stage_key, "frames_done": done + len(rows)})
+        frames_bytes = sum(f.stat().st_size for f in (self.stream_dir / partial_name(c)).iterdir())
+        self.ctx.emit("snapshot", snapshot=snap.name, chunk=c, partial=True, frames_done=done + len(rows),
+                      bytes=sum(f.stat().st_size for f in snap.iterdir()) + frames_bytes,
+                      write_s=round(time.perf_counter() - t0, 4), kv_bytes=self.state.kv_bytes())
+
     def _write_parts(self, c: int, rows: list[dict], signal_rows: list[dict], meta: dict[str, Any]) -> None:
         """The chunk's three Parquet parts: stream rows, retention, signals."""
         columns = {name: [row[name] for row in rows] for name in STREAM_SCHEMA.names}
@@ -433,8 +495,9 @@ class _StreamRun:
                 "compute_dtype": self.model.compute_dtype,
                 **table_meta}
         done = start_chunk * p.chunk_size
+        carried = self.partial.count if self.partial else 0     # frames an earlier session did in this chunk
         session_start = time.perf_counter()
-        bar = ctx.progress(total=n, desc="stream", initial=done)
+        bar = ctx.progress(total=n, desc="stream", initial=done + carried)
         try:
             for c in range(start_chunk, self.n_chunks):
                 t_chunk = time.perf_counter()
@@ -447,7 +510,7 @@ class _StreamRun:
                 self._snapshot(c, done, chunk_s)
         finally:
             bar.close()
-        session_frames = done - start_chunk * p.chunk_size
+        session_frames = done - start_chunk * p.chunk_size - carried
         elapsed = time.perf_counter() - session_start
         bad = nonfinite_camera_frames(ctx.run_dir)
         if bad:

@@ -153,7 +153,7 @@ def run_stage_task(call: StageCall, attempt: int, fault: str, token: str = "") -
     from ghost_pipe.datasets.frame import DatasetError
     from ghost_pipe.jobs.events import EventLog
     from ghost_pipe.io.run_folder import JOB_FILE
-    from ghost_pipe.jobs.state import cancel_requested, write_state
+    from ghost_pipe.jobs.state import cancel_requested, checkpoint_request, write_state
 
     run_dir = Path(call.run_dir)
     if not (run_dir / JOB_FILE).is_file():
@@ -180,6 +180,7 @@ def run_stage_task(call: StageCall, attempt: int, fault: str, token: str = "") -
     progress = _ProgressFile(run_dir, call.stage, attempt, token)
     fence = _Fence(run_dir, token)
     ctx = StageContext(run_dir, emit=emit, stop_requested=lambda: cancel_requested(run_dir) or fence.superseded(),
+                       checkpoint_requested=lambda: checkpoint_request(run_dir),
                        show_progress=False, on_progress=progress.update, warn=warn)
     # The job's thread count for every stage: outputs are bit-identical only at the same count, and Ray's
     # own default (OMP_NUM_THREADS = the task's CPUs) is not the local worker's.
