@@ -43,7 +43,7 @@ def test_backend_options_are_checked(tmp_path):
         cli("submit", str(job), "--address", "auto", "--root", str(tmp_path / "out")), 2)
     assert "--parallel is for --backend ray" in _error_line(
         cli("worker", "--parallel", "2", "--root", str(tmp_path / "out")), 2)
-    assert "'slurm' is not one of 'local', 'ray'" in cli("worker", "--backend", "slurm").output
+    assert "'kubernetes' is not one of 'local', 'ray', 'slurm'" in cli("worker", "--backend", "kubernetes").output
 
 
 def test_local_is_the_default_and_workers_keep_to_their_backend(tmp_path):

@@ -14,6 +14,18 @@ from pathlib import Path
 import numpy as np
 
 
+def complete_rows(path: str | Path) -> int:
+    """How many whole rows a row-written .npy file holds (fewer than its header declares when suspended or
+    torn); ValueError when it is not a format 1.0 .npy file."""
+    with open(path, "rb") as handle:
+        if np.lib.format.read_magic(handle) != (1, 0):
+            raise ValueError(f"{path}: not a format 1.0 .npy file")
+        shape, _, dtype = np.lib.format.read_array_header_1_0(handle)
+        row_bytes = dtype.itemsize * int(np.prod(shape[1:], dtype=np.int64))
+        body = os.fstat(handle.fileno()).st_size - handle.tell()
+    return min(shape[0], body // row_bytes) if row_bytes else shape[0]
+
+
 class NpyRowWriter:
     """`rows` arrays of `row_shape` and `dtype`, appended in order; `close()` checks that all were written."""
 

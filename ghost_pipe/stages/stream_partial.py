@@ -25,6 +25,7 @@ import numpy as np
 import pyarrow.parquet as pq
 
 from ghost_pipe.io.atomic import fsync_dir, fsync_file
+from ghost_pipe.io.npy_rows import complete_rows
 from ghost_pipe.io.parquet_schemas import SIGNALS_SCHEMA, STREAM_SCHEMA, make_table
 from ghost_pipe.io.snapshot import SnapshotError, read_snapshot, write_snapshot
 from ghost_pipe.stages.stream_outputs import FRAME_ARRAYS
@@ -111,6 +112,9 @@ def load_partial(stream_dir: Path, snap_dir: Path, chunk: int, stage_key: str, c
                                    ROWS_FILE, SIGNALS_FILE) if not (folder / n).is_file()]
             if missing:
                 raise SnapshotError(f"its frames are missing ({', '.join(missing)})")
+            torn = [a for a in FRAME_ARRAYS if complete_rows(folder / f"{a}.npy") < count]
+            if torn:
+                raise SnapshotError(f"its frames are torn ({', '.join(torn)} shorter than {count} rows)")
             rows, signal_rows = _table_rows(folder / ROWS_FILE), _table_rows(folder / SIGNALS_FILE)
             cam_from_world, intrinsic = np.load(folder / "cam_from_world.npy"), np.load(folder / "intrinsic.npy")
             if not len(rows) == len(signal_rows) == len(cam_from_world) == len(intrinsic) == count:
