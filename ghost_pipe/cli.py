@@ -229,10 +229,11 @@ def _slurm_options(func):
 def _slurm_overrides(kwargs: dict) -> tuple[str, ...]:
     """The --partition ... --sbatch shortcuts as --set overrides (removed from kwargs)."""
     import json
-    out = [f"slurm.{key}={kwargs.pop(key)}" for key in ("partition", "account", "time_minutes", "gpus", "cpus",
-                                                        "mem_gb") if kwargs.get(key) is not None]
+    out = []
     for key in ("partition", "account", "time_minutes", "gpus", "cpus", "mem_gb"):
-        kwargs.pop(key, None)
+        value = kwargs.pop(key, None)
+        if value is not None:           # JSON strings and numbers are TOML values: typed as in the file
+            out.append(f"slurm.{key}={json.dumps(value)}")
     sbatch = kwargs.pop("sbatch_options", ())
     if sbatch:
         out.append(f"slurm.sbatch={json.dumps(list(sbatch))}")

@@ -50,7 +50,7 @@ def test_policy_errors_name_the_registry():
 
 
 def test_spec_sections_are_the_stage_registry_sections():
-    assert set(defaults()) == {"job", "input", "limits"} | set(SECTIONS)
+    assert set(defaults()) == {"job", "input", "limits", "slurm"} | set(SECTIONS)
     assert {s for stage in STAGES.values() for s in stage.sections} <= set(defaults())
     assert STAGE_NAMES == ("decode", "stream", "fuse", "mesh", "evaluate")
 

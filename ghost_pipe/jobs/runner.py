@@ -441,7 +441,8 @@ class Runner:
             (self.run_dir / CHECKPOINT_FILE).unlink(missing_ok=True)
             saved = self._saved_frames if stage == "stream" else None
             write_state(self.run_dir, state="interrupted", stage=stage, **({"frames_done": saved} if saved else {}),
-                        error=f"checkpointed at a request (SIGUSR1) during {stage}; resume continues")
+                        error=f"checkpointed at a request ({request.get('signal') or 'SIGUSR1'}) during {stage}; "
+                              "resume continues")
             self._emit("job_checkpointed", stage=stage, frames_done=saved, signal=request.get("signal"))
             raise JobCheckpointed(f"job {self.spec.name} checkpointed during {stage}"
                                   + (f" after frame {saved}" if saved is not None else "")

@@ -49,7 +49,8 @@ from ghost_pipe.io.run_folder import (FRAMES_TABLE, PART_DIRS, PARTS_DIR, RETENT
                                       STREAM_DIR, chunk_dir, chunk_name, is_temporary, part_name)
 from ghost_pipe.stages.decode import load_frame
 from ghost_pipe.stages.stream_outputs import FRAME_ARRAYS, POSE_ARRAYS, nonfinite_camera_frames
-from ghost_pipe.stages.stream_partial import PartialChunk, discard_partials, load_partial, partial_name, save_partial
+from ghost_pipe.stages.stream_partial import (PartialChunk, discard_partials, load_partial, partial_name, save_partial,
+                                              take_partial)
 
 RETENTION_BINS = 64
 
@@ -384,14 +385,9 @@ class _StreamRun:
         partial, self.partial = (self.partial if self.partial and self.partial.chunk == c else None), None
         start = partial.count if partial else 0
         if partial:
-            # The partial snapshot's frames become this chunk's first rows; the snapshot goes first (it is
-            # what implies the frames), so a kill from here on resumes from the full snapshot instead.
-            shutil.rmtree(self.snap_dir / partial_name(c))
-            os.replace(partial.folder, tmp)
-            for name in POSE_ARRAYS:
-                (tmp / f"{name}.npy").unlink()
-            (tmp / "rows.parquet").unlink()
-            (tmp / "signals.parquet").unlink()
+            # The partial snapshot's frames become this chunk's first rows; a kill from here on resumes from
+            # the full snapshot instead.
+            take_partial(partial, self.snap_dir, tmp)
             poses[0][:start], poses[1][:start] = partial.cam_from_world, partial.intrinsic
         else:
             tmp.mkdir()

@@ -84,6 +84,15 @@ def save_partial(stream_dir: Path, snap_dir: Path, chunk: int, tmp: Path, rows: 
                           name=partial_name(chunk))
 
 
+def take_partial(partial: PartialChunk, snap_dir: Path, tmp: Path) -> None:
+    """Turn a loaded partial snapshot back into the chunk's temporary folder `tmp` (its map files, to be
+    continued): the snapshot is deleted first, since it is what implies the frames."""
+    shutil.rmtree(snap_dir / partial_name(partial.chunk))
+    os.replace(partial.folder, tmp)
+    for name in ("cam_from_world.npy", "intrinsic.npy", ROWS_FILE, SIGNALS_FILE):
+        (tmp / name).unlink()
+
+
 def discard_partials(stream_dir: Path, snap_dir: Path) -> None:
     """Delete every partial snapshot and partial frames' folder (snapshot first: it is what implies the frames)."""
     for folder in (snap_dir, stream_dir):
@@ -132,4 +141,4 @@ def load_partial(stream_dir: Path, snap_dir: Path, chunk: int, stage_key: str, c
     return found
 
 
-__all__ = ["PartialChunk", "discard_partials", "load_partial", "partial_name", "save_partial"]
+__all__ = ["PartialChunk", "discard_partials", "load_partial", "partial_name", "save_partial", "take_partial"]
