@@ -72,6 +72,8 @@ def main() -> None:
     ap.add_argument("--cached", type=int, default=4, help="frames in the cache when the step is measured")
     ap.add_argument("--steps", type=int, default=2)
     ap.add_argument("--presets", nargs="+", default=["small", "vggt-1b"])
+    ap.add_argument("--sizes", nargs="+", default=["294x224", "518x392"], help="input sizes, WIDTHxHEIGHT")
+    ap.add_argument("--dtypes", nargs="+", default=["fp32", "bf16"], choices=["fp32", "bf16"])
     args = ap.parse_args()
     if args.threads:
         torch.set_num_threads(args.threads)
@@ -79,8 +81,9 @@ def main() -> None:
     print("| model | input | dtype | TFLOP / step | s / step | achieved GFLOP/s | matmul GFLOP/s (P x d x 4d) | achieved / matmul |")
     print("|---|---|---|---:|---:|---:|---:|---:|")
     for preset in args.presets:
-        for height, width in ((224, 294), (392, 518)):
-            for dtype in (torch.float32, torch.bfloat16):
+        for size in args.sizes:
+            width, height = (int(v) for v in size.split("x"))
+            for dtype in (torch.float32 if d == "fp32" else torch.bfloat16 for d in args.dtypes):
                 r = step_figures(preset, height, width, dtype, args.cached, args.steps)
                 name = "fp32" if dtype == torch.float32 else "bf16"
                 print(f"| {preset} | {width}x{height} | {name} | {r['flops'] / 1e12:.3f} | {r['seconds']:.2f} | "

@@ -29,8 +29,26 @@ def _uv_embedding(channels: int, h: int, w: int, aspect: float, device: torch.de
     return emb.view(h, w, channels).permute(2, 0, 1).to(target)
 
 
-def _add_pos(x: torch.Tensor, aspect: float) -> torch.Tensor:
-    return x + 0.1 * _uv_embedding(x.shape[1], x.shape[2], x.shape[3], aspect, x.device)[None].to(x.dtype)
+class _PositionCache:
+    """0.1 x the UV embedding per (shape, aspect, device, dtype), computed once per run instead of at every
+    step, and stored contiguous: the embedding comes out of `_uv_embedding` channels-last, and adding such a
+    view to a contiguous feature map takes the strided path (about 0.1 s a step per head at 294x224, full
+    resolution). The values added are the same bits either way, the sum's layout too (x's)."""
+
+    def __init__(self) -> None:
+        self._cache: dict[tuple, torch.Tensor] = {}
+
+    def add(self, x: torch.Tensor, aspect: float) -> torch.Tensor:
+        # Inference-mode tensors may not enter autograd (training): each mode keeps its own.
+        key = (x.shape[1], x.shape[2], x.shape[3], aspect, str(x.device), x.dtype,
+               torch.is_inference_mode_enabled())
+        emb = self._cache.get(key)
+        if emb is None:
+            if len(self._cache) > 16:         # a run has a handful of sizes; a long-lived model may see more
+                self._cache.clear()
+            emb = (0.1 * _uv_embedding(*key[:3], aspect, x.device)[None].to(x.dtype)).contiguous()
+            self._cache[key] = emb
+        return x + emb
 
 
 class ResidualConvUnit(nn.Module):
@@ -99,6 +117,7 @@ class DPTHead(nn.Module):
             nn.Conv2d(out_channels[3], out_channels[3], kernel_size=3, stride=2, padding=1),
         ])
         self.scratch = _Scratch(tuple(out_channels), features, output_dim)
+        self._pos = _PositionCache()
 
     def forward(self, layer_tokens: dict[int, torch.Tensor], height: int, width: int,
                 patch_start_idx: int) -> tuple[torch.Tensor, torch.Tensor]:
@@ -108,7 +127,7 @@ class DPTHead(nn.Module):
         for k, layer in enumerate(self.layers):
             x = self.norm(layer_tokens[layer][:, patch_start_idx:])           # [B, N, dim_in]
             x = x.permute(0, 2, 1).reshape(x.shape[0], x.shape[-1], gh, gw)
-            x = _add_pos(self.projects[k](x), aspect)
+            x = self._pos.add(self.projects[k](x), aspect)
             feats.append(self.resize_layers[k](x))
         s = self.scratch
         l1, l2, l3, l4 = (getattr(s, f"layer{k}_rn")(f) for k, f in enumerate(feats, start=1))
@@ -118,7 +137,7 @@ class DPTHead(nn.Module):
         out = s.refinenet1(out, l1)
         out = s.output_conv1(out)
         out = F.interpolate(out, size=(gh * self.patch_size, gw * self.patch_size), mode="bilinear", align_corners=True)
-        out = s.output_conv2(_add_pos(out, aspect))
+        out = s.output_conv2(self._pos.add(out, aspect))
         fmap = out.permute(0, 2, 3, 1)                                          # channels last
         value, conf = fmap[..., :-1], fmap[..., -1]
         if self.activation == "exp":
