@@ -76,6 +76,17 @@ class SlurmCluster:
                 except ProcessLookupError:
                     break
                 time.sleep(0.1)
+        # A job step whose slurmd is gone waits for it forever (slurmstepd, and a job's own processes):
+        # everything started with this cluster's SLURM_CONF goes, this process excepted.
+        marker = f"SLURM_CONF={self.env['SLURM_CONF']}".encode()
+        for proc in Path("/proc").iterdir():
+            if not proc.name.isdigit() or int(proc.name) == os.getpid():
+                continue
+            try:
+                if marker in (proc / "environ").read_bytes().split(b"\0"):
+                    os.kill(int(proc.name), signal.SIGKILL)
+            except (OSError, ProcessLookupError):
+                pass
         shutil.rmtree(self.folder, ignore_errors=True)
 
 
