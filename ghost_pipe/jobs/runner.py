@@ -31,8 +31,8 @@ from ghost_pipe.jobs.events import EventLog
 from ghost_pipe.jobs.executor import Executor, StageCall
 from ghost_pipe.jobs.lock import JobLock
 from ghost_pipe.jobs.spec import JobSpec, JobSpecError, check_budget
-from ghost_pipe.io.run_folder import (CANCEL_FILE, CHECKPOINT_FILE, CHECKPOINT_RECORD, FRAMES_TABLE, JOB_FILE, MANIFEST_DIR,
-                                      TEMP_FOLDERS, is_temporary, manifest_file)
+from ghost_pipe.io.run_folder import (CANCEL_FILE, CHECKPOINT_FILE, CHECKPOINT_RECORD, FRAMES_TABLE, JOB_FILE,
+                                      MANIFEST_DIR, TEMP_FOLDERS, is_temporary, manifest_file)
 from ghost_pipe.jobs.stage_process import StageCrashed, StageRaised
 from ghost_pipe.jobs.state import (cancel_requested, checkpoint_request, record_process_failure, request_checkpoint,
                                    write_state)

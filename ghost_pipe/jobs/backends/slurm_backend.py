@@ -75,7 +75,8 @@ def slurm_job_state(job_id: str) -> dict[str, str] | None:
     if done.returncode != 0:
         if "Invalid job id" in done.stderr:
             return None
-        raise BackendError(f"squeue failed: {done.stderr.strip().splitlines()[-1] if done.stderr.strip() else done.returncode}")
+        said = done.stderr.strip().splitlines()
+        raise BackendError(f"squeue failed: {said[-1] if said else f'status {done.returncode}'}")
     line = done.stdout.strip().splitlines()
     if not line:
         return None
@@ -150,11 +151,11 @@ class SlurmExecutor(LocalExecutor):
         except Exception as exc:  # noqa: BLE001 - submitit raises its own errors for sbatch's refusals
             text = str(exc).strip().splitlines()
             raise BackendError(f"sbatch refused job {spec.name}: {text[-1] if text else type(exc).__name__}") from None
-        out, err = log_paths(Path(run_dir), job.job_id)
+        _, err = log_paths(Path(run_dir), job.job_id)
         write_state(run_dir, state="queued", backend=self.name, slurm_job_id=str(job.job_id), slurm_log=str(err))
-        EventLog(run_dir, spec.name).emit("slurm_submitted", slurm_job_id=str(job.job_id), partition=p.partition or None,
-                                          time_minutes=p.time_minutes, gpus=_gpus(spec), cpus=cpus,
-                                          signal=extra["signal"], log=str(err))
+        EventLog(run_dir, spec.name).emit("slurm_submitted", slurm_job_id=str(job.job_id),
+                                          partition=p.partition or None, time_minutes=p.time_minutes,
+                                          gpus=_gpus(spec), cpus=cpus, signal=extra["signal"], log=str(err))
         return str(job.job_id)
 
 
