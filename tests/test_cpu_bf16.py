@@ -7,9 +7,8 @@ import numpy as np
 import pyarrow.parquet as pq
 import torch
 
-from ghost_pipe.eviction import new_state
 from ghost_pipe.model import load_streamvggt
-from tests.conftest import random_frames
+from tests.conftest import assert_resumes_bit_identically, random_frames
 
 
 def test_bf16_runs_the_trunk_in_bf16_and_the_heads_in_fp32():
@@ -35,16 +34,8 @@ def test_bf16_runs_the_trunk_in_bf16_and_the_heads_in_fp32():
 def test_bf16_snapshot_resumes_bit_identically():
     model = load_streamvggt(None, preset="tiny", seed=1, dtype=torch.bfloat16)
     frames = random_frames(6, height=28, width=28, seed=2)
-    kw = dict(policy="ghost", budget=4 * 3 * 21, allocation="uniform", image_size=(28, 28))
-    whole = new_state(model, **kw)
-    expected = [model.step(f, whole) for f in frames]
-    part = new_state(model, **kw)
-    for f in frames[:3]:
-        model.step(f, part)
-    resumed = new_state(model, **kw)
-    resumed.load_state_dict(part.state_dict())
-    for t in range(3, 6):
-        assert torch.equal(model.step(frames[t], resumed).depth, expected[t].depth)
+    assert_resumes_bit_identically(model, frames, 3, ("depth",), policy="ghost", budget=4 * 3 * 21,
+                                   allocation="uniform", image_size=(28, 28))
 
 
 def test_a_job_asks_for_bf16(tmp_path):

@@ -9,7 +9,7 @@ import torch
 
 from ghost_pipe.eviction import BudgetError, new_state
 from ghost_pipe.eviction.budgets import layer_budgets
-from tests.conftest import random_frames
+from tests.conftest import assert_resumes_bit_identically, random_frames
 
 H, W = 56, 70
 P = 5 + (H // 14) * (W // 14)            # 25 tokens per frame
@@ -69,18 +69,8 @@ def test_budget_covering_the_sequence_equals_full(tiny_model, frames, full_outpu
 
 @pytest.mark.parametrize("policy", POLICIES)
 def test_snapshot_round_trip_with_evictions(tiny_model, frames, policy):
-    kw = dict(policy=policy, budget=4 * (2 * P + 3), allocation="uniform")
-    state = new_state(tiny_model, **kw)
-    straight = [tiny_model.step(f, state) for f in frames]
-    first = new_state(tiny_model, **kw)
-    for f in frames[:6]:
-        tiny_model.step(f, first)
-    resumed = new_state(tiny_model, **kw)
-    resumed.load_state_dict({k: (v.clone() if isinstance(v, torch.Tensor) else v) for k, v in first.state_dict().items()})
-    for i in range(6, len(frames)):
-        out = tiny_model.step(frames[i], resumed)
-        for name in FIELDS:
-            assert torch.equal(getattr(out, name), getattr(straight[i], name)), f"{policy} frame {i} {name}"
+    assert_resumes_bit_identically(tiny_model, frames, 6, FIELDS, policy=policy, budget=4 * (2 * P + 3),
+                                   allocation="uniform")
 
 
 def test_ghost_signals_kept_only_for_retained_frames(tiny_model, frames):

@@ -14,7 +14,7 @@ import torch
 
 from ghost_pipe.eviction import new_state
 from ghost_pipe.eviction.budgets import cosine_budgets, load_profile, DEFAULT_PROFILE, reference_proportion_budgets
-from tests.conftest import random_frames
+from tests.conftest import assert_resumes_bit_identically, random_frames
 
 H = W = 28
 FRAMES = 8
@@ -215,18 +215,9 @@ def test_budget_file_arithmetic_is_the_codes(tiny_model):
 @pytest.mark.parametrize("policy", ["ghost-reference", "keysim-reference"])
 def test_snapshot_mid_eviction_resumes_bit_identically(tiny_model, frames, P, policy):
     L = tiny_model.cfg.depth
-    kw = dict(policy=policy, budget=L * 3 * P, image_size=(H, W))
-    whole = new_state(tiny_model, **kw)
-    expected = [tiny_model.step(f, whole) for f in frames]
-    first = new_state(tiny_model, **kw)
-    for f in frames[:5]:
-        tiny_model.step(f, first)
-    resumed = new_state(tiny_model, **kw)
-    resumed.load_state_dict(first.state_dict())
-    for t in range(5, FRAMES):
-        out = tiny_model.step(frames[t], resumed)
-        for name in ("depth", "depth_conf", "points", "points_conf", "pose_enc"):
-            assert torch.equal(getattr(out, name), getattr(expected[t], name)), (t, name)
+    whole, resumed = assert_resumes_bit_identically(
+        tiny_model, frames, 5, ("depth", "depth_conf", "points", "points_conf", "pose_enc"),
+        policy=policy, budget=L * 3 * P, image_size=(H, W))
     for a, b in zip(resumed.cache.layers, whole.cache.layers):
         assert torch.equal(a.keys, b.keys) and torch.equal(a.frame_index, b.frame_index)
 
