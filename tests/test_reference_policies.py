@@ -12,7 +12,7 @@ import numpy as np
 import pytest
 import torch
 
-from ghost_pipe.eviction import new_state
+from ghost_pipe.eviction import BudgetError, new_state
 from ghost_pipe.eviction.budgets import cosine_budgets, load_profile, DEFAULT_PROFILE, reference_proportion_budgets
 from tests.conftest import assert_resumes_bit_identically, random_frames
 
@@ -269,3 +269,17 @@ def test_a_job_file_runs_a_reference_policy_and_resumes_it(tmp_path):
     events = (tmp_path / "out" / "ref" / "events.jsonl").read_text()
     assert '"from_snapshot": "snap-00001"' in events
     assert_same_outputs(reference, tmp_path / "out" / "ref")
+
+
+@pytest.mark.parametrize("policy", ["ghost-reference", "keysim-reference"])
+def test_appending_first_needs_room_for_the_anchor_only(tiny_model, frames, P, policy):
+    """The new frame is a candidate, so a layer needs P positions (the anchor), not the 2P `ghost` needs."""
+    L = tiny_model.cfg.depth
+    with pytest.raises(BudgetError, match=f"needs at least {P} \\(the anchor frame"):
+        new_state(tiny_model, policy=policy, budget=L * P - L, image_size=(H, W))
+    state = new_state(tiny_model, policy=policy, budget=L * P * 3 // 2, image_size=(H, W))
+    for f in frames[:3]:
+        tiny_model.step(f, state)
+    with pytest.raises(BudgetError, match=f"needs at least {2 * P}"):
+        new_state(tiny_model, policy=policy.removesuffix("-reference"), budget=L * P * 3 // 2,
+                  allocation="uniform", image_size=(H, W))

@@ -62,15 +62,19 @@ def layer_budgets(allocation: str | Path | None, total: int, num_layers: int, ta
     return cosine_budgets(load_profile(path), total, num_layers, tau)
 
 
-def check_budgets(budgets: list[int], tokens_per_frame: int) -> None:
-    """B_l >= 2P: the anchor frame plus the newest frame must fit in every layer (GHOST.md)."""
-    bad = [(l, b) for l, b in enumerate(budgets) if b < 2 * tokens_per_frame]
+def check_budgets(budgets: list[int], tokens_per_frame: int, frames: int = 2) -> None:
+    """B_l >= 2P: the anchor frame plus the newest frame must fit in every layer (GHOST.md). frames=1 for a
+    policy that appends before it evicts (the reference policies): only the anchor must fit, the new frame's
+    tokens being candidates like any other."""
+    need = frames * tokens_per_frame
+    bad = [(l, b) for l, b in enumerate(budgets) if b < need]
     if bad:
         l, b = bad[0]
+        what = "anchor frame + one frame" if frames == 2 else "the anchor frame"
         raise BudgetError(
-            f"KV budget too small: layer {l} gets {b} tokens but needs at least {2 * tokens_per_frame} (anchor frame + "
-            f"one frame of {tokens_per_frame} tokens); {len(bad)} layer(s) affected. Raise the budget to at least "
-            f"{2 * tokens_per_frame * len(budgets)} in total, or lower the resolution")
+            f"KV budget too small: layer {l} gets {b} tokens but needs at least {need} ({what} of {tokens_per_frame} "
+            f"tokens); {len(bad)} layer(s) affected. Raise the budget to at least {need * len(budgets)} in total, "
+            "or lower the resolution")
 
 
 # ---- the authors' code's arithmetic (ghost-reference, keysim-reference; spec/GHOST_REFERENCE_CODE.md s.6-7) ----

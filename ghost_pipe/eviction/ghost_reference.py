@@ -34,7 +34,7 @@ from dataclasses import asdict
 import torch
 import torch.nn.functional as F
 
-from ghost_pipe.eviction.budgets import BudgetError, reference_dynamic_budgets, reference_proportion_budgets
+from ghost_pipe.eviction.budgets import reference_dynamic_budgets, reference_proportion_budgets
 from ghost_pipe.eviction.ghost import GhostWeights
 from ghost_pipe.eviction.policy import EvictionPolicy
 from ghost_pipe.model.kv_cache import LayerKVCache
@@ -96,14 +96,6 @@ class GhostReference(EvictionPolicy):
         self.patch_start = 5
 
     # -- budgets ---------------------------------------------------------------------------------------
-    def validate_if_known(self) -> None:
-        if self.tokens_per_frame is None:
-            return
-        low = [(l, b) for l, b in enumerate(self.budgets) if b < self.tokens_per_frame]
-        if low:
-            raise BudgetError(f"KV budget too small: layer {low[0][0]} gets {low[0][1]} tokens, less than the anchor "
-                              f"frame's {self.tokens_per_frame}; raise the budget")
-
     def begin_frame(self, state, frame_index: int) -> None:
         if self.proportions is None:
             self.budgets = reference_dynamic_budgets(self.last_scores, self.total, self.tau)

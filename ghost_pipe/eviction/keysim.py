@@ -42,7 +42,8 @@ class KeySimCache(EvictionPolicy):
     def validate_if_known(self) -> None:
         if self.dynamic and self.tokens_per_frame is not None:
             from ghost_pipe.eviction.budgets import check_budgets
-            check_budgets([self.total // len(self.budgets)] * len(self.budgets), self.tokens_per_frame)
+            check_budgets([self.total // len(self.budgets)] * len(self.budgets), self.tokens_per_frame,
+                          frames=1 if self.append_first else 2)
         else:
             super().validate_if_known()
 

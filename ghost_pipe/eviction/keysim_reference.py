@@ -14,7 +14,7 @@ from __future__ import annotations
 
 import torch
 
-from ghost_pipe.eviction.budgets import BudgetError, reference_dynamic_budgets
+from ghost_pipe.eviction.budgets import reference_dynamic_budgets
 from ghost_pipe.eviction.keysim import KeySimCache
 
 
@@ -32,16 +32,6 @@ class KeySimReference(KeySimCache):
         self.budgets = reference_dynamic_budgets(self.mean_scores, self.total, self.tau)
         for layer, b in zip(state.cache.layers, self.budgets):
             layer.set_budget(b)
-
-    def validate_if_known(self) -> None:
-        # Appended first, a layer needs room for the anchor frame only (its other candidates may all go).
-        if self.tokens_per_frame is None:
-            return
-        budgets = [self.total // len(self.budgets)] * len(self.budgets) if self.dynamic else self.budgets
-        low = [(l, b) for l, b in enumerate(budgets) if b < self.tokens_per_frame]
-        if low:
-            raise BudgetError(f"KV budget too small: layer {low[0][0]} gets {low[0][1]} tokens, less than the anchor "
-                              f"frame's {self.tokens_per_frame}; raise the budget")
 
     def select(self, layer, target: int, frame_index: int) -> torch.Tensor:
         n_anchor = int((layer.frame_index[0] == 0).sum())

@@ -36,7 +36,7 @@ class EvictionPolicy:
 
     def validate_if_known(self) -> None:
         if self.budgets is not None and self.tokens_per_frame is not None:
-            check_budgets(self.budgets, self.tokens_per_frame)
+            check_budgets(self.budgets, self.tokens_per_frame, frames=1 if self.append_first else 2)
 
     def begin_frame(self, state, frame_index: int) -> None:
         """Before the aggregator runs frame `frame_index`."""
