@@ -23,6 +23,8 @@ import numpy as np
 from ghost_pipe.io.run_folder import FUSED_PLY, MESH_PLY
 from ghost_pipe.report.data import ReportError, load_run
 from ghost_pipe.report.retention import share_matrix
+from ghost_pipe.stages.context import StageError
+from ghost_pipe.stages.decode import load_rgb
 from ghost_pipe.stages.stream_outputs import iter_frames, open_chunk
 
 PANEL_WIDTH = 320          # pixels of the panel's images
@@ -69,12 +71,6 @@ def colourise(values: np.ndarray, cmap: str = "turbo", gamma: float = 1.0) -> np
     scaled = np.clip((values - lo) / max(hi - lo, 1e-12), 0.0, 1.0) ** gamma
     out[finite] = (colormaps[cmap](scaled[finite])[:, :3] * 255).astype(np.uint8)
     return out
-
-
-def _read_image(path: Path) -> np.ndarray | None:
-    import cv2
-    bgr = cv2.imread(str(path), cv2.IMREAD_COLOR)
-    return None if bgr is None else bgr[:, :, ::-1].copy()
 
 
 def _fit_width(image: np.ndarray, width: int = PANEL_WIDTH) -> np.ndarray:
@@ -218,9 +214,10 @@ def _panel(server, run, scene: ViewerScene, shown, mesh_handle, cloud_handle, fr
         frame = shown[i][0]
         for k, handle in enumerate(scene.frustums):
             handle.scale = frustum_scale * (2.5 if k == i else 1.0)
-        rgb = _read_image(run.image_path(frame))
-        if rgb is not None:
-            image.image = _fit_width(rgb)
+        try:
+            image.image = _fit_width(load_rgb(run.image_path(frame)))
+        except StageError:
+            pass                # a decoded frame deleted since: the panel keeps the last image
         row = int(np.searchsorted(run.stream["frame_index"], frame))
         chunk, in_chunk = int(run.stream["chunk_index"][row]), int(run.stream["row_in_chunk"][row])
         depth.image = _fit_width(colourise(np.asarray(open_chunk(run.run_dir, chunk, ("depth",))["depth"][in_chunk],
