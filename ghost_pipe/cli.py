@@ -221,23 +221,33 @@ def _slurm_options(func):
         click.option("--sbatch", "sbatch_options", multiple=True, metavar="--NAME[=VALUE]",
                      help="slurm.sbatch: one more sbatch option (repeatable), e.g. --sbatch=--constraint=a100."),
     ]
+    return _with_options(func, options)
+
+
+def _with_options(func, options: list):
+    """`func` decorated with click `options`, which --help lists in the order given."""
     for option in reversed(options):
         func = option(func)
     return func
 
 
-def _slurm_overrides(kwargs: dict) -> tuple[str, ...]:
-    """The --partition ... --sbatch shortcuts as --set overrides (removed from kwargs)."""
+def _shortcut_overrides(kwargs: dict, section: str, keys: tuple[str, ...]) -> tuple[str, ...]:
+    """Shortcut flags popped from `kwargs` as `--set SECTION.KEY=VALUE` overrides (JSON strings, numbers and
+    lists are TOML values: typed and checked as in the file); flags not given add nothing."""
     import json
     out = []
-    for key in ("partition", "account", "time_minutes", "gpus", "cpus", "mem_gb"):
+    for key in keys:
         value = kwargs.pop(key, None)
-        if value is not None:           # JSON strings and numbers are TOML values: typed as in the file
-            out.append(f"slurm.{key}={json.dumps(value)}")
-    sbatch = kwargs.pop("sbatch_options", ())
-    if sbatch:
-        out.append(f"slurm.sbatch={json.dumps(list(sbatch))}")
+        if value is not None and value != ():
+            out.append(f"{section}.{key}={json.dumps(list(value) if isinstance(value, tuple) else value)}")
     return tuple(out)
+
+
+def _slurm_overrides(kwargs: dict) -> tuple[str, ...]:
+    """The --partition ... --sbatch shortcuts as --set overrides (removed from kwargs)."""
+    kwargs["sbatch"] = kwargs.pop("sbatch_options", ())
+    return _shortcut_overrides(kwargs, "slurm", ("partition", "account", "time_minutes", "gpus", "cpus", "mem_gb",
+                                                 "sbatch"))
 
 
 # What an interrupted command can do next: commands that stream resume from a snapshot; the others start over.
@@ -298,13 +308,6 @@ def _log(message: str) -> None:
     click.echo(message, err=True)
 
 
-def _load(job_file: str, overrides: tuple[str, ...] = (), **decode: int | None):
-    """The job file with `--set` overrides and the decode shortcuts (--start, --end, ...) applied."""
-    from ghost_pipe.jobs.spec import load_job
-    shortcuts = [f"decode.{key}={value}" for key, value in decode.items() if value is not None]
-    return load_job(job_file, tuple(shortcuts) + tuple(overrides))
-
-
 def _spec_options(func):
     """--set SECTION.KEY=VALUE (repeatable) and the common decode settings as shortcuts."""
     options = [
@@ -318,14 +321,14 @@ def _spec_options(func):
                      help="decode.target_frames: choose the stride for about this many frames."),
         click.option("--max-frames", type=click.IntRange(min=1), default=None, help="decode.max_frames."),
     ]
-    for option in reversed(options):
-        func = option(func)
-    return func
+    return _with_options(func, options)
 
 
 def _spec_from(job_file: str, kwargs: dict):
-    keys = ("start", "end", "stride", "target_frames", "max_frames")
-    return _load(job_file, kwargs.pop("overrides", ()), **{k: kwargs.pop(k, None) for k in keys})
+    """The job file with the decode shortcuts (--start, --end, ...) and then the `--set` overrides applied."""
+    from ghost_pipe.jobs.spec import load_job
+    shortcuts = _shortcut_overrides(kwargs, "decode", ("start", "end", "stride", "target_frames", "max_frames"))
+    return load_job(job_file, shortcuts + tuple(kwargs.pop("overrides", ())))
 
 
 def _print_summary(run_dir, summaries: dict) -> None:
