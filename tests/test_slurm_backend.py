@@ -184,3 +184,21 @@ def test_bad_slurm_settings_fail_before_anything_is_submitted(tmp_path):
     assert result.exit_code == 2 and "[slurm] signal_s" in result.output
     result = cli("submit", str(job_file), "--partition", "gpu", "--root", str(tmp_path / "out"))
     assert result.exit_code == 2 and "are for --backend slurm" in result.output
+
+
+def test_worker_submits_again_a_job_slurm_dropped_while_pending(cluster, scene, tmp_path):
+    root = tmp_path / "slurm"
+    job_file = write_job(tmp_path / "drop.toml", _job("drop", scene, sbatch=["--begin=now+3600"]))
+    first = _submit(job_file, root)
+    _wait("the job to be pending", lambda: cluster.job_state(first) == "PENDING", cluster)
+    cluster.run("scancel", first)                  # by an administrator, not through ghost-pipe
+    _wait("Slurm to drop it", lambda: cluster.job_state(first) in ("", "CANCELLED"), cluster)
+    status = job_status(root / "drop")
+    assert status["state"] == "interrupted" and status["slurm_state"] == "ended", status
+    result = cli("worker", "--backend", "slurm", "--root", str(root))
+    assert result.exit_code == 0 and "1 job submitted to Slurm" in result.output, result.output
+    again = json.loads((root / "drop" / "state.json").read_text())["slurm_job_id"]
+    assert again != first and cluster.job_state(again) == "PENDING"
+    # Slurm holds it now: a second sweep leaves it alone.
+    assert "0 jobs submitted" in cli("worker", "--backend", "slurm", "--root", str(root)).output
+    assert "scancelled" in cli("cancel", "drop", "--root", str(root)).output

@@ -85,6 +85,11 @@ def slurm_job_state(job_id: str) -> dict[str, str] | None:
     return {"state": state.strip(), "reason": reason.strip(), "node": node.strip()}
 
 
+def _inside_allocation() -> bool:
+    """Whether this process runs inside a batch job this backend submitted (its script exports the flag)."""
+    return bool(os.environ.get("SLURM_JOB_ID") and os.environ.get("GHOST_PIPE_SLURM_JOB"))
+
+
 def _gpus(spec: JobSpec) -> int:
     gpus = spec.params("slurm").gpus
     if gpus >= 0:
@@ -99,8 +104,8 @@ class SlurmExecutor(LocalExecutor):
     name = "slurm"
 
     def check(self, spec: JobSpec) -> None:
-        if os.environ.get("SLURM_JOB_ID") and os.environ.get("GHOST_PIPE_SLURM_JOB"):
-            return                     # inside the allocation: it was checked when it was submitted
+        if _inside_allocation():
+            return                     # it was checked when it was submitted
         try:
             import submitit  # noqa: F401
         except ImportError:
@@ -111,12 +116,12 @@ class SlurmExecutor(LocalExecutor):
 
     def device_memory(self, spec: JobSpec) -> tuple[str, int] | None:
         """Known only on the node: the full-cache check runs there, before the stream starts."""
-        if os.environ.get("GHOST_PIPE_SLURM_JOB"):
+        if _inside_allocation():
             return super().device_memory(spec)
         return None
 
     def stream_device(self, spec: JobSpec) -> str:
-        if os.environ.get("GHOST_PIPE_SLURM_JOB"):
+        if _inside_allocation():
             return super().stream_device(spec)
         device = spec.data["model"]["device"]
         return device if device != "auto" else ("cuda" if _gpus(spec) else "cpu")
@@ -212,13 +217,14 @@ def needs_submission(row: dict[str, Any]) -> bool:
             and (row["state"] in ("queued", "interrupted") or bool(row.get("retry"))))
 
 
-def resubmit(run_dir: Path, executor: SlurmExecutor) -> str:
-    """sbatch a job of the run root again (resume, or a worker's sweep); refused while Slurm holds it."""
+def resubmit(run_dir: Path, executor: SlurmExecutor, row: dict[str, Any] | None = None) -> str:
+    """sbatch a job of the run root again (resume, or a worker's sweep); refused while Slurm holds it.
+    `row`: its status row when the caller has just read it (Slurm is asked once)."""
     from ghost_pipe.io.run_folder import CANCEL_FILE, JOB_FILE
     from ghost_pipe.jobs.queue import job_status
     from ghost_pipe.jobs.spec import load_job
     from ghost_pipe.jobs.state import write_state
-    row = job_status(run_dir)
+    row = row or job_status(run_dir)
     if row.get("slurm_state") not in (None, "ended") and not row["slurm_state"].startswith("unknown"):
         raise BackendError(f"job {run_dir.name} is already with Slurm (job {row['slurm_job_id']}, "
                            f"{row['slurm_state']}); `ghost-pipe cancel {run_dir.name}` first to start it over")
@@ -238,7 +244,7 @@ def submit_waiting(root: Path, executor: SlurmExecutor, log) -> int:
     count = 0
     for row in list_jobs(root):
         if needs_submission(row):
-            job_id = resubmit(Path(row["path"]), executor)
+            job_id = resubmit(Path(row["path"]), executor, row)
             log(f"worker: job {row['job']} ({row['state']}) submitted to Slurm as job {job_id}")
             count += 1
     return count
