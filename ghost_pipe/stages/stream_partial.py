@@ -93,12 +93,13 @@ def take_partial(partial: PartialChunk, snap_dir: Path, tmp: Path) -> None:
         (tmp / name).unlink()
 
 
-def discard_partials(stream_dir: Path, snap_dir: Path) -> None:
-    """Delete every partial snapshot and partial frames' folder (snapshot first: it is what implies the frames)."""
+def discard_partials(stream_dir: Path, snap_dir: Path, keep: str | None = None) -> None:
+    """Delete every partial snapshot and partial frames' folder but `keep` (a partial_name), snapshots first:
+    they are what implies the frames."""
     for folder in (snap_dir, stream_dir):
         if folder.is_dir():
             for child in folder.iterdir():
-                if child.name.startswith(PREFIX) and child.is_dir():
+                if child.name.startswith(PREFIX) and child.name != keep and child.is_dir():
                     shutil.rmtree(child, ignore_errors=True)
 
 
@@ -131,13 +132,8 @@ def load_partial(stream_dir: Path, snap_dir: Path, chunk: int, stage_key: str, c
             found = PartialChunk(chunk, rows, signal_rows, cam_from_world, intrinsic, state, folder)
         except (SnapshotError, OSError, ValueError) as exc:
             warn(snap, str(exc))
-    if found is None:
-        discard_partials(stream_dir, snap_dir)
-    else:       # partial snapshots of other chunks: stale
-        for folder_root in (snap_dir, stream_dir):
-            for child in folder_root.iterdir():
-                if child.name.startswith(PREFIX) and child.name != partial_name(chunk):
-                    shutil.rmtree(child, ignore_errors=True)
+    # Partial snapshots of other chunks are stale, and this chunk's too when it is not usable.
+    discard_partials(stream_dir, snap_dir, keep=partial_name(chunk) if found else None)
     return found
 
 
