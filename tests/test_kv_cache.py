@@ -121,3 +121,21 @@ def test_a_bound_the_run_never_reaches_costs_only_what_is_held(tiny_model):
             for layer in small.camera_cache.layers:
                 assert layer.length == min(t + 1, 6) * iterations and layer.capacity <= layer.budget
     assert sorted(set(small.camera_cache.layers[0].frame_index.tolist())) == [0, 35, 36, 37, 38, 39]
+
+
+def test_token_indices_continue_from_the_last_retained_position_after_an_eviction():
+    """Appends of one frame continue its token indices (the camera head appends per iteration). The last
+    position is tracked on the host; after keep() it is read back from the buffers: check both against the
+    buffers themselves."""
+    cache = LayerKVCache(num_heads=2, head_dim=4)
+    kv = lambda n: torch.randn(1, 2, n, 4)
+    cache.append(kv(3), kv(3), frame_index=0)
+    cache.append(kv(2), kv(2), frame_index=1)
+    cache.append(kv(2), kv(2), frame_index=1)                 # tokens 2, 3 of frame 1
+    assert cache.token_index.tolist() == [0, 1, 2, 0, 1, 2, 3]
+    cache.keep(torch.tensor([0, 1, 2, 3, 4]))                 # frame 1's tokens 2 and 3 evicted
+    cache.append(kv(1), kv(1), frame_index=1)                 # continues after the retained token 1
+    assert cache.frame_index.tolist() == [0, 0, 0, 1, 1, 1] and cache.token_index.tolist() == [0, 1, 2, 0, 1, 2]
+    cache.keep(torch.tensor([0, 1, 2]))                       # frame 1 gone entirely: a new run starts at 0
+    cache.append(kv(2), kv(2), frame_index=1)
+    assert cache.token_index.tolist() == [0, 1, 2, 0, 1]

@@ -89,7 +89,7 @@ class GhostCache(EvictionPolicy):
         sd.update({f"signals.{k}": v for k, v in state.signals.state_dict().items()})
         sd["weights"] = list(asdict(self.weights).values())
         if self.prev_pose_enc is not None:
-            sd["prev_pose_enc"] = self.prev_pose_enc.cpu()
+            sd["prev_pose_enc"] = self.prev_pose_enc.to("cpu", copy=True)
         return sd
 
     def load_state_dict(self, state, sd: dict) -> None:

@@ -80,8 +80,10 @@ class Aggregator(nn.Module):
         patch_tokens = self.patch_embed(x)                                     # [S, N, d]
         special = torch.cat([self.camera_token[0, slots], self.register_token[0, slots]], dim=1)  # [S, 1+R, d]
         tokens = torch.cat([special.to(patch_tokens.dtype), patch_tokens], dim=1)
-        pos = patch_positions(H // cfg.patch_size, W // cfg.patch_size, cfg.patch_start_idx, images.device)
-        return tokens, patch_tokens, RotaryTables(pos, cfg.head_dim, cfg.rope_freq, dtype=torch.float32), pos
+        gh, gw = H // cfg.patch_size, W // cfg.patch_size
+        pos = patch_positions(gh, gw, cfg.patch_start_idx, images.device)
+        rope = RotaryTables(pos, cfg.head_dim, cfg.rope_freq, dtype=torch.float32, max_pos=max(gh, gw) + 1)
+        return tokens, patch_tokens, rope, pos
 
     def forward_clip(self, images: torch.Tensor, keep_layers: set[int] | None = None) -> dict[int, torch.Tensor]:
         """Whole clip at once, differentiable: global attention frame-causal by an explicit mask (VGGT's

@@ -47,6 +47,10 @@ class LayerKVCache:
         self._v: torch.Tensor | None = None
         self._frame: torch.Tensor | None = None   # [capacity] or [heads, capacity] int64
         self._token: torch.Tensor | None = None
+        # (frame, token) of the last position, known on the host after an append; None after an eviction or a
+        # load, read back from the buffers then. Reading it from the device at every append would stop the
+        # host once per layer per step on CUDA, which only an eviction (whose choice syncs anyway) needs.
+        self._last: tuple[int, int] | None = None
 
     # ---- reading -------------------------------------------------------------------------------------
     @property
@@ -124,9 +128,11 @@ class LayerKVCache:
             if kept is not None:
                 self.keep(kept)
         first = 0
-        if self.length and int(self._frame[..., self.length - 1].reshape(-1)[0]) == frame_index:
-            # Token indices continue across appends of the same frame (the camera head appends per iteration).
-            first = int(self._token[..., self.length - 1].reshape(-1)[0]) + 1
+        if self.length:
+            last_frame, last_token = self._last_position()
+            if last_frame == frame_index:
+                # Token indices continue across appends of the same frame (the camera head appends per iteration).
+                first = last_token + 1
         self._reserve(self.length + n, k, incoming=n)
         end = self.length + n
         self._k[:, :, self.length:end].copy_(k)
@@ -134,6 +140,7 @@ class LayerKVCache:
         self._frame[..., self.length:end] = frame_index
         self._token[..., self.length:end] = torch.arange(first, first + n, device=self._token.device)
         self.length = end
+        self._last = (frame_index, first + n - 1)
         if self.append_first and self.evict is not None and self.budget is not None and self.length > self.budget:
             kept = self.evict(self, 0, frame_index)
             if kept is not None:
@@ -165,6 +172,13 @@ class LayerKVCache:
             self._frame[:, :n] = torch.gather(self._frame[:, :L], 1, idx)
             self._token[:, :n] = torch.gather(self._token[:, :L], 1, idx)
         self.length = n
+        self._last = None
+
+    def _last_position(self) -> tuple[int, int]:
+        if self._last is None:
+            self._last = (int(self._frame[..., self.length - 1].reshape(-1)[0]),
+                          int(self._token[..., self.length - 1].reshape(-1)[0]))
+        return self._last
 
     def _reserve(self, needed: int, like: torch.Tensor, incoming: int = 0) -> None:
         if self._k is not None and needed <= self.capacity:
@@ -193,12 +207,15 @@ class LayerKVCache:
 
     # ---- persistence ---------------------------------------------------------------------------------
     def state_dict(self) -> dict:
-        """Tensors (retained part only, contiguous, on CPU) and plain values."""
+        """Tensors (retained part only, contiguous, on CPU) and plain values. The tensors are copies, never
+        views of the live buffers (a full bounded layer's retained part is the whole buffer, which
+        `.contiguous()` would return as is): the stream writes a snapshot in the background while the next
+        steps evict into those buffers in place."""
         return {
-            "k": self.keys.detach().cpu().contiguous(),
-            "v": self.values.detach().cpu().contiguous(),
-            "frame_index": self.frame_index.cpu().contiguous(),
-            "token_index": self.token_index.cpu().contiguous(),
+            "k": _host_copy(self.keys),
+            "v": _host_copy(self.values),
+            "frame_index": _host_copy(self.frame_index),
+            "token_index": _host_copy(self.token_index),
             "capacity": self.capacity,
         }
 
@@ -206,6 +223,7 @@ class LayerKVCache:
         k, v = sd["k"].to(device), sd["v"].to(device)
         self.length = 0
         self._k = self._v = self._frame = self._token = None
+        self._last = None
         capacity = int(sd.get("capacity", 0))
         if capacity == 0 and k.shape[2] == 0:
             return
@@ -217,6 +235,11 @@ class LayerKVCache:
         self._frame[..., :n] = sd["frame_index"].to(device)
         self._token[..., :n] = sd["token_index"].to(device)
         self.length = n
+
+
+def _host_copy(t: torch.Tensor) -> torch.Tensor:
+    """A contiguous CPU copy of `t`, one copy whatever its device and strides."""
+    return t.detach().to("cpu", copy=True, memory_format=torch.contiguous_format)
 
 
 class KVCache:

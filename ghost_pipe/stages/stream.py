@@ -11,7 +11,10 @@
     snapshots/snap-00000/               the full streaming state after chunk 0 (ghost_pipe.io.snapshot)
 
 Order per chunk: arrays (temporary folder, renamed), then its Parquet parts, then the snapshot. A snapshot
-therefore implies its chunk's outputs; a kill anywhere leaves at most a chunk to recompute. Resume loads
+therefore implies its chunk's outputs; a kill anywhere leaves at most a chunk to recompute. Those writes run
+on a background thread (io/background_writer.py), in that order, while the stepping thread computes the next
+frames; each frame's outputs reach it as host copies (stages/host_frames.py: pinned buffers filled without a
+sync on CUDA), and the state a snapshot saves is copied at the chunk's end, before the next step changes it. Resume loads
 the newest valid snapshot made with the same stage key, deletes outputs of later chunks, and continues; the
 model is deterministic and the state round-trips bit-exactly, so the outputs equal an uninterrupted run's.
 A checkpoint request (`ctx.checkpoint_requested`: SIGUSR1, a scheduler's warning before a preemption or a time
@@ -23,7 +26,9 @@ from __future__ import annotations
 
 import math
 import os
+from collections import deque
 import shutil
+import threading
 import time
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -37,6 +42,7 @@ from ghost_pipe.eviction.retention import retention_record
 from ghost_pipe.eviction import new_state as eviction_state
 from ghost_pipe.eviction.signals import SignalTable, compute_frame_signals
 from ghost_pipe.io.atomic import commit_dir
+from ghost_pipe.io.background_writer import new_writer
 from ghost_pipe.model.device import resolve_device
 from ghost_pipe.io.npy_rows import NpyRowWriter
 from ghost_pipe.io.process_memory import resident_bytes
@@ -48,6 +54,7 @@ from ghost_pipe.stages.context import CheckpointStop, StageContext, StageError
 from ghost_pipe.io.run_folder import (FRAMES_TABLE, PART_DIRS, PARTS_DIR, RETENTION_DIR, SIGNALS_DIR, SNAPSHOT_DIR,
                                       STREAM_DIR, chunk_dir, chunk_name, is_temporary, part_name)
 from ghost_pipe.stages.decode import load_frame
+from ghost_pipe.stages.host_frames import HostFrame, HostFrames, StepTimer
 from ghost_pipe.stages.stream_outputs import FRAME_ARRAYS, POSE_ARRAYS, nonfinite_camera_frames
 from ghost_pipe.stages.stream_partial import (PartialChunk, discard_partials, load_partial, partial_name, save_partial,
                                               take_partial)
@@ -196,25 +203,34 @@ def _clear_after(stream_dir: Path, last_kept: int) -> None:
                 child.unlink()
 
 
-def _frame_signals(state, out, prev_pose_enc: torch.Tensor | None) -> dict:
-    """The frame's GHOST signals as a row of SIGNALS_SCHEMA: those the ghost policy stored, else computed by
-    the same function from the same outputs (a pure function of them and the previous frame's pose)."""
+def _policy_signals(state, out):
+    """The frame's signals as the ghost policy stored them (FrameSignals), or None for a policy without a
+    signal table (the writer then computes them from the host copies)."""
     table = state.signals
     if isinstance(table, SignalTable) and out.frame_index in table:
-        sig = table[out.frame_index]
-    else:
-        sig = compute_frame_signals(out, prev_pose_enc)
-    H, W = out.depth.shape
-    return {"frame_index": out.frame_index, "s_cam": sig.s_cam, "s_geo": sig.s_geo, "grid_h": H // out.patch_size,
-            "grid_w": W // out.patch_size, "s_sal": sig.s_sal.float().cpu().tolist(),
-            "conf_depth": sig.conf_depth.float().cpu().tolist(), "conf_points": sig.conf_points.float().cpu().tolist()}
+        return table[out.frame_index]
+    return None
 
 
-def _last_pose_enc(stream_dir: Path, chunk: int, device) -> torch.Tensor:
+def _signal_row(frame, prev_pose_enc: torch.Tensor | None) -> dict:
+    """A HostFrame's GHOST signals as a row of SIGNALS_SCHEMA: those the ghost policy stored, else computed by
+    the same function from the same outputs (a pure function of them and the previous frame's pose)."""
+    sig = frame.signals
+    if sig is None:
+        computed = compute_frame_signals(frame, prev_pose_enc)
+        sig = {"s_cam": computed.s_cam, "s_geo": computed.s_geo, "s_sal": computed.s_sal,
+               "conf_depth": computed.conf_depth, "conf_points": computed.conf_points}
+    H, W = frame.depth.shape
+    return {"frame_index": frame.frame_index, "s_cam": sig["s_cam"], "s_geo": sig["s_geo"],
+            "grid_h": H // frame.patch_size, "grid_w": W // frame.patch_size,
+            **{name: sig[name].float().tolist() for name in ("s_sal", "conf_depth", "conf_points")}}
+
+
+def _last_pose_enc(stream_dir: Path, chunk: int) -> torch.Tensor:
     """pose_enc of the last frame of `chunk` (stored exactly: float32), for the next frame's s_cam on resume."""
     rows = pq.read_table(stream_dir / Path(PARTS_DIR).name / part_name(chunk), columns=["frame_index", "pose_enc"])
     last = rows.sort_by("frame_index").column("pose_enc")[-1].as_py()
-    return torch.tensor(last, dtype=torch.float32, device=device)
+    return torch.tensor(last, dtype=torch.float32)
 
 
 def source_intrinsics(K: torch.Tensor, frame: dict) -> dict:
@@ -258,9 +274,12 @@ def _frame_row(out, frame: dict, chunk: int, row: int, step_ms: float, kv_bytes:
 
 
 def run_stream(ctx: StageContext, m: ModelParams, p: StreamParams, stage_key: str,
-               table_meta: dict[str, Any] | None = None, oracle_input: tuple | None = None) -> dict:
+               table_meta: dict[str, Any] | None = None, oracle_input: tuple | None = None,
+               write_queue: int = 4) -> dict:
     """Stream every decoded frame; resumes from the newest valid snapshot made with `stage_key`.
-    oracle_input: (input path, input kind, DecodeParams), read when `m.predictor` is "oracle"."""
+    oracle_input: (input path, input kind, DecodeParams), read when `m.predictor` is "oracle".
+    write_queue: tasks the background writer may hold before the stepping thread waits for it; 0 writes in
+    the stepping thread (no overlap: the outputs are the same bytes either way)."""
     if p.chunk_size < 1:
         raise StageError(f"[stream] chunk_size must be >= 1, got {p.chunk_size}")
     dtype = {"float32": np.float32, "float16": np.float16}.get(p.array_dtype)
@@ -271,7 +290,7 @@ def run_stream(ctx: StageContext, m: ModelParams, p: StreamParams, stage_key: st
     if m.threads:
         torch.set_num_threads(m.threads)
     try:
-        return _StreamRun(ctx, m, p, stage_key, frames, dtype, oracle_input).run(table_meta or {})
+        return _StreamRun(ctx, m, p, stage_key, frames, dtype, oracle_input, write_queue).run(table_meta or {})
     finally:
         torch.set_num_threads(threads)
 
@@ -287,10 +306,15 @@ def _predictor(ctx: StageContext, m: ModelParams, oracle_input: tuple | None):
 
 class _StreamRun:
     """One session of the stream stage: resume (`_resume`), then per chunk the frames through the model
-    into the chunk's arrays (`_stream_chunk`), its Parquet parts (`_write_parts`) and its snapshot."""
+    (`_stream_chunk`), with the chunk's arrays, its Parquet parts (`_write_parts`) and its snapshot written by
+    the background writer (io/background_writer.py) while the next frames compute.
+
+    Threads: the stepping thread owns the model and the state; the writer thread owns the chunk's output files
+    and rows (`_ChunkOutputs`), `prev_pose_enc` and `step_total`, which the stepping thread reads only after a
+    `drain`. Events are emitted by the stepping thread alone (`_flush_events`), in the order the writer made them."""
 
     def __init__(self, ctx: StageContext, m: ModelParams, p: StreamParams, stage_key: str, frames: list[dict],
-                 dtype, oracle_input: tuple | None) -> None:
+                 dtype, oracle_input: tuple | None, write_queue: int = 4) -> None:
         self.ctx, self.m, self.p, self.stage_key, self.frames, self.dtype = ctx, m, p, stage_key, frames, dtype
         self.n = len(frames)
         self.n_chunks = math.ceil(self.n / p.chunk_size)
@@ -301,6 +325,13 @@ class _StreamRun:
         self.prev_pose_enc: torch.Tensor | None = None
         self.partial: PartialChunk | None = None      # the first chunk's frames a partial snapshot holds
         self.step_total = 0.0
+        self.write_queue = write_queue                # tasks the writer may hold (0: write in the stepping thread)
+        self.writer = None
+        self.host: HostFrames | None = None
+        self._events: deque[tuple[str, dict]] = deque()
+        self._snapshot_queued = threading.Event()     # a state copy waits in the writer's queue
+        self._stepping_thread = threading.current_thread()
+        self._cleaning_up = False
 
     # ---- resume ------------------------------------------------------------------------------------------
     def _accept(self, meta: dict) -> str | None:
@@ -343,7 +374,7 @@ class _StreamRun:
         for sub in PART_DIRS:
             (self.stream_dir / sub).mkdir(parents=True, exist_ok=True)
         if start_chunk:
-            self.prev_pose_enc = _last_pose_enc(self.stream_dir, start_chunk - 1, self.model.device)
+            self.prev_pose_enc = _last_pose_enc(self.stream_dir, start_chunk - 1)
         if start_chunk < self.n_chunks:
             self._resume_partial(start_chunk, found[1] if found is not None else None)
         return start_chunk
@@ -364,121 +395,145 @@ class _StreamRun:
                 self.state.load_state_dict(full_state)
             return
         self.partial = partial
-        self.prev_pose_enc = torch.tensor(partial.rows[-1]["pose_enc"], dtype=torch.float32, device=self.model.device)
+        self.prev_pose_enc = torch.tensor(partial.rows[-1]["pose_enc"], dtype=torch.float32)
         self.ctx.emit("resume", from_snapshot=partial_name(c), partial=True,
                       frames_done=c * self.p.chunk_size + partial.count)
 
     # ---- one chunk -----------------------------------------------------------------------------------------
-    def _stream_chunk(self, c: int, bar, done: int) -> tuple[list[dict], list[dict]]:
-        """Frames of chunk `c` through the model; their arrays committed as stream/chunk-c/. Returns the
-        chunk's stream rows and signal rows."""
+    def _stream_chunk(self, c: int, bar, done: int) -> "_ChunkOutputs":
+        """Frames of chunk `c` through the model, each frame's writes handed to the writer; the chunk's commit
+        as stream/chunk-c/ queued after them. Returns the chunk's outputs (complete once the writer drains)."""
         ctx, state, model = self.ctx, self.state, self.model
         height, width = self.size
         chunk_frames = self.frames[c * self.p.chunk_size: (c + 1) * self.p.chunk_size]
-        k = len(chunk_frames)
-        tmp = self.stream_dir / f".{chunk_name(c)}.tmp-{os.getpid()}"
-        if tmp.exists():
-            shutil.rmtree(tmp)
-        shapes = {"depth": (height, width), "depth_conf": (height, width),
-                  "points": (height, width, 3), "points_conf": (height, width)}
-        poses = np.zeros((k, 4, 4)), np.zeros((k, 3, 3))
         partial, self.partial = (self.partial if self.partial and self.partial.chunk == c else None), None
-        start = partial.count if partial else 0
-        if partial:
-            # The partial snapshot's frames become this chunk's first rows; a kill from here on resumes from
-            # the full snapshot instead.
-            take_partial(partial, self.snap_dir, tmp)
-            poses[0][:start], poses[1][:start] = partial.cam_from_world, partial.intrinsic
-        else:
-            tmp.mkdir()
-        rows, signal_rows = (partial.rows, partial.signal_rows) if partial else ([], [])
-        # Rows appended with plain writes: a chunk never needs to fit in RAM, and a full disk is an
-        # OSError (ENOSPC) the runner reports, not the SIGBUS a memory-mapped store would raise.
-        arrays = {name: NpyRowWriter(tmp / f"{name}.npy", self.dtype, k, shape, written=start)
-                  for name, shape in shapes.items()}
+        outputs = _ChunkOutputs(self, c, chunk_frames, partial)
+        self.writer.submit(outputs.open)
         try:
-            for r in range(start, k):
+            for r in range(outputs.start, outputs.k):
                 frame = chunk_frames[r]
                 request = ctx.checkpoint_requested()
                 if request:
                     ctx.emit("checkpoint_request", stage="stream", frame=done + r, **request)
+                    self._drain()
                     if r:
-                        self._save_partial(c, tmp, arrays, rows, signal_rows, poses, done)
+                        self._save_partial(outputs, done)
                     raise CheckpointStop()     # at a chunk's start the last full snapshot holds it all
                 ctx.check_stop()
                 image = load_frame(ctx.path(frame["image_path"]))
                 if tuple(image.shape[1:]) != (height, width):
                     raise StageError(f"{frame['image_path']}: size {tuple(image.shape[1:])} != {(height, width)}")
-                t0 = time.perf_counter()
+                timer = StepTimer(model.device)
                 out = model.step(image, state)
-                if out.depth.is_cuda:
-                    torch.cuda.synchronize()
-                step_ms = (time.perf_counter() - t0) * 1000.0
-                self.step_total += step_ms / 1000.0
-                for name in FRAME_ARRAYS:
-                    arrays[name].write(getattr(out, name).detach().float().cpu().numpy())
-                row = _frame_row(out, frame, c, r, step_ms, state.kv_bytes(), _kv_tokens(state))
-                row["camera_kv_bytes"] = state.camera_cache.nbytes
-                row["kv_alloc_bytes"] = state.kv_alloc_bytes()
-                row["kv_layer_tokens"] = [layer.length for layer in state.cache.layers]
-                signal_rows.append(_frame_signals(state, out, self.prev_pose_enc))
-                self.prev_pose_enc = out.pose_enc.detach().float().clone()
-                poses[0][r] = np.asarray(row["cam_from_world"]).reshape(4, 4)
-                poses[1][r] = out.intrinsic.detach().double().cpu().numpy()
-                rows.append(row)
+                timer.stop()
+                # Host-side figures of the state after the step (lengths and byte counts: no device sync).
+                live = {"kv_bytes": state.kv_bytes(), "kv_tokens": _kv_tokens(state),
+                        "camera_kv_bytes": state.camera_cache.nbytes, "kv_alloc_bytes": state.kv_alloc_bytes(),
+                        "kv_layer_tokens": [layer.length for layer in state.cache.layers]}
+                self.writer.submit(outputs.write_frame, self.host.take(out, _policy_signals(state, out)), r, timer, live)
+                self._flush_events()
                 bar.update(1)
-                kv_mib = row["kv_bytes"] / 2**20
-                bar.set_postfix_str(f"KV {kv_mib:,.1f} MiB, {row['kv_tokens']:,} tokens", refresh=False)
-                ctx.on_progress("stream", done + r + 1, self.n, kv_mib=round(kv_mib, 2), kv_tokens=row["kv_tokens"])
-            for name in FRAME_ARRAYS:
-                arrays[name].close()
-            arrays.clear()
-            np.save(tmp / "cam_from_world.npy", poses[0])
-            np.save(tmp / "intrinsic.npy", poses[1])
-            commit_dir(tmp, self.stream_dir / chunk_name(c))
+                kv_mib = live["kv_bytes"] / 2**20
+                bar.set_postfix_str(f"KV {kv_mib:,.1f} MiB, {live['kv_tokens']:,} tokens", refresh=False)
+                ctx.on_progress("stream", done + r + 1, self.n, kv_mib=round(kv_mib, 2), kv_tokens=live["kv_tokens"])
+            self.writer.submit(outputs.commit)
         except BaseException:
-            for writer in arrays.values():
-                writer.abort()
-            shutil.rmtree(tmp, ignore_errors=True)
+            self._drain(raise_errors=False)
+            outputs.abort()
             raise
-        return rows, signal_rows
+        return outputs
 
-    def _save_partial(self, c: int, tmp: Path, arrays: dict, rows: list[dict], signal_rows: list[dict],
-                      poses: tuple[np.ndarray, np.ndarray], done: int) -> None:
+    def _save_partial(self, outputs: "_ChunkOutputs", done: int) -> None:
+        """After a drain: the chunk's finished frames and the state after them as a partial snapshot."""
         t0 = time.perf_counter()
-        for writer in arrays.values():
+        c, count = outputs.c, len(outputs.rows)
+        for writer in outputs.arrays.values():
             writer.suspend()
-        snap = save_partial(self.stream_dir, self.snap_dir, c, tmp, rows, signal_rows, poses[0], poses[1],
-                            self.state.state_dict(), {"stage_key": self.stage_key, "frames_done": done + len(rows)})
+        snap = save_partial(self.stream_dir, self.snap_dir, c, outputs.tmp, outputs.rows, outputs.signal_rows,
+                            *outputs.poses, self.state.state_dict(),
+                            {"stage_key": self.stage_key, "frames_done": done + count})
+        outputs.arrays.clear()
         frames_bytes = sum(f.stat().st_size for f in (self.stream_dir / partial_name(c)).iterdir())
-        self.ctx.emit("snapshot", snapshot=snap.name, chunk=c, partial=True, frames_done=done + len(rows),
+        self.ctx.emit("snapshot", snapshot=snap.name, chunk=c, partial=True, frames_done=done + count,
                       bytes=sum(f.stat().st_size for f in snap.iterdir()) + frames_bytes,
                       write_s=round(time.perf_counter() - t0, 4), kv_bytes=self.state.kv_bytes())
 
-    def _write_parts(self, c: int, rows: list[dict], signal_rows: list[dict], meta: dict[str, Any]) -> None:
-        """The chunk's three Parquet parts: stream rows, retention, signals."""
+    def _write_parts(self, outputs: "_ChunkOutputs", retention: dict, signals_source: str, meta: dict[str, Any],
+                     t_chunk: float, done: int) -> None:
+        """(Writer thread) the chunk's three Parquet parts: stream rows, retention, signals."""
+        c, rows = outputs.c, outputs.rows
         columns = {name: [row[name] for row in rows] for name in STREAM_SCHEMA.names}
         write_table_atomic(make_table(columns, STREAM_SCHEMA, {**meta, "chunk_index": c}),
                            self.ctx.path(PARTS_DIR, part_name(c)))
-        # A pure function of the state after the chunk: a resumed run writes the same bytes.
-        write_table_atomic(make_table(retention_record(self.state, RETENTION_BINS), RETENTION_SCHEMA,
-                                      {**meta, "chunk_index": c, "num_bins": RETENTION_BINS}),
+        write_table_atomic(make_table(retention, RETENTION_SCHEMA, {**meta, "chunk_index": c, "num_bins": RETENTION_BINS}),
                            self.ctx.path(RETENTION_DIR, part_name(c)))
-        columns = {name: [row[name] for row in signal_rows] for name in SIGNALS_SCHEMA.names}
-        source = "policy" if isinstance(self.state.signals, SignalTable) else "computed (not used by this policy)"
-        write_table_atomic(make_table(columns, SIGNALS_SCHEMA, {**meta, "chunk_index": c, "signals_source": source}),
+        columns = {name: [row[name] for row in outputs.signal_rows] for name in SIGNALS_SCHEMA.names}
+        write_table_atomic(make_table(columns, SIGNALS_SCHEMA, {**meta, "chunk_index": c, "signals_source": signals_source}),
                            self.ctx.path(SIGNALS_DIR, part_name(c)))
+        self._event("chunk_done", chunk=c, frames_done=done, frames_total=self.n,
+                    seconds=round(time.perf_counter() - t_chunk, 4), rss_mib=_mib(resident_bytes()))
 
-    def _snapshot(self, c: int, done: int, chunk_s: float) -> None:
+    def _snapshot(self, c: int, done: int, state_dict: dict, kv: dict, t_chunk: float) -> None:
+        """(Writer thread) the state after chunk `c`, taken by the stepping thread (`state_dict()` copies)."""
         t_snap = time.perf_counter()
-        snap = write_snapshot(self.snap_dir, c, self.state.state_dict(),
+        snap = write_snapshot(self.snap_dir, c, state_dict,
                               {"stage_key": self.stage_key, "chunk_index": c, "frames_done": done})
         snap_s = time.perf_counter() - t_snap
         prune_snapshots(self.snap_dir, keep=self.p.keep_snapshots)
         snap_bytes = sum(f.stat().st_size for f in snap.iterdir())
-        self.ctx.emit("snapshot", snapshot=snap.name, chunk=c, frames_done=done, bytes=snap_bytes,
-                      write_s=round(snap_s, 4), chunk_s=round(chunk_s, 4), kv_bytes=self.state.kv_bytes(),
-                      kv_alloc_bytes=self.state.kv_alloc_bytes())
+        self._snapshot_queued.clear()
+        self._event("snapshot", snapshot=snap.name, chunk=c, frames_done=done, bytes=snap_bytes,
+                    write_s=round(snap_s, 4), chunk_s=round(t_snap - t_chunk, 4), **kv)
+
+    def _end_chunk(self, outputs: "_ChunkOutputs", meta: dict[str, Any], t_chunk: float, done: int) -> None:
+        """Queue the chunk's parts and snapshot behind its commit. What depends on the state (the retention
+        record, the state itself) is taken now, before the next step changes it."""
+        retention = retention_record(self.state, RETENTION_BINS)
+        source = "policy" if isinstance(self.state.signals, SignalTable) else "computed (not used by this policy)"
+        self.writer.submit(self._write_parts, outputs, retention, source, meta, t_chunk, done)
+        kv = {"kv_bytes": self.state.kv_bytes(), "kv_alloc_bytes": self.state.kv_alloc_bytes()}
+        if self._snapshot_queued.is_set():
+            self._drain()       # one state copy in flight at most (short chunks could queue several)
+        self._snapshot_queued.set()
+        self.writer.submit(self._snapshot, outputs.c, done, self.state.state_dict(), kv, t_chunk)
+
+    # ---- events and the writer -------------------------------------------------------------------------------
+    def _event(self, event: str, **fields: Any) -> None:
+        """An event of a writer task: emitted by the stepping thread (ctx.emit talks to the runner over one
+        pipe, which two threads must not share), and the task waits until it is. Events keep their meaning
+        for whoever reads them, or kills the run at one (GHOST_PIPE_FAULT): `chunk_done` is written before its
+        snapshot is."""
+        if threading.current_thread() is self._stepping_thread:
+            self.ctx.emit(event, **fields)
+            return
+        emitted = threading.Event()
+        self._events.append((event, fields, emitted))
+        emitted.wait()
+
+    def _flush_events(self) -> None:
+        """(Stepping thread) emit the events writer tasks handed over: between steps, and while it waits for
+        the writer. After a failure (`cleaning_up`), errors of the emit are dropped so the writer can finish."""
+        while self._events:
+            event, fields, emitted = self._events.popleft()
+            try:
+                self.ctx.emit(event, **fields)
+            except BaseException:
+                if not self._cleaning_up:
+                    raise
+            finally:
+                emitted.set()
+
+    def _drain(self, raise_errors: bool = True) -> None:
+        """Wait for the writer's queued tasks (emitting their events meanwhile)."""
+        if not raise_errors:
+            self._cleaning_up = True
+        try:
+            self.writer.drain()
+        except BaseException:
+            if raise_errors:
+                raise
+        finally:
+            self._flush_events()
 
     # ---- the session -----------------------------------------------------------------------------------------
     def run(self, table_meta: dict[str, Any]) -> dict:
@@ -494,17 +549,18 @@ class _StreamRun:
         carried = self.partial.count if self.partial else 0     # frames an earlier session did in this chunk
         session_start = time.perf_counter()
         bar = ctx.progress(total=n, desc="stream", initial=done + carried)
+        self.writer = new_writer(self.write_queue, name="stream-writer", on_wait=self._flush_events)
+        self.host = HostFrames(self.model.device, slots=self.write_queue + 2, check=self._writer_check)
         try:
             for c in range(start_chunk, self.n_chunks):
                 t_chunk = time.perf_counter()
-                rows, signal_rows = self._stream_chunk(c, bar, done)
-                done += len(rows)
-                self._write_parts(c, rows, signal_rows, meta)
-                chunk_s = time.perf_counter() - t_chunk
-                ctx.emit("chunk_done", chunk=c, frames_done=done, frames_total=n, seconds=round(chunk_s, 4),
-                         rss_mib=_mib(resident_bytes()))
-                self._snapshot(c, done, chunk_s)
+                outputs = self._stream_chunk(c, bar, done)
+                done += outputs.k
+                self._end_chunk(outputs, meta, t_chunk, done)
+            self._drain()
         finally:
+            self._drain(raise_errors=False)
+            self.writer.close()
             bar.close()
         session_frames = done - start_chunk * p.chunk_size - carried
         elapsed = time.perf_counter() - session_start
@@ -521,3 +577,76 @@ class _StreamRun:
                 "model_fps": round(session_frames / self.step_total, 3) if self.step_total > 0 else None,
                 "kv_bytes_final": self.state.kv_bytes(), "device": device,
                 "height": self.size[0], "width": self.size[1]}
+
+    def _writer_check(self) -> None:
+        """(Stepping thread, waiting for a host slot) emit handed-over events; raise the writer's error."""
+        self._flush_events()
+        if self.writer.failed:
+            self.writer.drain()
+
+
+class _ChunkOutputs:
+    """Chunk `c`'s outputs as the writer thread makes them: its temporary folder and map files, its poses,
+    stream rows and signal rows. Every method but `abort` runs on the writer thread."""
+
+    def __init__(self, run: _StreamRun, c: int, frames: list[dict], partial: PartialChunk | None) -> None:
+        self.run, self.c, self.frames, self.partial = run, c, frames, partial
+        self.k = len(frames)
+        self.start = partial.count if partial else 0
+        self.tmp = run.stream_dir / f".{chunk_name(c)}.tmp-{os.getpid()}"
+        self.poses = np.zeros((self.k, 4, 4)), np.zeros((self.k, 3, 3))
+        self.rows: list[dict] = list(partial.rows) if partial else []
+        self.signal_rows: list[dict] = list(partial.signal_rows) if partial else []
+        self.arrays: dict[str, NpyRowWriter] = {}
+
+    def open(self) -> None:
+        if self.tmp.exists():
+            shutil.rmtree(self.tmp)
+        if self.partial:
+            # The partial snapshot's frames become this chunk's first rows; a kill from here on resumes from
+            # the full snapshot instead.
+            take_partial(self.partial, self.run.snap_dir, self.tmp)
+            self.poses[0][:self.start], self.poses[1][:self.start] = self.partial.cam_from_world, self.partial.intrinsic
+        else:
+            self.tmp.mkdir()
+        height, width = self.run.size
+        shapes = {"depth": (height, width), "depth_conf": (height, width),
+                  "points": (height, width, 3), "points_conf": (height, width)}
+        # Rows appended with plain writes: a chunk never needs to fit in RAM, and a full disk is an
+        # OSError (ENOSPC) the runner reports, not the SIGBUS a memory-mapped store would raise.
+        self.arrays = {name: NpyRowWriter(self.tmp / f"{name}.npy", self.run.dtype, self.k, shape, written=self.start)
+                       for name, shape in shapes.items()}
+
+    def write_frame(self, host: HostFrame, r: int, timer: StepTimer, live: dict) -> None:
+        run = self.run
+        try:
+            host.ready()
+            step_ms = timer.milliseconds()
+            run.step_total += step_ms / 1000.0
+            for name in FRAME_ARRAYS:
+                self.arrays[name].write(getattr(host, name).float().numpy())
+            row = _frame_row(host, self.frames[r], self.c, r, step_ms, live["kv_bytes"], live["kv_tokens"])
+            row.update(camera_kv_bytes=live["camera_kv_bytes"], kv_alloc_bytes=live["kv_alloc_bytes"],
+                       kv_layer_tokens=live["kv_layer_tokens"])
+            self.signal_rows.append(_signal_row(host, run.prev_pose_enc))
+            run.prev_pose_enc = host.pose_enc.float().clone()
+            self.poses[0][r] = np.asarray(row["cam_from_world"]).reshape(4, 4)
+            self.poses[1][r] = host.intrinsic.double().numpy()
+            self.rows.append(row)
+        finally:
+            run.host.give_back(host)
+
+    def commit(self) -> None:
+        for name in FRAME_ARRAYS:
+            self.arrays[name].close()
+        self.arrays.clear()
+        np.save(self.tmp / "cam_from_world.npy", self.poses[0])
+        np.save(self.tmp / "intrinsic.npy", self.poses[1])
+        commit_dir(self.tmp, self.run.stream_dir / chunk_name(self.c))
+
+    def abort(self) -> None:
+        """(Stepping thread, after a drain) close the map files and delete the unfinished chunk's folder."""
+        for writer in self.arrays.values():
+            writer.abort()
+        self.arrays.clear()
+        shutil.rmtree(self.tmp, ignore_errors=True)

@@ -20,11 +20,15 @@ class RotaryTables:
     inside each half, frequency f_i = freq^(-2i/(D/2)) for i < D/4, duplicated as [a, a] (rotate-half style).
     """
 
-    def __init__(self, positions: torch.Tensor, head_dim: int, freq: float, dtype: torch.dtype) -> None:
+    def __init__(self, positions: torch.Tensor, head_dim: int, freq: float, dtype: torch.dtype,
+                 max_pos: int | None = None) -> None:
+        """max_pos: positions.max() + 1 when the caller knows it (patch_positions: max(grid_h, grid_w) + 1);
+        reading it from the tensor would stop the host at every step on CUDA."""
         half = head_dim // 2
         exponents = torch.arange(0, half, 2, device=positions.device).float() / half
         inv_freq = 1.0 / (freq ** exponents)
-        max_pos = int(positions.max()) + 1
+        if max_pos is None:
+            max_pos = int(positions.max()) + 1
         angles = torch.outer(torch.arange(max_pos, device=positions.device, dtype=inv_freq.dtype), inv_freq)
         angles = angles.to(dtype)
         angles = torch.cat([angles, angles], dim=-1)

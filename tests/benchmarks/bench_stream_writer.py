@@ -1,0 +1,100 @@
+"""The stream stage with its writes on the background thread against writes in the stepping thread.
+
+    .venv/bin/python tests/benchmarks/bench_stream_writer.py --preset tiny --width 518 --frames 96 --chunk 16
+    .venv/bin/python tests/benchmarks/bench_stream_writer.py --preset small --width 518 --frames 48 --chunk 16
+
+The nine example photographs are cycled into N frames and decoded once; then the real stream stage
+(`run_stream`) runs on copies of that run folder, alternating write_queue=0 (every write in the stepping
+thread, as before the writer existed) and write_queue=4 (the default), `--repeats` times each. Per run: the
+session's wall time (model loading excluded), the model steps' own time, and what is left (loads, writes,
+Parquet, snapshots, waits). The outputs of every run are compared with the first run's: the writer changes
+timing, never bytes. Figures go into tests/benchmarks/README.md.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import platform
+import shutil
+import statistics
+import tempfile
+from pathlib import Path
+
+import numpy as np
+import torch
+
+from ghost_pipe.io.run_folder import manifest_file
+from ghost_pipe.jobs.runner import Runner
+from ghost_pipe.jobs.spec import parse
+from ghost_pipe.stages.context import StageContext
+from ghost_pipe.stages.stream import run_stream
+
+EXAMPLES = Path(__file__).resolve().parents[1] / "data" / "example_building"
+
+
+def _same_arrays(a: Path, b: Path) -> bool:
+    files = sorted(p.relative_to(a) for p in (a / "stream").rglob("*.npy"))
+    return bool(files) and all(np.array_equal(np.load(a / f), np.load(b / f)) for f in files)
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--preset", default="tiny")
+    ap.add_argument("--width", type=int, default=518)
+    ap.add_argument("--frames", type=int, default=96)
+    ap.add_argument("--chunk", type=int, default=16)
+    ap.add_argument("--policy", default="full")
+    ap.add_argument("--budget", type=int, default=0)
+    ap.add_argument("--threads", type=int, default=1)
+    ap.add_argument("--repeats", type=int, default=2)
+    args = ap.parse_args()
+    work = Path(tempfile.mkdtemp(prefix="bench_stream_writer_"))
+    try:
+        images = work / "images"
+        images.mkdir()
+        sources = sorted(EXAMPLES.glob("*.jpg"))
+        for i in range(args.frames):
+            shutil.copyfile(sources[i % len(sources)], images / f"{i:05d}.jpg")
+        spec = parse({"job": {"name": "bench"}, "input": {"path": str(images), "kind": "images"},
+                      "decode": {"width": args.width},
+                      "model": {"preset": args.preset, "device": "cpu", "threads": args.threads},
+                      "stream": {"chunk_size": args.chunk, "policy": args.policy, "budget": args.budget}},
+                     "<bench>", work)
+        decoded = work / "decoded"
+        Runner(decoded, spec, show_progress=False, until="stream").run()
+        key = json.loads((decoded / manifest_file("stream")).read_text())["key"]
+        for sub in ("stream", "snapshots"):
+            shutil.rmtree(decoded / sub, ignore_errors=True)
+        results: dict[int, list[dict]] = {0: [], 4: []}
+        first: Path | None = None
+        for rep in range(args.repeats):
+            for depth in (0, 4):
+                run = work / f"run-{rep}-{depth}"
+                shutil.copytree(decoded, run)
+                s = run_stream(StageContext(run, show_progress=False), spec.params("model"), spec.params("stream"),
+                               key, write_queue=depth)
+                wall = s["frames"] / s["session_fps"]
+                steps = s["frames"] / s["model_fps"]
+                results[depth].append({"wall": wall, "steps": steps})
+                if first is None:
+                    first = run
+                else:
+                    assert _same_arrays(first, run), f"outputs of {run.name} differ from {first.name}"
+                    shutil.rmtree(run)
+        print(f"# {args.preset} {args.width} px, {args.frames} frames, chunks of {args.chunk}, policy {args.policy}"
+              f"{f' budget {args.budget}' if args.budget else ''}; torch {torch.__version__}, {args.threads} torch "
+              f"thread(s), {platform.processor() or platform.machine()}, {args.repeats} runs each, alternating")
+        print(f"{'writes':<22} {'session s':>10} {'steps s':>8} {'rest s':>7} {'rest share':>10} {'frames/s':>9}")
+        for depth, label in ((0, "in the stepping thread"), (4, "background (queue 4)")):
+            wall = statistics.median(r["wall"] for r in results[depth])
+            steps = statistics.median(r["steps"] for r in results[depth])
+            print(f"{label:<22} {wall:>10.2f} {steps:>8.2f} {wall - steps:>7.2f} {(wall - steps) / wall:>10.1%} "
+                  f"{args.frames / wall:>9.2f}")
+        print("outputs identical in every run")
+    finally:
+        shutil.rmtree(work, ignore_errors=True)
+
+
+if __name__ == "__main__":
+    main()
