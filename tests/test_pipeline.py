@@ -222,3 +222,22 @@ def test_manifests_record_each_stage_registry_sections_and_outputs(run):
         for rel in manifest["outputs"]:
             assert (run_dir / rel).is_file()
             assert any(rel == out or rel.startswith(out + "/") for out in stage.checked_outputs), rel
+
+
+def test_stages_after_the_model_report_their_throughput(run):
+    """fuse, mesh and evaluate put their rates in their summaries (manifest and stage_done); each rate times
+    its seconds gives back the count the stage reports elsewhere, and the seconds fit in the stage's own."""
+    run_dir, _ = run
+    manifests = {s: json.loads((run_dir / "manifests" / f"{s}.json").read_text()) for s in ("fuse", "mesh", "evaluate")}
+    counts = {"fuse": ("points", manifests["fuse"]["summary"]["points_in"]),
+              "mesh": ("frames", manifests["mesh"]["summary"]["frames_integrated"]),
+              "evaluate": ("frames", manifests["evaluate"]["summary"]["frames_evaluated"])}
+    for stage, (unit, count) in counts.items():
+        rate = manifests[stage]["summary"]["throughput"]
+        assert count > 0 and 0 < rate["seconds"] <= manifests[stage]["seconds"], stage
+        # Rates are rounded to 0.1 and seconds to 1 ms: the tolerance is what those roundings can move.
+        slack = rate[f"{unit}_per_s"] * 0.0006 + 0.1 * rate["seconds"]
+        assert rate[f"{unit}_per_s"] * rate["seconds"] == pytest.approx(count, rel=0.01, abs=slack), stage
+    fuse = manifests["fuse"]["summary"]["throughput"]
+    assert fuse["frames_per_s"] * fuse["seconds"] == pytest.approx(FRAMES, rel=0.01, abs=fuse["frames_per_s"] * 0.0006 + 0.1)
+    assert "throughput" not in json.loads((run_dir / "metrics.json").read_text())

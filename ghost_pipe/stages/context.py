@@ -60,3 +60,11 @@ class StageContext:
 
     def path(self, *parts: str) -> Path:
         return self.run_dir.joinpath(*parts)
+
+
+def throughput(started: float, **counts: int) -> dict[str, float]:
+    """A stage's rates for its summary (the manifest, stage_done): {"seconds", "<name>_per_s", ...} from its
+    `time.perf_counter()` start and the counts it processed, e.g. throughput(t0, frames=240, points=1.2e6)."""
+    import time
+    seconds = max(time.perf_counter() - started, 1e-9)
+    return {"seconds": round(seconds, 3), **{f"{name}_per_s": round(n / seconds, 1) for name, n in counts.items()}}

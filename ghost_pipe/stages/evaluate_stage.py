@@ -15,6 +15,7 @@ the colour (nearest neighbour), with the intrinsics adjusted to match.
 from __future__ import annotations
 
 import math
+import time
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -26,7 +27,7 @@ import torch
 from ghost_pipe.datasets.frame import DatasetError, Frame, IndexedFrameSource
 from ghost_pipe.io.atomic import write_json_atomic
 from ghost_pipe.model.preprocess import target_size
-from ghost_pipe.stages.context import StageContext, StageError
+from ghost_pipe.stages.context import StageContext, StageError, throughput
 from ghost_pipe.io.run_folder import FRAMES_TABLE, METRICS_JSON
 from ghost_pipe.stages.decode import GT_KINDS, DecodeParams, open_source
 from ghost_pipe.stages.stream_outputs import ROW_COLUMNS, arrays_for, iter_frames, read_stream_table
@@ -153,6 +154,7 @@ def run_evaluate(ctx: StageContext, input_path: str | Path, kind: str, decode: D
     from ghost_pipe.stages.metrics import (align_long3d, align_reconstruction, chamfer_long3d, depth_metrics,
                                            gt_point_maps, reconstruction_metrics)
     p.validate()
+    started = time.perf_counter()
     frames_meta = pq.read_schema(ctx.path(FRAMES_TABLE)).metadata or {}
     kind = source_kind or frames_meta.get(b"source_kind", kind.encode()).decode()
     if not wants_evaluation(p, kind):
@@ -210,7 +212,8 @@ def run_evaluate(ctx: StageContext, input_path: str | Path, kind: str, decode: D
     except ValueError as exc:
         raise StageError(f"evaluation failed: {exc}") from None
     write_json_atomic(ctx.path(METRICS_JSON), metrics)
-    return metrics
+    # Beside the metrics, not in metrics.json: a file of the run's results stays the same bytes run to run.
+    return {**metrics, "throughput": throughput(started, frames=len(rows))}
 
 
 def _long3d(ctx, source, rows, p, align_long3d, reconstruction_metrics, chamfer_long3d) -> dict:

@@ -10,11 +10,13 @@ write byte-identical files.
 
 from __future__ import annotations
 
+import time
 from dataclasses import dataclass
+
 import numpy as np
 
 from ghost_pipe.io.ply import write_point_cloud
-from ghost_pipe.stages.context import StageContext, StageError
+from ghost_pipe.stages.context import StageContext, StageError, throughput
 from ghost_pipe.io.run_folder import FUSED_PLY
 from ghost_pipe.stages.decode import load_rgb
 from ghost_pipe.stages.stream_outputs import arrays_for, iter_frames, read_stream_table, scene_scale
@@ -114,6 +116,7 @@ class VoxelAccumulator:
 
 def run_fuse(ctx: StageContext, p: FuseParams) -> dict:
     p.validate()
+    started = time.perf_counter()
     table = read_stream_table(ctx.run_dir)
     scale = scene_scale(table)
     voxel = p.voxel_size or p.voxel_fraction * scale
@@ -183,4 +186,5 @@ def run_fuse(ctx: StageContext, p: FuseParams) -> dict:
                                 "world_frame camera of frame 0 (OpenCV axes)", f"voxel_size {voxel_now[0]!r}"])
     return {"points": int(len(acc)), "points_in": int(seen), "points_kept": int(kept), "points_outside_grid": outside,
             "voxel_size": voxel_now[0], "voxel_size_requested": voxel, "scene_scale": scale,
-            "conf_threshold_median": float(np.median(thresholds)) if thresholds else None}
+            "conf_threshold_median": float(np.median(thresholds)) if thresholds else None,
+            "throughput": throughput(started, frames=n, points=seen)}

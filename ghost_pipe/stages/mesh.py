@@ -12,13 +12,14 @@ Open3D's multi-threaded extraction returns vertices in a varying order; the mesh
 
 from __future__ import annotations
 
+import time
 from collections.abc import Iterable
 from dataclasses import dataclass
 
 import numpy as np
 
 from ghost_pipe.io.ply import write_mesh
-from ghost_pipe.stages.context import StageContext, StageError
+from ghost_pipe.stages.context import StageContext, StageError, throughput
 from ghost_pipe.stages.decode import load_rgb
 from ghost_pipe.io.run_folder import FUSED_PLY, MESH_PLY
 from ghost_pipe.stages.fuse import FuseParams, frame_mask
@@ -251,6 +252,7 @@ def run_mesh(ctx: StageContext, p: MeshParams) -> dict:
     if p.method == "none":
         ctx.path(MESH_PLY).unlink(missing_ok=True)
         return {"method": "none"}
+    started = time.perf_counter()
     scale = scene_scale(read_stream_table(ctx.run_dir, ["depth_median"]))
     if p.method == "tsdf":
         vertices, colors, faces, normals, info = _tsdf(ctx, p, scale)
@@ -262,4 +264,6 @@ def run_mesh(ctx: StageContext, p: MeshParams) -> dict:
     write_mesh(ctx.path(MESH_PLY), v, _to_u8(c), f, normals=n,
                comments=["ghost-pipe mesh", f"method {p.method}", "scale_units normalized",
                          "world_frame camera of frame 0 (OpenCV axes)"])
-    return {"method": p.method, "vertices": int(len(v)), "faces": int(len(f)), "scene_scale": scale, **info}
+    counts = {"frames": info["frames_integrated"]} if p.method == "tsdf" else {"points": info["input_points"]}
+    return {"method": p.method, "vertices": int(len(v)), "faces": int(len(f)), "scene_scale": scale, **info,
+            "throughput": throughput(started, **counts)}
