@@ -9,6 +9,8 @@ finished outputs, and the caching allocator may reuse the outputs' device memory
 them. No `.cpu()`, `.item()` or `float()` on the device outputs is left in the stream loop: those would each
 wait for the step to finish.
 
+The input frame goes the other way the same way (`upload`: pinned, non-blocking).
+
 Slots are few (`slots`) and come back when the writer is done with them: `take` blocks while all are out,
 which bounds the frames in flight (host memory) as the writer's queue bounds its tasks.
 """
@@ -114,6 +116,14 @@ class HostFrames:
         if sig is not None:
             sig = {**{k: sig[k] for k in ("s_cam", "s_geo")}, **{n: host.pop(f"sig.{n}") for n in SIGNALS}}
         return HostFrame(slot, out.frame_index, out.patch_size, host, sig, ready=event.synchronize)
+
+    def upload(self, image: torch.Tensor) -> torch.Tensor:
+        """The next input frame on the device. On CUDA through page-locked memory without blocking: a copy
+        from pageable memory would make the host wait until the stream had finished every queued kernel,
+        the previous step's included. (PyTorch's pinned-memory cache keeps the source until the copy ran.)"""
+        if not self.cuda:
+            return image
+        return image.pin_memory().to(self.device, non_blocking=True)
 
     def give_back(self, frame: HostFrame) -> None:
         self._free.put(frame.slot)

@@ -423,6 +423,7 @@ class _StreamRun:
                 image = load_frame(ctx.path(frame["image_path"]))
                 if tuple(image.shape[1:]) != (height, width):
                     raise StageError(f"{frame['image_path']}: size {tuple(image.shape[1:])} != {(height, width)}")
+                image = self.host.upload(image)
                 timer = StepTimer(model.device)
                 out = model.step(image, state)
                 timer.stop()

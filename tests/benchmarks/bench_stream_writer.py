@@ -9,22 +9,27 @@ thread, as before the writer existed) and write_queue=4 (the default), `--repeat
 session's wall time (model loading excluded), the model steps' own time, and what is left (loads, writes,
 Parquet, snapshots, waits). The outputs of every run are compared with the first run's: the writer changes
 timing, never bytes. Figures go into tests/benchmarks/README.md.
+
+On a GPU (`--device cuda`) each run also counts the host syncs inside the stream loop
+(`torch.cuda.set_sync_debug_mode("warn")`) and prints where the most frequent ones come from: with the full
+cache there should be none per frame outside the ones a policy needs for its choice.
 """
 
 from __future__ import annotations
 
 import argparse
-import json
 import platform
 import shutil
 import statistics
 import tempfile
+import traceback
+import warnings
+from collections import Counter
 from pathlib import Path
 
 import numpy as np
 import torch
 
-from ghost_pipe.io.run_folder import manifest_file
 from ghost_pipe.jobs.runner import Runner
 from ghost_pipe.jobs.spec import parse
 from ghost_pipe.stages.context import StageContext
@@ -38,6 +43,33 @@ def _same_arrays(a: Path, b: Path) -> bool:
     return bool(files) and all(np.array_equal(np.load(a / f), np.load(b / f)) for f in files)
 
 
+class _SyncCounter:
+    """Counts CUDA host syncs (sync debug mode "warn") by the innermost ghost_pipe line that made them."""
+
+    def __init__(self, enabled: bool) -> None:
+        self.enabled = enabled
+        self.sites: Counter = Counter()
+
+    def __enter__(self) -> "_SyncCounter":
+        if self.enabled:
+            self._catch = warnings.catch_warnings()
+            self._catch.__enter__()
+            warnings.simplefilter("always")
+            warnings.showwarning = self._record
+            torch.cuda.set_sync_debug_mode("warn")
+        return self
+
+    def _record(self, message, category, filename, lineno, file=None, line=None) -> None:
+        frames = [f for f in traceback.extract_stack() if "ghost_pipe" in f.filename]
+        site = f"{Path(frames[-1].filename).name}:{frames[-1].lineno}" if frames else f"{Path(filename).name}:{lineno}"
+        self.sites[site] += 1
+
+    def __exit__(self, *exc) -> None:
+        if self.enabled:
+            torch.cuda.set_sync_debug_mode("default")
+            self._catch.__exit__(*exc)
+
+
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--preset", default="tiny")
@@ -48,6 +80,7 @@ def main() -> None:
     ap.add_argument("--budget", type=int, default=0)
     ap.add_argument("--threads", type=int, default=1)
     ap.add_argument("--repeats", type=int, default=2)
+    ap.add_argument("--device", default="cpu")
     args = ap.parse_args()
     work = Path(tempfile.mkdtemp(prefix="bench_stream_writer_"))
     try:
@@ -58,22 +91,25 @@ def main() -> None:
             shutil.copyfile(sources[i % len(sources)], images / f"{i:05d}.jpg")
         spec = parse({"job": {"name": "bench"}, "input": {"path": str(images), "kind": "images"},
                       "decode": {"width": args.width},
-                      "model": {"preset": args.preset, "device": "cpu", "threads": args.threads},
+                      "model": {"preset": args.preset, "device": args.device, "threads": args.threads},
                       "stream": {"chunk_size": args.chunk, "policy": args.policy, "budget": args.budget}},
                      "<bench>", work)
         decoded = work / "decoded"
-        Runner(decoded, spec, show_progress=False, until="stream").run()
-        key = json.loads((decoded / manifest_file("stream")).read_text())["key"]
-        for sub in ("stream", "snapshots"):
-            shutil.rmtree(decoded / sub, ignore_errors=True)
+        runner = Runner(decoded, spec, show_progress=False, until="decode")
+        runner.run()
+        key = runner.stage_keys()["stream"]
         results: dict[int, list[dict]] = {0: [], 4: []}
         first: Path | None = None
         for rep in range(args.repeats):
             for depth in (0, 4):
                 run = work / f"run-{rep}-{depth}"
                 shutil.copytree(decoded, run)
-                s = run_stream(StageContext(run, show_progress=False), spec.params("model"), spec.params("stream"),
-                               key, write_queue=depth)
+                with _SyncCounter(args.device == "cuda") as syncs:
+                    s = run_stream(StageContext(run, show_progress=False), spec.params("model"),
+                                   spec.params("stream"), key, write_queue=depth)
+                if syncs.enabled:
+                    print(f"write_queue={depth}: {sum(syncs.sites.values())} host syncs in {s['frames']} frames; "
+                          f"most frequent: {syncs.sites.most_common(5)}")
                 wall = s["frames"] / s["session_fps"]
                 steps = s["frames"] / s["model_fps"]
                 results[depth].append({"wall": wall, "steps": steps})
