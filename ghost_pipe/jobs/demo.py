@@ -51,7 +51,12 @@ def demo_job(out: Path, frames: int, checkpoint: Path | None, video: Path | None
         "job": {"name": "demo", "description": "ghost-pipe demo"},
         "input": ({"path": str(video), "kind": "video"} if video else {"path": str(scene_dir / "seq-01"), "kind": "7scenes"}),
         "decode": {"width": width, "max_frames": frames},
-        "model": {"preset": preset, "checkpoint": str(checkpoint) if checkpoint else "", "seed": 0},
+        # One torch thread for the small built-in model: its ops are too small for a second thread to pay for
+        # OpenMP's wake-ups (the CLI's OMP_WAIT_POLICY=PASSIVE), and the free core takes the stream's writes.
+        # Measured on 2 cores: 7.45 model frames/s against 5.26 with two threads, the same metrics
+        # (tests/benchmarks/README.md). The full-size model's large matmuls do use every core.
+        "model": {"preset": preset, "checkpoint": str(checkpoint) if checkpoint else "", "seed": 0,
+                  **({} if checkpoint else {"threads": 1})},
         "stream": {"policy": "ghost", "budget": budget, "allocation": "uniform", "chunk_size": 64},
         # Coarser voxels than the default keep the demo's cloud (and its evaluation) quick on a CPU.
         "fuse": {"voxel_fraction": 1 / 96},

@@ -275,11 +275,11 @@ def _frame_row(out, frame: dict, chunk: int, row: int, step_ms: float, kv_bytes:
 
 def run_stream(ctx: StageContext, m: ModelParams, p: StreamParams, stage_key: str,
                table_meta: dict[str, Any] | None = None, oracle_input: tuple | None = None,
-               write_queue: int = 4) -> dict:
+               write_queue: int | None = None) -> dict:
     """Stream every decoded frame; resumes from the newest valid snapshot made with `stage_key`.
     oracle_input: (input path, input kind, DecodeParams), read when `m.predictor` is "oracle".
     write_queue: tasks the background writer may hold before the stepping thread waits for it; 0 writes in
-    the stepping thread (no overlap: the outputs are the same bytes either way)."""
+    the stepping thread (no overlap: the outputs are the same bytes either way); None: `default_write_queue`."""
     if p.chunk_size < 1:
         raise StageError(f"[stream] chunk_size must be >= 1, got {p.chunk_size}")
     dtype = {"float32": np.float32, "float16": np.float16}.get(p.array_dtype)
@@ -290,9 +290,22 @@ def run_stream(ctx: StageContext, m: ModelParams, p: StreamParams, stage_key: st
     if m.threads:
         torch.set_num_threads(m.threads)
     try:
-        return _StreamRun(ctx, m, p, stage_key, frames, dtype, oracle_input, write_queue).run(table_meta or {})
+        run = _StreamRun(ctx, m, p, stage_key, frames, dtype, oracle_input,
+                         default_write_queue if write_queue is None else (lambda device: write_queue))
+        return run.run(table_meta or {})
     finally:
         torch.set_num_threads(threads)
+
+
+def default_write_queue(device) -> int:
+    """4 (writes on the background thread) unless the steps run on the CPU with a torch thread on every core
+    the process may use: then 0. Measured (tests/benchmarks/README.md, bench_stream_writer.py): with a core
+    left free the writer takes 5 % off the stream, with none its thread slows torch's threads by more than it
+    saves."""
+    if torch.device(device).type != "cpu":
+        return 4
+    cores = len(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else (os.cpu_count() or 1)
+    return 4 if torch.get_num_threads() < cores else 0
 
 
 def _predictor(ctx: StageContext, m: ModelParams, oracle_input: tuple | None):
@@ -314,7 +327,7 @@ class _StreamRun:
     `drain`. Events are emitted by the stepping thread alone (`_flush_events`), in the order the writer made them."""
 
     def __init__(self, ctx: StageContext, m: ModelParams, p: StreamParams, stage_key: str, frames: list[dict],
-                 dtype, oracle_input: tuple | None, write_queue: int = 4) -> None:
+                 dtype, oracle_input: tuple | None, write_queue=None) -> None:
         self.ctx, self.m, self.p, self.stage_key, self.frames, self.dtype = ctx, m, p, stage_key, frames, dtype
         self.n = len(frames)
         self.n_chunks = math.ceil(self.n / p.chunk_size)
@@ -325,7 +338,8 @@ class _StreamRun:
         self.prev_pose_enc: torch.Tensor | None = None
         self.partial: PartialChunk | None = None      # the first chunk's frames a partial snapshot holds
         self.step_total = 0.0
-        self.write_queue = write_queue                # tasks the writer may hold (0: write in the stepping thread)
+        # Tasks the writer may hold (0: write in the stepping thread), chosen for the model's device.
+        self.write_queue = (write_queue or default_write_queue)(self.model.device)
         self.writer = None
         self.host: HostFrames | None = None
         self._events: deque[tuple[str, dict]] = deque()
@@ -576,6 +590,7 @@ class _StreamRun:
                 "frames_this_session": session_frames,
                 "session_fps": round(session_frames / elapsed, 3) if elapsed > 0 and session_frames else None,
                 "model_fps": round(session_frames / self.step_total, 3) if self.step_total > 0 else None,
+                "write_queue": self.write_queue,
                 "kv_bytes_final": self.state.kv_bytes(), "device": device,
                 "height": self.size[0], "width": self.size[1]}
 

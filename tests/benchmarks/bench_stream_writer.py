@@ -78,7 +78,8 @@ def main() -> None:
     ap.add_argument("--chunk", type=int, default=16)
     ap.add_argument("--policy", default="full")
     ap.add_argument("--budget", type=int, default=0)
-    ap.add_argument("--threads", type=int, default=1)
+    ap.add_argument("--allocation", default="")
+    ap.add_argument("--threads", type=int, default=1, help="torch threads (0: torch's default)")
     ap.add_argument("--repeats", type=int, default=2)
     ap.add_argument("--device", default="cpu")
     args = ap.parse_args()
@@ -92,7 +93,8 @@ def main() -> None:
         spec = parse({"job": {"name": "bench"}, "input": {"path": str(images), "kind": "images"},
                       "decode": {"width": args.width},
                       "model": {"preset": args.preset, "device": args.device, "threads": args.threads},
-                      "stream": {"chunk_size": args.chunk, "policy": args.policy, "budget": args.budget}},
+                      "stream": {"chunk_size": args.chunk, "policy": args.policy, "budget": args.budget,
+                                 **({"allocation": args.allocation} if args.allocation else {})}},
                      "<bench>", work)
         decoded = work / "decoded"
         runner = Runner(decoded, spec, show_progress=False, until="decode")
@@ -119,7 +121,7 @@ def main() -> None:
                     assert _same_arrays(first, run), f"outputs of {run.name} differ from {first.name}"
                     shutil.rmtree(run)
         print(f"# {args.preset} {args.width} px, {args.frames} frames, chunks of {args.chunk}, policy {args.policy}"
-              f"{f' budget {args.budget}' if args.budget else ''}; torch {torch.__version__}, {args.threads} torch "
+              f"{f' budget {args.budget}' if args.budget else ''}; torch {torch.__version__}, {args.threads or torch.get_num_threads()} torch "
               f"thread(s), {platform.processor() or platform.machine()}, {args.repeats} runs each, alternating")
         print(f"{'writes':<22} {'session s':>10} {'steps s':>8} {'rest s':>7} {'rest share':>10} {'frames/s':>9}")
         for depth, label in ((0, "in the stepping thread"), (4, "background (queue 4)")):
