@@ -8,9 +8,10 @@ leaves at most the unfinished chunks to recompute.
 
 Bounded: `submit` blocks while `depth` tasks wait, so a slow disk slows the stream down instead of piling
 frames up in memory. While it blocks (in `submit` or `drain`) it calls `on_wait` every 50 ms: the stream stage
-emits there the events its tasks hand over (a task may wait for its event to be written before it goes on). The first error stops the thread's work (later tasks are dropped, since they would
-write on top of a failed write) and is raised, the same exception object, in the submitting thread at its next
-`submit` or `drain`: an ENOSPC is reported as it would be without the thread.
+emits there the events its tasks hand over (a task may wait for its event to be written before it goes on).
+The first error stops the thread's work (later tasks are dropped, since they would write on top of a failed
+write) and is raised, the same exception object, in the submitting thread at its next `submit` or `drain`:
+an ENOSPC is reported as it would be without the thread.
 """
 
 from __future__ import annotations

@@ -14,9 +14,10 @@ Order per chunk: arrays (temporary folder, renamed), then its Parquet parts, the
 therefore implies its chunk's outputs; a kill anywhere leaves at most a chunk to recompute. Those writes run
 on a background thread (io/background_writer.py), in that order, while the stepping thread computes the next
 frames; each frame's outputs reach it as host copies (stages/host_frames.py: pinned buffers filled without a
-sync on CUDA), and the state a snapshot saves is copied at the chunk's end, before the next step changes it. Resume loads
-the newest valid snapshot made with the same stage key, deletes outputs of later chunks, and continues; the
-model is deterministic and the state round-trips bit-exactly, so the outputs equal an uninterrupted run's.
+sync on CUDA), and the state a snapshot saves is copied at the chunk's end, before the next step changes
+it. Resume loads the newest valid snapshot made with the same stage key, deletes outputs of later chunks,
+and continues; the model is deterministic and the state round-trips bit-exactly, so the outputs equal an
+uninterrupted run's.
 A checkpoint request (`ctx.checkpoint_requested`: SIGUSR1, a scheduler's warning before a preemption or a time
 limit) saves the unfinished chunk's frames and state as a partial snapshot (stages/stream_partial.py) before
 the stage stops, so that resume continues from the last finished frame instead of the chunk's start.
@@ -26,10 +27,10 @@ from __future__ import annotations
 
 import math
 import os
-from collections import deque
 import shutil
 import threading
 import time
+from collections import deque
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
@@ -445,7 +446,8 @@ class _StreamRun:
                 live = {"kv_bytes": state.kv_bytes(), "kv_tokens": _kv_tokens(state),
                         "camera_kv_bytes": state.camera_cache.nbytes, "kv_alloc_bytes": state.kv_alloc_bytes(),
                         "kv_layer_tokens": [layer.length for layer in state.cache.layers]}
-                self.writer.submit(outputs.write_frame, self.host.take(out, _policy_signals(state, out)), r, timer, live)
+                host = self.host.take(out, _policy_signals(state, out))
+                self.writer.submit(outputs.write_frame, host, r, timer, live)
                 self._flush_events()
                 bar.update(1)
                 kv_mib = live["kv_bytes"] / 2**20
@@ -480,10 +482,12 @@ class _StreamRun:
         columns = {name: [row[name] for row in rows] for name in STREAM_SCHEMA.names}
         write_table_atomic(make_table(columns, STREAM_SCHEMA, {**meta, "chunk_index": c}),
                            self.ctx.path(PARTS_DIR, part_name(c)))
-        write_table_atomic(make_table(retention, RETENTION_SCHEMA, {**meta, "chunk_index": c, "num_bins": RETENTION_BINS}),
+        write_table_atomic(make_table(retention, RETENTION_SCHEMA,
+                                      {**meta, "chunk_index": c, "num_bins": RETENTION_BINS}),
                            self.ctx.path(RETENTION_DIR, part_name(c)))
         columns = {name: [row[name] for row in outputs.signal_rows] for name in SIGNALS_SCHEMA.names}
-        write_table_atomic(make_table(columns, SIGNALS_SCHEMA, {**meta, "chunk_index": c, "signals_source": signals_source}),
+        write_table_atomic(make_table(columns, SIGNALS_SCHEMA,
+                                      {**meta, "chunk_index": c, "signals_source": signals_source}),
                            self.ctx.path(SIGNALS_DIR, part_name(c)))
         self._event("chunk_done", chunk=c, frames_done=done, frames_total=self.n,
                     seconds=round(time.perf_counter() - t_chunk, 4), rss_mib=_mib(resident_bytes()))
@@ -503,6 +507,7 @@ class _StreamRun:
     def _end_chunk(self, outputs: "_ChunkOutputs", meta: dict[str, Any], t_chunk: float, done: int) -> None:
         """Queue the chunk's parts and snapshot behind its commit. What depends on the state (the retention
         record, the state itself) is taken now, before the next step changes it."""
+        # A pure function of the state after the chunk: a resumed run writes the same bytes.
         retention = retention_record(self.state, RETENTION_BINS)
         source = "policy" if isinstance(self.state.signals, SignalTable) else "computed (not used by this policy)"
         self.writer.submit(self._write_parts, outputs, retention, source, meta, t_chunk, done)

@@ -23,9 +23,9 @@ import torch
 
 from ghost_pipe.jobs.events import read_events
 from ghost_pipe.jobs.runner import Runner
-from ghost_pipe.jobs.spec import parse
 
-EXAMPLES = Path(__file__).resolve().parents[1] / "data" / "example_building"
+from cycled_photos import cycled_photos_job
+
 
 
 def main() -> None:
@@ -41,16 +41,9 @@ def main() -> None:
     args = ap.parse_args()
     work = Path(tempfile.mkdtemp(prefix="bench_snapshot_"))
     try:
-        images = work / "images"
-        images.mkdir()
-        sources = sorted(EXAMPLES.glob("*.jpg"))
-        for i in range(args.frames):
-            shutil.copyfile(sources[i % len(sources)], images / f"{i:05d}.jpg")
-        spec = parse({"job": {"name": "bench"}, "input": {"path": str(images), "kind": "images"},
-                      "decode": {"width": args.width},
-                      "model": {"preset": args.preset, "device": args.device, "threads": args.threads},
-                      "stream": {"chunk_size": args.chunk, "policy": args.policy, "budget": args.budget}},
-                     "<bench>", work)
+        spec = cycled_photos_job(work, args.frames, args.width,
+                                 {"preset": args.preset, "device": args.device, "threads": args.threads},
+                                 {"chunk_size": args.chunk, "policy": args.policy, "budget": args.budget})
         start = time.perf_counter()
         Runner(work / "run", spec, show_progress=False, until="stream").run()
         total = time.perf_counter() - start

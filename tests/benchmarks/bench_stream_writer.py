@@ -31,11 +31,11 @@ import numpy as np
 import torch
 
 from ghost_pipe.jobs.runner import Runner
-from ghost_pipe.jobs.spec import parse
 from ghost_pipe.stages.context import StageContext
 from ghost_pipe.stages.stream import run_stream
 
-EXAMPLES = Path(__file__).resolve().parents[1] / "data" / "example_building"
+from cycled_photos import cycled_photos_job
+
 
 
 def _same_arrays(a: Path, b: Path) -> bool:
@@ -85,17 +85,10 @@ def main() -> None:
     args = ap.parse_args()
     work = Path(tempfile.mkdtemp(prefix="bench_stream_writer_"))
     try:
-        images = work / "images"
-        images.mkdir()
-        sources = sorted(EXAMPLES.glob("*.jpg"))
-        for i in range(args.frames):
-            shutil.copyfile(sources[i % len(sources)], images / f"{i:05d}.jpg")
-        spec = parse({"job": {"name": "bench"}, "input": {"path": str(images), "kind": "images"},
-                      "decode": {"width": args.width},
-                      "model": {"preset": args.preset, "device": args.device, "threads": args.threads},
-                      "stream": {"chunk_size": args.chunk, "policy": args.policy, "budget": args.budget,
-                                 **({"allocation": args.allocation} if args.allocation else {})}},
-                     "<bench>", work)
+        spec = cycled_photos_job(work, args.frames, args.width,
+                                 {"preset": args.preset, "device": args.device, "threads": args.threads},
+                                 {"chunk_size": args.chunk, "policy": args.policy, "budget": args.budget,
+                                  **({"allocation": args.allocation} if args.allocation else {})})
         decoded = work / "decoded"
         runner = Runner(decoded, spec, show_progress=False, until="decode")
         runner.run()
@@ -120,8 +113,9 @@ def main() -> None:
                 else:
                     assert _same_arrays(first, run), f"outputs of {run.name} differ from {first.name}"
                     shutil.rmtree(run)
+        threads = args.threads or torch.get_num_threads()
         print(f"# {args.preset} {args.width} px, {args.frames} frames, chunks of {args.chunk}, policy {args.policy}"
-              f"{f' budget {args.budget}' if args.budget else ''}; torch {torch.__version__}, {args.threads or torch.get_num_threads()} torch "
+              f"{f' budget {args.budget}' if args.budget else ''}; torch {torch.__version__}, {threads} torch "
               f"thread(s), {platform.processor() or platform.machine()}, {args.repeats} runs each, alternating")
         print(f"{'writes':<22} {'session s':>10} {'steps s':>8} {'rest s':>7} {'rest share':>10} {'frames/s':>9}")
         for depth, label in ((0, "in the stepping thread"), (4, "background (queue 4)")):
