@@ -22,7 +22,9 @@ from pipeline_support import BUILDING, TIMING_COLUMNS, assert_same_outputs, cli,
 # Files that record when and where a run happened, not what it produced (documented in
 # ghost_pipe/jobs/backends/ray_backend.py); everything else in a run folder must be byte-identical.
 BOOKKEEPING = {"events.jsonl", "state.json", "lock", "lock.json", "progress.json", "task.json"}
-SESSION_SUMMARY = {"model_fps", "session_fps", "frames_this_session", "resumed_from_chunk"}
+# Summary fields that describe the session (its speed, where it resumed, how it wrote), not the outputs.
+SESSION_SUMMARY = {"model_fps", "session_fps", "frames_this_session", "resumed_from_chunk", "throughput",
+                   "write_queue"}
 
 
 @pytest.fixture(scope="module")
