@@ -20,7 +20,7 @@ from ghost_pipe.jobs.spec import load_job
 from ghost_pipe.stages.context import StageContext
 from ghost_pipe.stages.stream import run_stream
 
-from conftest import random_frames
+from tests.conftest import random_frames
 from pipeline_support import BUILDING, assert_same_outputs, job_dict, write_job
 
 

@@ -6,6 +6,7 @@ events.jsonl, tqdm and cancellation. The defaults make every stage callable on i
 
 from __future__ import annotations
 
+import time
 from collections.abc import Callable, Iterable
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -65,6 +66,5 @@ class StageContext:
 def throughput(started: float, **counts: int) -> dict[str, float]:
     """A stage's rates for its summary (the manifest, stage_done): {"seconds", "<name>_per_s", ...} from its
     `time.perf_counter()` start and the counts it processed, e.g. throughput(t0, frames=240, points=1.2e6)."""
-    import time
     seconds = max(time.perf_counter() - started, 1e-9)
     return {"seconds": round(seconds, 3), **{f"{name}_per_s": round(n / seconds, 1) for name, n in counts.items()}}

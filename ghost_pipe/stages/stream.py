@@ -291,9 +291,7 @@ def run_stream(ctx: StageContext, m: ModelParams, p: StreamParams, stage_key: st
     if m.threads:
         torch.set_num_threads(m.threads)
     try:
-        run = _StreamRun(ctx, m, p, stage_key, frames, dtype, oracle_input,
-                         default_write_queue if write_queue is None else (lambda device: write_queue))
-        return run.run(table_meta or {})
+        return _StreamRun(ctx, m, p, stage_key, frames, dtype, oracle_input, write_queue).run(table_meta or {})
     finally:
         torch.set_num_threads(threads)
 
@@ -328,7 +326,7 @@ class _StreamRun:
     `drain`. Events are emitted by the stepping thread alone (`_flush_events`), in the order the writer made them."""
 
     def __init__(self, ctx: StageContext, m: ModelParams, p: StreamParams, stage_key: str, frames: list[dict],
-                 dtype, oracle_input: tuple | None, write_queue=None) -> None:
+                 dtype, oracle_input: tuple | None, write_queue: int | None = None) -> None:
         self.ctx, self.m, self.p, self.stage_key, self.frames, self.dtype = ctx, m, p, stage_key, frames, dtype
         self.n = len(frames)
         self.n_chunks = math.ceil(self.n / p.chunk_size)
@@ -339,8 +337,8 @@ class _StreamRun:
         self.prev_pose_enc: torch.Tensor | None = None
         self.partial: PartialChunk | None = None      # the first chunk's frames a partial snapshot holds
         self.step_total = 0.0
-        # Tasks the writer may hold (0: write in the stepping thread), chosen for the model's device.
-        self.write_queue = (write_queue or default_write_queue)(self.model.device)
+        # Tasks the writer may hold (0: write in the stepping thread); None: chosen for the model's device.
+        self.write_queue = default_write_queue(self.model.device) if write_queue is None else write_queue
         self.writer = None
         self.host: HostFrames | None = None
         self._events: deque[tuple[str, dict]] = deque()
