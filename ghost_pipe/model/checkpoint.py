@@ -10,6 +10,7 @@ from typing import Iterable
 import torch
 
 from ghost_pipe.model.config import ModelConfig, get_config
+from ghost_pipe.model.host_memory import keep_freed_memory
 from ghost_pipe.model.streamvggt import StreamVGGT
 
 DROPPED_PREFIXES = ("track_head.",)   # accepted in a checkpoint, not built: streaming never uses it (MODEL.md s.7)
@@ -152,7 +153,12 @@ def load_streamvggt(
     dtype: None or torch.float32, fp32 weights and compute (on CUDA the step runs under bf16 autocast
     regardless, fp16 where the GPU has no bf16, as the official inference); torch.bfloat16, the same autocast
     on the CPU too (the aggregator in bf16, its weights held in bf16; the heads in fp32 with fp32 weights:
-    fast where the CPU has AMX or AVX512-BF16); any other dtype casts every weight (heads included)."""
+    fast where the CPU has AMX or AVX512-BF16); any other dtype casts every weight (heads included).
+
+    On the CPU this also keeps the process's freed memory for reuse (`host_memory.keep_freed_memory`: the
+    step's large activations would otherwise be mapped afresh at every step, about 10 % of a full-size step)."""
+    if torch.device(device).type == "cpu":
+        keep_freed_memory()
     model = build_model(preset, device="cpu")
     if path is None:
         parity_init(model, seed)

@@ -1,0 +1,63 @@
+"""Freed host memory kept for reuse (ghost_pipe/model/host_memory.py, issue 17): measured by the kernel's
+page-fault count of a fresh process, with and without the setting, on the same steps."""
+
+from __future__ import annotations
+
+import json
+import os
+import subprocess
+import sys
+from pathlib import Path
+
+import pytest
+
+REPO = Path(__file__).resolve().parents[1]
+
+PROBE = r"""
+import hashlib, json, resource, torch
+from ghost_pipe.model import load_streamvggt
+from ghost_pipe.model.host_memory import keep_freed_memory
+
+def faults():
+    return resource.getrusage(resource.RUSAGE_SELF).ru_minflt
+
+torch.set_num_threads(1)
+model = load_streamvggt(None, preset="tiny", seed=1)        # the CPU: this is where the setting is made
+frames = torch.rand(4, 3, 392, 518, generator=torch.Generator().manual_seed(0))
+state, digest = model.new_state(), hashlib.sha256()
+with torch.inference_mode():
+    model.step(frames[0], state)                             # the first step maps what the next ones reuse
+    start = faults()
+    for frame in frames[1:]:
+        out = model.step(frame, state)
+        for name in ("depth", "depth_conf", "points", "points_conf", "pose_enc"):
+            digest.update(getattr(out, name).numpy().tobytes())
+step_faults = faults() - start
+start = faults()
+for _ in range(10):
+    block = torch.ones(1 << 24)                              # 64 MiB: above any threshold glibc adapts to
+    del block
+print(json.dumps({"kept": keep_freed_memory(), "step_faults": step_faults, "block_faults": faults() - start,
+                  "outputs": digest.hexdigest()}))
+"""
+
+
+def probe(keep: str) -> dict:
+    env = {**os.environ, "GHOST_PIPE_KEEP_FREED_MEMORY": keep}
+    done = subprocess.run([sys.executable, "-c", PROBE], cwd=REPO, env=env, capture_output=True, text=True,
+                          timeout=300)
+    assert done.returncode == 0, done.stderr
+    return json.loads(done.stdout.strip().splitlines()[-1])
+
+
+@pytest.mark.skipif(not sys.platform.startswith("linux"), reason="glibc's mallopt: Linux only")
+def test_kept_memory_removes_the_steps_page_faults_and_changes_no_output():
+    default, kept = probe("0"), probe("1")
+    assert default["kept"] is False and kept["kept"] is True
+    assert kept["outputs"] == default["outputs"]                     # the same bytes computed
+    pages = 10 * (1 << 26) // 4096                                   # ten 64 MiB blocks in 4 KiB pages
+    assert kept["block_faults"] <= pages // 100                      # reused from the heap
+    # Mapped afresh each time: a fault per page (fewer where the kernel hands out huge pages unasked).
+    assert default["block_faults"] >= 10 * max(kept["block_faults"], 10)
+    # Three tiny-model steps at 518x392 after the first: what faults remain is the cache growing.
+    assert kept["step_faults"] * 5 <= default["step_faults"], (kept, default)
