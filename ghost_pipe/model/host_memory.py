@@ -3,13 +3,15 @@
 Every CPU step allocates and frees the same large activations: at 518x392 the full-size model's MLP
 hidden states are 17 MB each, the DPT heads' full-resolution maps 104 MB. glibc's malloc serves blocks
 above its mmap threshold (adapted as blocks are freed, at most 32 MB) with fresh mappings, and gives the
-heap's free top back to the kernel beyond twice that threshold, so each step touches those pages anew: about 450,000 page faults a
-step for vggt-1b at 518x392 (1.8 GB), which made the step about 10 % slower on the 2-core VM
-(tests/benchmarks/README.md, the roofline section). Raising both thresholds keeps the freed blocks in the
-heap, where the next step finds them: the same bytes computed, no page faults after the first step.
+heap's free top back to the kernel beyond twice that threshold, so each step touches those pages anew:
+about 450,000 page faults (1.8 GB) a step for vggt-1b at 518x392, which made its step 8-10 % slower on the
+2-core VM (tests/benchmarks/README.md, the roofline section). Raising both thresholds keeps the freed
+blocks in the heap, where the next step finds them: the same bytes computed, no page faults for them.
 
-What it costs: the process keeps its high-water mark resident instead of returning memory between
-steps. A stream's steps reach the same peak every step, so its peak RSS does not change.
+What it costs: freed blocks stay resident between steps, and a freed block too small for a later request
+stays beside the one the heap grows for it. Measured: vggt-1b at 518x392, peak RSS 9.4-9.5 -> 10.0-10.1 GiB
+(+6 %); a 480-frame GHOST stream of the tiny model at 518x392, the resident size between chunks 510-547 ->
+599-627 MB, flat from frame 300 on, peak 628 -> 635 MB, and the stream 21 % faster (2.38 -> 2.88 frames/s).
 `GHOST_PIPE_KEEP_FREED_MEMORY=0` leaves malloc as it was.
 """
 

@@ -10,12 +10,15 @@ is counted; MODEL.md s.11's analytic formula matches it:
 that cache length (each step on a copy of the same state, so the cache does not grow); and the throughput
 of a [P x d] x [d x 4d] matmul (the MLP's first linear, P the tokens of a frame) at the same dtype.
 The ratio achieved / matmul says how much of the step is lost to everything that is not a large matmul.
+Page faults / step: the kernel's minor faults during a step (fresh pages touched); the model's loader keeps
+freed memory for reuse (ghost_pipe/model/host_memory.py), GHOST_PIPE_KEEP_FREED_MEMORY=0 measures without.
 """
 
 from __future__ import annotations
 
 import argparse
 import copy
+import resource
 import sys
 import time
 from pathlib import Path
@@ -54,15 +57,18 @@ def step_figures(preset: str, height: int, width: int, dtype: torch.dtype, cache
     with sdpa_kernel(SDPBackend.MATH), FlopCounterMode(display=False) as counter:
         model.step(frames[cached], copy.deepcopy(state))
     flops = counter.get_total_flops()
-    times = []
+    times, faults = [], []
     for _ in range(steps + 1):
         s = copy.deepcopy(state)
+        before = resource.getrusage(resource.RUSAGE_SELF).ru_minflt
         start = time.perf_counter()
         model.step(frames[cached], s)
         times.append(time.perf_counter() - start)
+        faults.append(resource.getrusage(resource.RUSAGE_SELF).ru_minflt - before)
+        del s
     seconds = float(np.median(times[1:]))
     P = model.cfg.tokens_per_frame(height, width)
-    return {"flops": flops, "seconds": seconds, "achieved": flops / seconds / 1e9,
+    return {"flops": flops, "seconds": seconds, "achieved": flops / seconds / 1e9, "faults": int(np.median(faults[1:])),
             "matmul": matmul_gflops(P, model.cfg.embed_dim, dtype), "tokens": P}
 
 
@@ -78,8 +84,8 @@ def main() -> None:
     if args.threads:
         torch.set_num_threads(args.threads)
     print(f"torch {torch.__version__}, {torch.get_num_threads()} threads, {args.cached} frames cached")
-    print("| model | input | dtype | TFLOP / step | s / step | achieved GFLOP/s | matmul GFLOP/s (P x d x 4d) | achieved / matmul |")
-    print("|---|---|---|---:|---:|---:|---:|---:|")
+    print("| model | input | dtype | TFLOP / step | s / step | achieved GFLOP/s | matmul GFLOP/s (P x d x 4d) | achieved / matmul | page faults / step |")
+    print("|---|---|---|---:|---:|---:|---:|---:|---:|")
     for preset in args.presets:
         for size in args.sizes:
             width, height = (int(v) for v in size.split("x"))
@@ -87,7 +93,7 @@ def main() -> None:
                 r = step_figures(preset, height, width, dtype, args.cached, args.steps)
                 name = "fp32" if dtype == torch.float32 else "bf16"
                 print(f"| {preset} | {width}x{height} | {name} | {r['flops'] / 1e12:.3f} | {r['seconds']:.2f} | "
-                      f"{r['achieved']:.0f} | {r['matmul']:.0f} | {r['achieved'] / r['matmul']:.2f} |", flush=True)
+                      f"{r['achieved']:.0f} | {r['matmul']:.0f} | {r['achieved'] / r['matmul']:.2f} | {r['faults']:,} |", flush=True)
     print(f"\nMODEL.md s.11 for vggt-1b at 518x392 with T = {args.cached} cached frames: "
           f"{2.660 + 0.1065 * args.cached:.3f} TF")
 

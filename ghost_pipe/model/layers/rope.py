@@ -33,29 +33,33 @@ class RotaryTables:
         angles = angles.to(dtype)
         angles = torch.cat([angles, angles], dim=-1)
         cos, sin = angles.cos().to(dtype), angles.sin().to(dtype)
-        # [P, half] per axis; broadcast over batch and heads at use.
-        self.cos_y, self.sin_y = cos[positions[:, 0]], sin[positions[:, 0]]
-        self.cos_x, self.sin_x = cos[positions[:, 1]], sin[positions[:, 1]]
+        # [P, D]: the row's table for the first half of the head vector, the column's for the second;
+        # broadcast over batch and heads at use.
+        self.cos = torch.cat([cos[positions[:, 0]], cos[positions[:, 1]]], dim=-1)
+        self.sin = torch.cat([sin[positions[:, 0]], sin[positions[:, 1]]], dim=-1)
         self.dtype = dtype
 
     def apply(self, t: torch.Tensor) -> torch.Tensor:
-        """t: [B, heads, P, D] -> rotated, same shape."""
+        """t: [B, heads, P, D] -> rotated, same shape.
+
+        Rotate-half within each axis' half, [a, b] -> a*cos - b*sin, b*cos + a*sin, written as one product
+        and two in-place updates of quarter views: the same three roundings per element as the reference's
+        t*cos + cat([-b, a])*sin (negation is exact, and x + (-y) is x - y), so the same bits, without its
+        negated copy and three concatenations (per head vector quarter q: 0, 1 the row's; 2, 3 the column's)."""
         if t.dtype != self.dtype:
             # Tables follow the tensor's dtype, as the reference builds them per call.
             return _with_dtype(self, t.dtype).apply(t)
-        ty, tx = t.chunk(2, dim=-1)
-        return torch.cat([_rotate(ty, self.cos_y, self.sin_y), _rotate(tx, self.cos_x, self.sin_x)], dim=-1)
-
-
-def _rotate(t: torch.Tensor, cos: torch.Tensor, sin: torch.Tensor) -> torch.Tensor:
-    half = t.shape[-1] // 2
-    rotated = torch.cat([-t[..., half:], t[..., :half]], dim=-1)
-    return t * cos + rotated * sin
+        out = t * self.cos
+        q = t.unflatten(-1, (2, 2, -1))                 # [..., axis, quarter, D/4]
+        o = out.unflatten(-1, (2, 2, -1))
+        sin = self.sin.unflatten(-1, (2, 2, -1))
+        o[..., 0, :].sub_(q[..., 1, :] * sin[..., 0, :])
+        o[..., 1, :].add_(q[..., 0, :] * sin[..., 1, :])
+        return out
 
 
 def _with_dtype(tables: RotaryTables, dtype: torch.dtype) -> RotaryTables:
     other = object.__new__(RotaryTables)
-    for name in ("cos_y", "sin_y", "cos_x", "sin_x"):
-        setattr(other, name, getattr(tables, name).to(dtype))
+    other.cos, other.sin = tables.cos.to(dtype), tables.sin.to(dtype)
     other.dtype = dtype
     return other
