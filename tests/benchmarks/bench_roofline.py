@@ -96,6 +96,7 @@ def main() -> None:
                       f"{r['achieved']:.0f} | {r['matmul']:.0f} | {r['achieved'] / r['matmul']:.2f} | {r['faults']:,} |", flush=True)
     print(f"\nMODEL.md s.11 for vggt-1b at 518x392 with T = {args.cached} cached frames: "
           f"{2.660 + 0.1065 * args.cached:.3f} TF")
+    print(f"peak RSS of this process (every row above): {resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 2**20:.2f} GiB")
 
 
 if __name__ == "__main__":
