@@ -156,7 +156,8 @@ def load_streamvggt(
     fast where the CPU has AMX or AVX512-BF16); any other dtype casts every weight (heads included).
 
     On the CPU this also keeps the process's freed memory for reuse (`host_memory.keep_freed_memory`: the
-    step's large activations would otherwise be mapped afresh at every step, about 10 % of a full-size step)."""
+    step's large activations would otherwise be mapped afresh at every step, 5-11 % of vggt-1b's step at
+    518x392)."""
     if torch.device(device).type == "cpu":
         keep_freed_memory()
     model = build_model(preset, device="cpu")

@@ -4,8 +4,8 @@ Every CPU step allocates and frees the same large activations: at 518x392 the fu
 hidden states are 17 MB each, the DPT heads' full-resolution maps 104 MB. glibc's malloc serves blocks
 above its mmap threshold (adapted as blocks are freed, at most 32 MB) with fresh mappings, and gives the
 heap's free top back to the kernel beyond twice that threshold, so each step touches those pages anew:
-about 450,000 page faults (1.8 GB) a step for vggt-1b at 518x392, which made its step 8-10 % slower on the
-2-core VM (tests/benchmarks/README.md, the roofline section). Raising both thresholds keeps the freed
+about 450,000 page faults (1.8 GB) a step for vggt-1b at 518x392, which made its step 5-10 % slower on the
+2-core VM (tests/benchmarks/README.md, "Page faults in the CPU step"). Raising both thresholds keeps the freed
 blocks in the heap, where the next step finds them: the same bytes computed, no page faults for them.
 
 What it costs: freed blocks stay resident between steps, and a freed block too small for a later request
@@ -51,7 +51,7 @@ def _apply() -> bool:
         return False
     try:
         libc = ctypes.CDLL(None)            # the C library this process already runs on
-        libc.gnu_get_libc_version           # glibc's; musl's mallopt accepts nothing
+        libc.gnu_get_libc_version           # glibc's: musl's mallopt does nothing
         mallopt = libc.mallopt
     except (OSError, AttributeError):
         return False
