@@ -6,7 +6,8 @@
 Rows: the frame blocks and the encoder's blocks (1041 keys, 48 calls a step) and the global blocks with
 4 frames cached (5205 keys, 24 calls). "s / step" is the time of one call times the calls in a step; the
 last lines give the same dtype's [1041 x 1024] x [1024 x 4096] matmul rate and what the step's 1.886 TFLOP
-of linears would take at it. Freed memory is kept for reuse, as the model's loader does.
+of linears would take at it (bench_roofline.py's matmul reference). Freed memory is kept for reuse, as the
+model's loader does.
 """
 
 from __future__ import annotations
@@ -21,6 +22,7 @@ import torch.nn.functional as F
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[2]))
 
+from bench_roofline import matmul_gflops  # noqa: E402
 from ghost_pipe.model.host_memory import keep_freed_memory  # noqa: E402
 
 TOKENS, HEADS, HEAD_DIM = 1041, 16, 64
@@ -63,9 +65,7 @@ def main() -> None:
                 print(f"| {str(dtype).removeprefix('torch.')} | {keys} | {calls} | {name} | {s * 1e3:.1f} | "
                       f"{gflop / s:.0f} | {s * calls:.2f} |", flush=True)
     for dtype in (torch.float32, torch.bfloat16):
-        a = torch.randn(TOKENS, 1024, generator=g).to(dtype)
-        b = torch.randn(1024, 4096, generator=g).to(dtype)
-        rate = 2 * TOKENS * 1024 * 4096 / seconds(lambda: a @ b, 20) / 1e9
+        rate = matmul_gflops(TOKENS, 1024, dtype)
         print(f"{str(dtype).removeprefix('torch.')} matmul {rate:.0f} GFLOP/s; the step's {LINEAR_TFLOP} TFLOP of "
               f"linears at that rate: {LINEAR_TFLOP * 1e3 / rate:.2f} s")
 

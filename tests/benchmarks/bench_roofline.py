@@ -68,8 +68,8 @@ def step_figures(preset: str, height: int, width: int, dtype: torch.dtype, cache
         del s
     seconds = float(np.median(times[1:]))
     P = model.cfg.tokens_per_frame(height, width)
-    return {"flops": flops, "seconds": seconds, "achieved": flops / seconds / 1e9, "faults": int(np.median(faults[1:])),
-            "matmul": matmul_gflops(P, model.cfg.embed_dim, dtype), "tokens": P}
+    return {"flops": flops, "seconds": seconds, "achieved": flops / seconds / 1e9,
+            "faults": int(np.median(faults[1:])), "matmul": matmul_gflops(P, model.cfg.embed_dim, dtype), "tokens": P}
 
 
 def main() -> None:
@@ -84,7 +84,8 @@ def main() -> None:
     if args.threads:
         torch.set_num_threads(args.threads)
     print(f"torch {torch.__version__}, {torch.get_num_threads()} threads, {args.cached} frames cached")
-    print("| model | input | dtype | TFLOP / step | s / step | achieved GFLOP/s | matmul GFLOP/s (P x d x 4d) | achieved / matmul | page faults / step |")
+    print("| model | input | dtype | TFLOP / step | s / step | achieved GFLOP/s | matmul GFLOP/s (P x d x 4d) "
+          "| achieved / matmul | page faults / step |")
     print("|---|---|---|---:|---:|---:|---:|---:|---:|")
     for preset in args.presets:
         for size in args.sizes:
@@ -93,10 +94,12 @@ def main() -> None:
                 r = step_figures(preset, height, width, dtype, args.cached, args.steps)
                 name = "fp32" if dtype == torch.float32 else "bf16"
                 print(f"| {preset} | {width}x{height} | {name} | {r['flops'] / 1e12:.3f} | {r['seconds']:.2f} | "
-                      f"{r['achieved']:.0f} | {r['matmul']:.0f} | {r['achieved'] / r['matmul']:.2f} | {r['faults']:,} |", flush=True)
+                      f"{r['achieved']:.0f} | {r['matmul']:.0f} | {r['achieved'] / r['matmul']:.2f} | "
+                      f"{r['faults']:,} |", flush=True)
     print(f"\nMODEL.md s.11 for vggt-1b at 518x392 with T = {args.cached} cached frames: "
           f"{2.660 + 0.1065 * args.cached:.3f} TF")
-    print(f"peak RSS of this process (every row above): {resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 2**20:.2f} GiB")
+    peak_gib = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 2**20
+    print(f"peak RSS of this process (every row above): {peak_gib:.2f} GiB")
 
 
 if __name__ == "__main__":

@@ -27,7 +27,6 @@ from ghost_pipe.jobs.runner import Runner
 from cycled_photos import cycled_photos_job
 
 
-
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--preset", default="small")

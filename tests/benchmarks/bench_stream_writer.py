@@ -37,7 +37,6 @@ from ghost_pipe.stages.stream import run_stream
 from cycled_photos import cycled_photos_job
 
 
-
 def _same_arrays(a: Path, b: Path) -> bool:
     files = sorted(p.relative_to(a) for p in (a / "stream").rglob("*.npy"))
     return bool(files) and all(np.array_equal(np.load(a / f), np.load(b / f)) for f in files)
