@@ -46,10 +46,49 @@ def test_demo_end_to_end(tmp_path):
     assert "full cache would hold" in text
 
 
+# How far each pinned figure may move on another CPU. The built-in model is very sensitive to its input: flipping
+# 1 of 256 levels in 2 % of the demo's pixels moved its point maps by up to 0.85 (its depth by 2 %) and Acc by
+# 2.6 %; another CPU's rounding (AVX-512 against AVX2, other BLAS blocking) is such a perturbation, and it has
+# moved Acc by up to 4 % from the card. What aggregates depth over every pixel (AbsRel), rotations over 64
+# frames (RRE) or eviction choices over every layer (the retention profile) moves far less. Measured on one
+# AMD EPYC: tests/benchmarks/README.md, "The demo's figures under perturbation".
+TOLERANCE = {"abs_rel": 0.03, "rre_deg": 0.03, "nc": 0.05, "acc": 0.08, "comp": 0.08,
+             "retained_mean_age_frames": 0.03, "retained_recent_share": 0.10}
+
+
+def fused_cloud_a_second_way(run_dir) -> tuple[np.ndarray, float]:
+    """fused.ply as the fuse stage's contract defines it (FuseParams' comments), computed independently of
+    its code: per frame, the point head's points whose confidence is at least the frame's 20th percentile;
+    voxels of voxel_fraction x the median of the frames' median depths on the grid floor(x / voxel); one
+    point per occupied voxel, the mean of its points. Returns the voxel means [V, 3] and the voxel size."""
+    from ghost_pipe.stages.stream_outputs import iter_frames, read_stream_table
+    job = tomllib.loads((run_dir / "job.toml").read_text())["fuse"]
+    assert job.get("source", "points") == "points" and job.get("conf_filter", "percentile") == "percentile"
+    percentile = job.get("conf_percentile", 20.0)
+    voxel = job["voxel_fraction"] * float(np.median(read_stream_table(run_dir, ["depth_median"])
+                                                    .column("depth_median").to_numpy()))
+    kept = []
+    for frame in iter_frames(run_dir, ("points", "points_conf")):
+        points = np.asarray(frame.arrays["points"], np.float64).reshape(-1, 3)
+        conf = np.asarray(frame.arrays["points_conf"], np.float64).reshape(-1)
+        keep = (conf >= np.percentile(conf, percentile)) & np.isfinite(points).all(axis=1)
+        kept.append(points[keep])
+    points = np.concatenate(kept)
+    _, inverse, counts = np.unique(np.floor(points / voxel).astype(np.int64), axis=0, return_inverse=True,
+                                   return_counts=True)
+    means = np.stack([np.bincount(inverse.ravel(), weights=points[:, j]) for j in range(3)], axis=1)
+    return means / counts[:, None], voxel
+
+
 def test_default_demo_reproduces_the_model_cards_figures(tmp_path):
-    """The README's first command, as shipped (240 frames, built-in weights): its metrics are the ones the
-    model card reports (measured by tests/benchmarks/ship_demo_model.py), so a regression anywhere in the
-    model, the stream, fusion or evaluation shows here."""
+    """The README's first command, as shipped (240 frames, built-in weights), checked where a regression would
+    show on any x86-64 CPU: its metrics and its eviction's retention profile against the model card (measured
+    by tests/benchmarks/ship_demo_model.py) within what another CPU's rounding moves them (TOLERANCE), the KV
+    memory exactly, and the fused cloud against the same cloud computed a second way (exact on any CPU). None
+    of it reads the cameras' focal lengths, which this model drives to infinity on some CPUs and not on others
+    (frames ~146-155: a field of view that collapses to 0)."""
+    from scipy.spatial import cKDTree
+
     from ghost_pipe.jobs.demo import run_demo
     from ghost_pipe.model.builtin import builtin_card
 
@@ -57,11 +96,21 @@ def test_default_demo_reproduces_the_model_cards_figures(tmp_path):
     pinned = next(s for s in card["sections"] if s["key"] == "demo")["figures"]
     result = run_demo(tmp_path / "demo", show_progress=False)
     metrics = json.loads((result.run_dir / "metrics.json").read_text())
+    retention = result.summary["retention"]
     got = {"acc": metrics["reconstruction"]["acc"], "comp": metrics["reconstruction"]["comp"],
            "nc": metrics["reconstruction"]["nc"], "abs_rel": metrics["depth"]["abs_rel"],
-           "rre_deg": metrics["pose"]["rre_deg"]}
+           "rre_deg": metrics["pose"]["rre_deg"], "retained_mean_age_frames": retention["mean_age_frames"],
+           "retained_recent_share": retention["recent_share"]}
     assert result.summary["frames"] == pinned["frames"] == 240
-    for key, value in got.items():
-        # Same code and weights: equal up to float summation order on another CPU (ICP can amplify a little).
-        assert value == pytest.approx(pinned[key], rel=0.03, abs=1e-3), key
+    off = {k: f"{v:.4g} against the card's {pinned[k]:.4g} (tolerance {TOLERANCE[k]:.0%})"
+           for k, v in got.items() if v != pytest.approx(pinned[k], rel=TOLERANCE[k])}
+    assert not off, off
     assert result.summary["kv_bytes_peak"] == pinned["kv_bytes_peak"]
+
+    cloud = o3d.io.read_point_cloud(str(result.run_dir / "fused.ply"))
+    fused = np.asarray(cloud.points, dtype=np.float64)
+    expected, voxel = fused_cloud_a_second_way(result.run_dir)
+    assert len(fused) == len(expected)
+    distance, _ = cKDTree(fused).query(expected)
+    # float32 in the file; the two sums differ only in order.
+    assert distance.max() <= 1e-5 * max(1.0, float(np.abs(expected).max())), distance.max() / voxel

@@ -127,7 +127,7 @@ def full_cache_bytes(kv_bytes_per_token_layer: int, tokens_per_frame: int, layer
 
 def summarise(run_dir: Path, summaries: dict, wall: float, checkpoint: Path | None, scene_dir: Path | None) -> dict:
     from ghost_pipe.model import get_config
-    from ghost_pipe.stages.stream_outputs import read_stream_table
+    from ghost_pipe.stages.stream_outputs import read_stream_table, retention_profile
 
     spec = load_job(run_dir / JOB_FILE).data
     table = read_stream_table(run_dir)
@@ -164,6 +164,7 @@ def summarise(run_dir: Path, summaries: dict, wall: float, checkpoint: Path | No
         "kv_bytes_peak": max(kv), "kv_bytes_final": kv[-1], "kv_bytes_full_cache": full,
         "metrics": metrics, "run_dir": str(run_dir), "scene_dir": str(scene_dir) if scene_dir else None,
         "policy": spec.get("stream", {}).get("policy"), "budget": spec.get("stream", {}).get("budget"),
+        "retention": retention_profile(run_dir, BUDGET_FRAMES_PER_LAYER),
     }
 
 

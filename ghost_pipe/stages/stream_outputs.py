@@ -5,6 +5,7 @@
                                  memory-mapped .npy files (one chunk open at a time: memory stays bounded
                                  however many frames the run has)
     StreamFrame.world_points(s)  the point head's world points, or the depth map unprojected (fuse.source)
+    retention_profile(run, n)    the age of what the caches held at the end (mean age, share of the last n frames)
 """
 
 from __future__ import annotations
@@ -15,7 +16,7 @@ from pathlib import Path
 
 import numpy as np
 
-from ghost_pipe.io.run_folder import FRAMES_TABLE, PARTS_DIR, STREAM_DIR, chunk_name
+from ghost_pipe.io.run_folder import FRAMES_TABLE, PARTS_DIR, RETENTION_DIR, STREAM_DIR, chunk_name
 
 FRAME_ARRAYS = ("depth", "depth_conf", "points", "points_conf")    # [n, H, W(, 3)] float32 or float16
 POSE_ARRAYS = ("cam_from_world", "intrinsic")                      # [n, 4, 4], [n, 3, 3] float64
@@ -135,3 +136,32 @@ def nonfinite_camera_frames(run_dir: str | Path) -> list[int]:
     ok = np.isfinite(poses).all(axis=1) & np.isfinite(K).all(axis=1)
     frames = table.column("frame_index").to_numpy()
     return [int(f) for f in frames[~ok]]
+
+
+def retention_profile(run_dir: str | Path, recent_frames: int) -> dict | None:
+    """What the global layers' caches held at the end of the run, by age: the mean age (frames before the last
+    frame, taken at each source-frame bin's centre) of the retained positions, and the share of them from bins
+    that start within the last `recent_frames` frames. Aggregates over every layer and thousands of positions:
+    they move little when single eviction choices flip (another CPU's rounding) and a lot when the scoring
+    changes (a policy that forgets the past, or keeps the wrong tokens). None when the run has no record."""
+    import pyarrow.dataset as ds
+    path = Path(run_dir) / RETENTION_DIR
+    if not path.is_dir():
+        return None
+    table = ds.dataset(path, format="parquet").to_table(
+        columns=["frames_seen", "frame_start", "frame_end", "retained"])
+    seen = table.column("frames_seen").to_numpy()
+    if len(seen) == 0:
+        return None
+    last = int(seen.max())
+    at_end = seen == last
+    start = table.column("frame_start").to_numpy()[at_end]
+    end = table.column("frame_end").to_numpy()[at_end]
+    retained = table.column("retained").to_numpy()[at_end].astype(np.float64)
+    total = retained.sum()
+    if total <= 0:
+        return None
+    age = (last - 1) - (start + end - 1) / 2.0       # bins hold frames [start, end)
+    return {"frames_seen": last, "mean_age_frames": float((age * retained).sum() / total),
+            "recent_share": float(retained[start >= last - recent_frames].sum() / total),
+            "recent_frames": int(recent_frames)}

@@ -59,6 +59,18 @@ def scene_diagonal(scene_dir: Path) -> float:
     return float(np.linalg.norm(pts.max(0) - pts.min(0)))
 
 
+def cpu_model() -> str:
+    """The CPU the figures come from (their last digits depend on it: tests/test_demo.py's TOLERANCE)."""
+    import platform
+    try:
+        for line in Path("/proc/cpuinfo").read_text().splitlines():
+            if line.startswith("model name"):
+                return line.split(":", 1)[1].strip()
+    except OSError:
+        pass
+    return platform.processor() or platform.machine()
+
+
 def ghost_pipe(*args: str) -> None:
     subprocess.run([str(REPO / ".venv" / "bin" / "ghost-pipe"), *args], check=True, cwd=REPO)
 
@@ -124,6 +136,10 @@ def demo_section(out: Path, card: dict) -> dict:
                "acc_over_diagonal": rec["acc"] / diag, "comp_over_diagonal": rec["comp"] / diag,
                "frames": summary["frames"], "kv_bytes_peak": summary["kv_bytes_peak"],
                "kv_bytes_full_cache": summary["kv_bytes_full_cache"], "mesh": "tsdf",
+               # The eviction's signature (tests/test_demo.py pins it): what the caches held at the end, by age.
+               "retained_mean_age_frames": summary["retention"]["mean_age_frames"],
+               "retained_recent_share": summary["retention"]["recent_share"],
+               "cpu": cpu_model(),
                "oracle": {k: oracle[k] for k in ("acc", "comp", "nc")}, "baselines": baselines}
     bar = 0.02
     lines = [
@@ -144,6 +160,10 @@ def demo_section(out: Path, card: dict) -> dict:
         f"The same job with the oracle predictor (GT depth and cameras through the same stages) scores Acc "
         f"{oracle['acc']:.4f}, Comp {oracle['comp']:.4f}, NC {oracle['nc']:.3f}: the error above is the model's, "
         "not the pipeline's.",
+        "",
+        f"What GHOST's caches held after the last frame: positions {figures['retained_mean_age_frames']:.1f} frames "
+        f"old on average, {figures['retained_recent_share']:.1%} from the last 12 frames (the eviction's signature; "
+        f"tests/test_demo.py pins it with the metrics). Measured on {figures['cpu']}.",
         "",
         f"Scene diagonal {diag:.2f} m. Issue 12's bar (Acc and Comp at most {bar:.0%} of the diagonal): "
         f"Acc {'met' if figures['acc_over_diagonal'] <= bar else 'NOT met'}, "
