@@ -1,9 +1,21 @@
 from __future__ import annotations
 
+import os
 from pathlib import Path
 
-import pytest
-import torch
+# Before torch loads its OpenMP runtime: threads that wait for work sleep instead of spinning. On a shared
+# two-core machine spinning threads made a tiny model's step 20-50x slower whenever another process was busy.
+os.environ.setdefault("OMP_WAIT_POLICY", "PASSIVE")
+
+import pytest  # noqa: E402
+import torch  # noqa: E402
+
+# One torch thread for the suite: its models are tiny (a second thread gains nothing on their small ops and
+# costs OpenMP wake-ups), results do not depend on how busy the machine is, and the pipeline tests' stage
+# processes (OMP_NUM_THREADS=1, tests/pipeline_support.py) compute the same way. The full-size model's tests
+# ask for every core (the `all_torch_threads` fixture).
+CORES = torch.get_num_threads()
+torch.set_num_threads(1)
 
 DATA = Path(__file__).parent / "data"
 
@@ -11,6 +23,15 @@ DATA = Path(__file__).parent / "data"
 @pytest.fixture(scope="session")
 def data_dir() -> Path:
     return DATA
+
+
+@pytest.fixture(scope="module")
+def all_torch_threads():
+    """Every core for a module of full-size models, whose large matmuls do use them."""
+    before = torch.get_num_threads()
+    torch.set_num_threads(CORES)
+    yield
+    torch.set_num_threads(before)
 
 
 @pytest.fixture(scope="module")

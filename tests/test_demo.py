@@ -80,6 +80,7 @@ def fused_cloud_a_second_way(run_dir) -> tuple[np.ndarray, float]:
     return means / counts[:, None], voxel
 
 
+@pytest.mark.slow        # the whole 240-frame demo: about 1.5 minutes on two cores (CI's slow run)
 def test_default_demo_reproduces_the_model_cards_figures(tmp_path):
     """The README's first command, as shipped (240 frames, built-in weights), checked where a regression would
     show on any x86-64 CPU: its metrics and its eviction's retention profile against the model card (measured

@@ -20,7 +20,7 @@ from pathlib import Path
 
 import pytest
 
-from tests.pipeline_support import assert_same_outputs, cli_subprocess, job_dict, uninterrupted_run, write_job
+from tests.pipeline_support import assert_same_outputs, cli_subprocess, job_dict, write_job
 
 
 def _events(run_dir: Path) -> list[dict]:
@@ -86,16 +86,36 @@ def schedule_for(seed: int, stages: list[tuple[str, float]]) -> list[tuple[str, 
     return [(stage, round(rng.uniform(0, most), 3)) for stage, most in stages]
 
 
+def start_reference(root: Path, data: dict) -> tuple[subprocess.Popen, Path]:
+    """The uninterrupted run, started in its own process beside the killed one: one torch thread each, so on
+    two cores the pair takes the time of one run. Its stderr goes to a file (a pipe nobody reads could fill)."""
+    name = data["job"]["name"]
+    job = write_job(root / f"{name}.toml", data)
+    log = open(root / "stderr.txt", "w")
+    proc = subprocess.Popen([sys.executable, "-c", "from ghost_pipe.cli import main; main()", "run", str(job),
+                             "--root", str(root / "out")], env={**os.environ, "OMP_NUM_THREADS": "1"},
+                            stdout=subprocess.DEVNULL, stderr=log)
+    log.close()
+    return proc, root / "out" / name
+
+
+def finish_reference(proc: subprocess.Popen, timeout: float) -> None:
+    proc.wait(timeout)
+    assert proc.returncode == 0, (Path(proc.args[-1]).parent / "stderr.txt").read_text()
+
+
+@pytest.mark.slow
 def test_three_random_kills_then_resume_equal_an_uninterrupted_run(tmp_path):
     seed = 20261216
     data = job_dict("kills", tmp_path / "scene" / "seq-01", "7scenes", decode={"width": 126},
                     stream={"chunk_size": 8, "policy": "ghost", "budget": 8000}, evaluate={"max_frames": 6})
     from ghost_pipe.datasets.synthetic import write_scene
     write_scene(tmp_path / "scene", 40, seed=5, width=168, height=126, gt_stride=4)
-    reference = uninterrupted_run(tmp_path / "ref", data)
+    proc, reference = start_reference(tmp_path / "ref", data)
     job = write_job(tmp_path / "kills.toml", data)
     schedule = schedule_for(seed, [("stream", 1.5), ("stream", 1.5), ("mesh", 0.3)])
     killed_in = run_with_kills(job, tmp_path / "out", schedule)
+    finish_reference(proc, 600)
     assert any(k == "stream" for k in killed_in), (schedule, killed_in)
     assert_same_outputs(reference, tmp_path / "out" / "kills")
 
@@ -109,10 +129,11 @@ def test_seven_random_kills_over_a_3000_frame_run(tmp_path):
     data = job_dict("long", tmp_path / "scene" / "seq-01", "7scenes", decode={"width": 126},
                     # 12 frames a layer (68 tokens a frame, 4 layers), as the long-run benchmark
                     stream={"chunk_size": 256, "policy": "ghost", "budget": 3264}, evaluate={"max_frames": 16})
-    reference = uninterrupted_run(tmp_path / "ref", data, timeout=3600)
+    proc, reference = start_reference(tmp_path / "ref", data)
     job = write_job(tmp_path / "long.toml", data)
     schedule = schedule_for(seed, [("decode", 3.0), ("stream", 20.0), ("stream", 60.0), ("stream", 90.0),
                                    ("fuse", 3.0), ("mesh", 5.0), ("evaluate", 1.0)])
     killed_in = run_with_kills(job, tmp_path / "out", schedule, timeout=3600)
+    finish_reference(proc, 3600)
     assert killed_in.count("stream") >= 2, (schedule, killed_in)
     assert_same_outputs(reference, tmp_path / "out" / "long")

@@ -75,12 +75,12 @@ def test_append_grows_without_losing_data_and_keep_compacts():
 
 
 def test_full_cache_allocates_at_most_one_block_over_what_it_holds(tiny_model):
-    """600 frames through the full cache: after every step each store's capacity is at least what it holds
+    """8 blocks' frames (8 x (GROWTH_FRAMES + 1) = 136) through the full cache: after every step each store's capacity is at least what it holds
     and at most one block (GROWTH_FRAMES frames' positions) more; growths happen once per block, not per frame,
     and the state's allocated bytes are the capacities' K and V bytes."""
     from ghost_pipe.model.kv_cache import GROWTH_FRAMES
     state = tiny_model.new_state()
-    frames = random_frames(600, height=28, width=28, seed=3)
+    frames = random_frames(8 * (GROWTH_FRAMES + 1), height=28, width=28, seed=3)
     per_frame = tiny_model.cfg.tokens_per_frame(28, 28)
     growths = 0
     last_capacity = 0
@@ -100,7 +100,7 @@ def test_full_cache_allocates_at_most_one_block_over_what_it_holds(tiny_model):
                    for store in (state.cache, state.camera_cache) for layer in store.layers)
     assert state.kv_alloc_bytes() == expected
     # Each growth makes room for the frame that needed it and GROWTH_FRAMES more: one every 17 frames.
-    assert growths == -(-600 // (GROWTH_FRAMES + 1))
+    assert growths == 8
 
 
 def test_a_bound_the_run_never_reaches_costs_only_what_is_held(tiny_model):

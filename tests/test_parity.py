@@ -8,6 +8,8 @@ import torch
 
 from ghost_pipe.model import build_model, parity_init
 
+pytestmark = pytest.mark.usefixtures("all_torch_threads")     # the full-size model: every core
+
 
 def read_schema(path) -> list[tuple[str, tuple[int, ...]]]:
     lines = path.read_text().splitlines()[1:]
@@ -55,6 +57,7 @@ def test_full_size_streaming_matches_official(fixture, parity_model):
     assert [c.length for c in state.camera_cache.layers] == [16] * 4
 
 
+@pytest.mark.slow
 def test_reference_policies_at_full_size(fixture, parity_model, data_dir):
     """`ghost-reference` and `keysim-reference` on the official-size model, budget 3 frames a layer (dynamic
     allocation; eviction from frame 3): frames 0-2 are the official code's outputs (nothing evicted yet),
