@@ -412,7 +412,7 @@ def submit_cmd(job_file: str, root: str | None, backend: str, address: str | Non
     click.echo(f"queued {run_dir.name} ({run_dir})" + (f" for the {backend} backend" if backend != "local" else ""))
 
 
-def _print_plan(spec, root: str | None, *, force=(), until: str | None = None, calibrate_steps: int = 3,
+def _print_plan(spec, root: str | None, *, force=(), until: str | None = None, calibrate_steps: int = 0,
                 show_spec: bool = True, executor=None) -> None:
     from ghost_pipe.jobs.plan import format_plan, make_plan
     run_dir = _root(root, spec) / spec.name
@@ -425,8 +425,9 @@ def _print_plan(spec, root: str | None, *, force=(), until: str | None = None, c
 @_root_option
 @click.option("--force", "force", multiple=True, metavar="STAGE", help="As `run --force`.")
 @click.option("--until", "until", default=None, metavar="STAGE", help="As `run --until`.")
-@click.option("--calibrate", "calibrate_steps", type=click.IntRange(min=0), default=3, show_default=True,
-              help="Model steps on the first frames to measure the ETA (0: no ETA, no model loaded).")
+@click.option("--calibrate", "calibrate_steps", type=click.IntRange(min=0), default=0, show_default=True,
+              help="Model steps on the first frames to measure the ETA (loads the model: minutes for vggt-1b); "
+                   "0: the step time recorded on this machine for this shape, else an estimate.")
 @click.option("--spec/--no-spec", "show_spec", default=True, help="Print the resolved job.toml after the plan.")
 @_spec_options
 @_job_errors
@@ -434,7 +435,8 @@ def plan_cmd(job_file: str, root: str | None, force: tuple[str, ...], until: str
              show_spec: bool, **spec_options) -> None:
     """What `run JOB_FILE` would do, without doing it: the stages that run or are kept and why (the
     parameters that changed, old -> new), frames to decode, per-layer KV budgets, predicted KV memory
-    against the device's and the full cache's, disk to be written, and an ETA from a few measured steps."""
+    against the device's and the full cache's, disk to be written, and an ETA (the step time recorded on this
+    machine for this shape, else an estimate; --calibrate measures)."""
     _print_plan(_spec_from(job_file, spec_options), root, force=force, until=until,
                 calibrate_steps=calibrate_steps, show_spec=show_spec)
 

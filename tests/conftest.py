@@ -1,11 +1,14 @@
 from __future__ import annotations
 
 import os
+import tempfile
 from pathlib import Path
 
 # Before torch loads its OpenMP runtime: threads that wait for work sleep instead of spinning. On a shared
 # two-core machine spinning threads made a tiny model's step 20-50x slower whenever another process was busy.
 os.environ.setdefault("OMP_WAIT_POLICY", "PASSIVE")
+# The streams the tests run record their step times (io/step_times.py) here, not in the user's ~/.cache.
+os.environ["GHOST_PIPE_CACHE"] = tempfile.mkdtemp(prefix="ghost-pipe-test-cache-")
 
 import pytest  # noqa: E402
 import torch  # noqa: E402

@@ -130,3 +130,33 @@ def test_forcing_a_stage_re_runs_every_stage_after_it(tmp_path):
     starts = [e["stage"] for e in read_events(root / "plan") if e["event"] == "stage_start"]
     assert starts[-3:] == ["fuse", "mesh", "evaluate"]
     assert (root / "plan" / "mesh.ply").is_file() and json.loads((root / "plan" / "state.json").read_text())["state"] == "done"
+
+
+def test_plan_answers_its_eta_from_the_last_stream_of_the_same_shape_on_this_machine(tmp_path, monkeypatch):
+    """Without --calibrate no model is loaded: the ETA is the step time the last stream of the same shape
+    recorded here (io/step_times.py), or, before any, an estimate from the FLOP count, labelled so."""
+    from ghost_pipe.io import step_times
+    monkeypatch.setenv("GHOST_PIPE_CACHE", str(tmp_path / "cache"))
+    first = write_job(tmp_path / "first.toml", job_dict("first", BUILDING))            # 9 photographs
+    result = cli("plan", str(first), "--root", str(tmp_path / "out"), "--no-spec")
+    assert result.exit_code == 0, result.output
+    eta = next(l for l in result.output.splitlines() if l.startswith("ETA:"))
+    assert "ESTIMATE" in eta and "GFLOP a frame" in eta and "--calibrate 3" in eta
+    assert cli("run", str(first), "--root", str(tmp_path / "out")).exit_code == 0
+    lines = (tmp_path / "cache" / step_times.FILE).read_text().splitlines()
+    record = json.loads(lines[-1])
+    assert record["frames"] == 9 and record["preset"] == "tiny" and (record["height"], record["width"]) == (98, 126)
+    # The recorded step time is the mean of the rows' step_ms (the Parquet column).
+    import pyarrow.dataset as ds
+    steps = ds.dataset(tmp_path / "out" / "first" / "stream" / "parts").to_table().column("step_ms").to_numpy()
+    assert abs(record["seconds_per_frame"] - steps.mean() / 1000) <= 1e-3 * steps.mean() / 1000 + 1e-9
+    second = write_job(tmp_path / "second.toml", job_dict("second", BUILDING))
+    eta = next(l for l in cli("plan", str(second), "--root", str(tmp_path / "out"), "--no-spec").output.splitlines()
+               if l.startswith("ETA:"))
+    assert "recorded by a 9-frame stream of this shape on this machine" in eta
+    assert f"{record['seconds_per_frame']:.3f} s a frame" in eta
+    # Another shape (a budget) has no record: an estimate again.
+    other = write_job(tmp_path / "other.toml", job_dict("other", BUILDING, stream={"policy": "ghost", "budget": 3000}))
+    eta = next(l for l in cli("plan", str(other), "--root", str(tmp_path / "out"), "--no-spec").output.splitlines()
+               if l.startswith("ETA:"))
+    assert "ESTIMATE" in eta

@@ -3,9 +3,13 @@
 For a job file and its run folder: which stages run and which are kept, and for each re-run the parameters
 that changed (old -> new) or the stage before it that re-runs; the frames to decode; the per-layer KV
 budgets; the predicted peak KV memory against the device's memory and against the full cache; the disk the
-run will write against the free space; and an ETA from a few measured model steps on the first frames.
+run will write against the free space; and an ETA. It answers in a second or two whatever the model: the
+checkpoint's keys and shapes come from its header (model/checkpoint.read_shapes), no weights are loaded, and
+the ETA is the step time recorded by the last stream of the same shape on this machine (io/step_times.py), or
+else an estimate from the model's FLOP count at this machine's measured matmul rate (labelled so);
+`--calibrate N` measures N steps instead (that loads the model: minutes for vggt-1b).
 Nothing is written to the run folder (not even the checkpoint's hash record); reading a Long3D scene may
-extract its archive once, as any reader of it would. The ETA is measured on this machine.
+extract its archive once, as any reader of it would.
 """
 
 from __future__ import annotations
@@ -15,6 +19,7 @@ import time
 from pathlib import Path
 from typing import Any
 
+from ghost_pipe.io import step_times
 from ghost_pipe.io.run_folder import JOB_FILE
 from ghost_pipe.jobs.disk_space import kv_bytes_at_end, predicted_bytes
 from ghost_pipe.jobs.limits import physical_memory_bytes
@@ -74,8 +79,65 @@ def calibrate(spec: JobSpec, steps: int) -> dict[str, Any] | None:
     return {"steps": len(times), "seconds_per_frame": per_frame, "device": str(model.device)}
 
 
+def job_shape(spec: JobSpec, device: str, height: int, width: int) -> dict[str, Any]:
+    """The keys a recorded step time must match (io/step_times.py): the machine and the work's shape."""
+    import torch
+    model, stream = spec.data["model"], spec.data["stream"]
+    return {"cpu": step_times.cpu_model(), "device": device.split(":")[0], "preset": model["preset"],
+            "height": height, "width": width, "policy": stream["policy"], "budget": stream["budget"],
+            "threads": model["threads"] or torch.get_num_threads()}
+
+
+def matmul_gflops(seconds: float = 0.2) -> float:
+    """This machine's float32 matmul rate (GFLOP/s) on 512 x 512 products with torch's threads."""
+    import torch
+    a, b = torch.randn(512, 512), torch.randn(512, 512)
+    a @ b                                   # one-off costs (thread pool, first allocation)
+    n, start = 0, time.perf_counter()
+    while time.perf_counter() - start < seconds:
+        a @ b
+        n += 1
+    return 2 * 512**3 * n / (time.perf_counter() - start) / 1e9
+
+
+def flop_estimate(spec: JobSpec, height: int, width: int) -> dict[str, Any]:
+    """Seconds per frame from the FLOP count: every weight multiplies every token once (2 FLOPs), plus the
+    global attention over the cache (QK^T and AV: 4 x dim FLOPs per query-key pair, the cache at its budget
+    or, for the full cache, half the video), at this machine's matmul rate. A floor: real steps also pay
+    small ops, memory traffic and the heads' convolutions at full resolution."""
+    import torch
+
+    from ghost_pipe.model import StreamVGGT, get_config
+    cfg = get_config(spec.data["model"]["preset"])
+    with torch.device("meta"):
+        params = sum(p.numel() for p in StreamVGGT(cfg).parameters())
+    tokens = cfg.tokens_per_frame(height, width)
+    s = spec.data["stream"]
+    keys = s["budget"] / cfg.depth if s["policy"] != "full" else tokens * 64
+    flops = 2 * params * tokens + 4 * cfg.embed_dim * tokens * keys * cfg.depth
+    rate = matmul_gflops()
+    return {"source": "estimate", "seconds_per_frame": flops / (rate * 1e9), "gflop_per_frame": flops / 1e9,
+            "gflops": rate}
+
+
+def eta(spec: JobSpec, device: str, height: int, width: int, calibrate_steps: int) -> dict[str, Any] | None:
+    """The stream's seconds per frame: measured now (--calibrate), recorded on this machine, or estimated."""
+    if spec.data["model"]["predictor"] == "oracle":
+        return None
+    if calibrate_steps >= 2:
+        measured = calibrate(spec, calibrate_steps)
+        return {**measured, "source": "measured"} if measured else None
+    recorded = step_times.lookup(job_shape(spec, device, height, width))
+    if recorded:
+        return {"source": "recorded", "seconds_per_frame": recorded["seconds_per_frame"],
+                "frames": recorded["frames"], "at": recorded["at"], "device": recorded["device"]}
+    if device.startswith("cuda"):
+        return None                # the GPU's rate is not measured without initialising CUDA here
+    return flop_estimate(spec, height, width)
+
+
 def make_plan(run_dir: Path, spec: JobSpec, *, force=(), until: str | None = None,
-              calibrate_steps: int = 3, executor=None) -> dict[str, Any]:
+              calibrate_steps: int = 0, executor=None) -> dict[str, Any]:
     runner = Runner(run_dir, spec, force=force, until=until, executor=executor)
     info = runner.validate()
     height, width, frames = info["height"], info["width"], info["frames_estimate"]
@@ -96,7 +158,7 @@ def make_plan(run_dir: Path, spec: JobSpec, *, force=(), until: str | None = Non
         free = shutil.disk_usage(existing).free
     except OSError:
         free = None
-    timing = calibrate(spec, calibrate_steps) if "stream" in running else None
+    timing = eta(spec, device, height, width, calibrate_steps) if "stream" in running else None
     return {"job": spec.name, "run_dir": str(run_dir), "exists": exists, "input": str(spec.input_path),
             "kind": info["kind"], "frames": frames, "height": height, "width": width, "stages": stages,
             "policy": spec.data["stream"]["policy"], "budget": spec.data["stream"]["budget"],
@@ -132,8 +194,17 @@ def format_plan(plan: dict[str, Any], show_spec: bool = True) -> str:
         lines.append(f"disk: {parts}; {_mib(plan['disk_free_bytes'])} free")
     c = plan["calibration"]
     if c:
+        how = {"measured": lambda: f"measured over {c['steps'] - 1} steps on {c['device']}",
+               "recorded": lambda: (f"recorded by a {c['frames']}-frame stream of this shape on this machine "
+                                    f"({c['device']}, {c['at'][:10]})"),
+               "estimate": lambda: (f"an ESTIMATE: {c['gflop_per_frame']:,.1f} GFLOP a frame at this machine's "
+                                    f"{c['gflops']:,.0f} GFLOP/s matmul rate, a floor; `--calibrate 3` measures")}
         lines.append(f"ETA: stream about {_duration(plan['eta_s'])} ({c['seconds_per_frame']:.3f} s a frame, "
-                     f"measured over {c['steps'] - 1} steps on {c['device']}; a full cache slows as it grows)")
+                     f"{how[c['source']]()}; a full cache slows as it grows)")
+    elif plan["calibration"] is None and any(s["stage"] == "stream" and s["action"] == "run" for s in plan["stages"]) \
+            and plan["device"].startswith("cuda"):
+        lines.append("ETA: not known for this GPU yet (no stream of this shape recorded here); "
+                     "`--calibrate 3` measures")
     if show_spec:
         lines += ["", "resolved job.toml:", plan["spec_toml"].rstrip()]
     return "\n".join(lines)

@@ -27,6 +27,7 @@ from typing import Any
 
 from ghost_pipe.datasets.frame import DatasetError
 from ghost_pipe.io.atomic import remove, sha256_file, sha256_json, write_json_atomic, write_text_atomic
+from ghost_pipe.io.file_hashes import known_sha256, sha256_remembered
 from ghost_pipe.jobs.events import EventLog
 from ghost_pipe.jobs.executor import Executor, StageCall
 from ghost_pipe.jobs.lock import JobLock
@@ -227,7 +228,13 @@ class Runner:
                 return cached["sha256"]
         except (OSError, ValueError, KeyError):
             pass
-        digest = sha256_file(path)   # seconds for a 5 GB checkpoint, once per checkpoint file
+        digest = known_sha256(path)  # hashed before on this machine (io/file_hashes.py)
+        if digest is None and not record and not (self.run_dir / manifest_file("stream")).is_file():
+            # A plan with no earlier stream to compare with: every stage runs whatever the digest, and hashing
+            # a 4.8 GB checkpoint would cost the plan 10 s to a minute.
+            return "not hashed yet (no earlier stream in this run folder to compare with)"
+        if digest is None:
+            digest = sha256_remembered(path)   # seconds for a 5 GB checkpoint, once per file on this machine
         if record:
             cache_file.parent.mkdir(exist_ok=True)
             write_json_atomic(cache_file, {**ident, "sha256": digest})

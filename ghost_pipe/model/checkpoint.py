@@ -108,10 +108,26 @@ def check_schema(path: str | Path, preset: str | ModelConfig) -> None:
     with torch.device("meta"):
         model = StreamVGGT(get_config(preset))
     expected = {k: tuple(v.shape) for k, v in model.state_dict().items()}
-    _check_keys(expected, read_state_dict(path), source=str(path))
+    _check_keys(expected, read_shapes(path), source=str(path))
 
 
-def _check_keys(expected: dict[str, tuple], sd: dict[str, torch.Tensor], source: str) -> dict[str, torch.Tensor]:
+def read_shapes(path: str | Path) -> dict[str, tuple[int, ...]]:
+    """Key -> shape of a checkpoint without reading its tensors' data: a .safetensors file's header, or a
+    .pth's pickle with its storages memory-mapped (pages never touched). What `plan` needs to check a 4.8 GB
+    checkpoint in a second."""
+    path = Path(path)
+    if path.suffix == ".safetensors" and path.is_file():
+        try:
+            from safetensors import safe_open
+            with safe_open(str(path), framework="pt") as f:
+                return {k: tuple(f.get_slice(k).get_shape()) for k in f.keys()}
+        except Exception as exc:  # noqa: BLE001 - any reader failure is a bad file for the user
+            raise CheckpointError(f"{path}: not a readable checkpoint ({type(exc).__name__}: {exc})") from exc
+    return {k: tuple(v.shape) for k, v in read_state_dict(path).items()}
+
+
+def _check_keys(expected: dict[str, tuple], sd: dict, source: str) -> dict:
+    """`sd`: key -> tensor, or key -> shape (read_shapes)."""
     sd = {k: v for k, v in sd.items() if not k.startswith(DROPPED_PREFIXES)}
     missing = [k for k in expected if k not in sd]
     unexpected = [k for k in sd if k not in expected]
@@ -125,7 +141,9 @@ def _check_keys(expected: dict[str, tuple], sd: dict[str, torch.Tensor], source:
             parts.append(f"{len(unexpected)} unexpected key(s) ({first(unexpected)})")
         raise CheckpointError(f"{source}: does not match model preset: " + "; ".join(parts)
                               + ". Is it a StreamVGGT/VGGT checkpoint of the same preset?")
-    wrong = [f"{k} {tuple(sd[k].shape)} != {shape}" for k, shape in expected.items() if tuple(sd[k].shape) != shape]
+    def shape_of(value) -> tuple:
+        return tuple(value.shape) if hasattr(value, "shape") else tuple(value)
+    wrong = [f"{k} {shape_of(sd[k])} != {shape}" for k, shape in expected.items() if shape_of(sd[k]) != shape]
     if wrong:
         raise CheckpointError(f"{source}: {len(wrong)} tensor(s) have the wrong shape ({'; '.join(wrong[:3])})")
     return sd

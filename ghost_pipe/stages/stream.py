@@ -45,6 +45,7 @@ from ghost_pipe.eviction.signals import SignalTable, compute_frame_signals
 from ghost_pipe.io.atomic import commit_dir
 from ghost_pipe.io.background_writer import new_writer
 from ghost_pipe.model.device import resolve_device
+from ghost_pipe.io import step_times
 from ghost_pipe.io.npy_rows import NpyRowWriter
 from ghost_pipe.io.process_memory import resident_bytes
 from ghost_pipe.io.parquet_schemas import (RETENTION_SCHEMA, SIGNALS_SCHEMA, STREAM_SCHEMA, make_table,
@@ -61,6 +62,7 @@ from ghost_pipe.stages.stream_partial import (PartialChunk, discard_partials, lo
                                               take_partial)
 
 RETENTION_BINS = 64
+MIN_RECORDED_FRAMES = 8     # sessions shorter than this leave no step-time record (one-off costs dominate)
 
 
 @dataclass(frozen=True)
@@ -582,6 +584,13 @@ class _StreamRun:
             bar.close()
         session_frames = done - start_chunk * p.chunk_size - carried
         elapsed = time.perf_counter() - session_start
+        if m.predictor == "model" and session_frames >= MIN_RECORDED_FRAMES and self.step_total > 0:
+            # What a step cost here, for `plan`'s ETA of the next job of this shape (io/step_times.py).
+            step_times.record({"cpu": step_times.cpu_model(), "device": device.split(":")[0], "preset": m.preset,
+                               "height": self.size[0], "width": self.size[1], "policy": p.policy,
+                               "budget": p.budget, "threads": torch.get_num_threads(),
+                               "compute_dtype": self.model.compute_dtype},
+                              self.step_total / session_frames, session_frames)
         bad = nonfinite_camera_frames(ctx.run_dir)
         if bad:
             # Said where it first appears; fuse drops such points, and exports that carry cameras refuse them.
