@@ -117,15 +117,49 @@ def test_tum_trajectory_gives_the_true_camera_centres(run):
     np.testing.assert_allclose(R, c2w[3, :3, :3], atol=1e-6)
 
 
-def test_glb_is_a_decimated_mesh_trimesh_opens(run):
+def triangle_soup(vertices: np.ndarray, triangles: np.ndarray) -> np.ndarray:
+    """[F, 9] corner coordinates of each triangle, independent of vertex numbering and triangle order but not
+    of winding: each triangle's corners rotated to start at its smallest, then the rows sorted."""
+    corners = np.round(vertices[triangles], 5)                          # [F, 3, 3]
+    keys = [tuple(map(tuple, c)) for c in corners]
+    rows = []
+    for c in keys:
+        k = min(range(3), key=lambda i: c[i])
+        rows.append(sum(c[k:] + c[:k], ()))
+    return np.array(sorted(rows))
+
+
+def test_glb_is_a_binary_gltf_in_y_up_axes_that_open3d_and_trimesh_open(run):
+    """A real GLB (header, JSON chunk, BIN chunk), decimated, read back by Open3D (which refused the base64
+    buffers it writes itself) and trimesh: the same vertices as the decimated mesh turned from OpenCV axes
+    (y down, z forward) to glTF's (y up, z towards the viewer): x, -y, -z."""
+    import struct
     run_dir, _, root = run
     out = export(run_dir, root, "glb", "--max-faces", "2000")
+    blob = (out / "mesh.glb").read_bytes()
+    magic, version, length = struct.unpack_from("<4sII", blob)
+    json_len, json_type = struct.unpack_from("<I4s", blob, 12)
+    bin_len, bin_type = struct.unpack_from("<I4s", blob, 20 + json_len)
+    assert (magic, version, length, json_type, bin_type) == (b"glTF", 2, len(blob), b"JSON", b"BIN\0")
+    assert 20 + json_len + 8 + bin_len == len(blob) and json_len % 4 == 0 and bin_len % 4 == 0
+    doc = json.loads(blob[20:20 + json_len])
+    assert "uri" not in doc["buffers"][0] and doc["buffers"][0]["byteLength"] == bin_len
+
+    read = o3d.io.read_triangle_mesh(str(out / "mesh.glb"))
     scene = trimesh.load(str(out / "mesh.glb"))
-    mesh = scene.to_geometry() if hasattr(scene, "to_geometry") else scene.dump(concatenate=True)
-    assert 0 < len(mesh.faces) <= 2000
-    full = np.asarray(o3d.io.read_triangle_mesh(str(run_dir / "mesh.ply")).vertices)
-    lo, hi = full.min(0), full.max(0)
-    assert np.all(mesh.vertices.min(0) >= lo - 0.05) and np.all(mesh.vertices.max(0) <= hi + 0.05)
+    tri = scene.to_geometry() if hasattr(scene, "to_geometry") else scene.dump(concatenate=True)
+    assert 0 < len(read.triangles) == len(tri.faces) <= 2000
+    # The source of the export, decimated the same way, in the pipeline's OpenCV axes.
+    source = o3d.io.read_triangle_mesh(str(run_dir / "mesh.ply"))
+    source = source.simplify_quadric_decimation(target_number_of_triangles=2000).remove_unreferenced_vertices()
+    expected = np.asarray(source.vertices) * np.array([1.0, -1.0, -1.0])
+    want = triangle_soup(expected, np.asarray(source.triangles))
+    np.testing.assert_allclose(triangle_soup(np.asarray(read.vertices), np.asarray(read.triangles)), want, atol=1e-5)
+    np.testing.assert_allclose(triangle_soup(np.asarray(tri.vertices), np.asarray(tri.faces)), want, atol=1e-5)
+    got = np.asarray(read.vertices)
+    # The soups are compared with each triangle's corners in cyclic order: half a turn about x kept the winding.
+    # The ground (the scene's lowest surface in OpenCV's y-down axes: the largest y) is now the lowest y.
+    assert np.isclose(got[:, 1].min(), -np.asarray(source.vertices)[:, 1].max(), atol=1e-6)
 
 
 def test_exports_refuse_non_finite_cameras_and_missing_inputs(run, tmp_path):

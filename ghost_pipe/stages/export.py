@@ -5,7 +5,8 @@
                 cloud voxel-downsampled to at most `max_points` (tracks empty: no 2D-3D correspondences)
     nerfstudio  transforms.json (OpenGL camera axes, applied_transform, strict JSON) + images + sparse_pc.ply
     tum         trajectory.txt, one `timestamp tx ty tz qx qy qz qw` line per frame (camera-to-world), for evo
-    glb         the mesh decimated to at most `max_faces` triangles as binary glTF (browser viewers)
+    glb         the mesh decimated to at most `max_faces` triangles as binary glTF, +Y up (browser viewers,
+                Blender, Open3D)
 
 Non-finite cameras are refused with the first bad frame named, never written; a format whose input a stage
 has not produced yet (no fused cloud, no mesh) is refused with the stage to run."""
@@ -17,6 +18,7 @@ from pathlib import Path
 
 import numpy as np
 
+from ghost_pipe.io.gltf import write_glb as write_gltf
 from ghost_pipe.io.colmap import write_colmap_binary, write_colmap_cameras_text, write_colmap_text
 from ghost_pipe.io.nerfstudio import write_transforms
 from ghost_pipe.io.ply import write_point_cloud
@@ -169,15 +171,16 @@ def write_tum(path: Path, timestamps: np.ndarray, world_from_cam: np.ndarray) ->
 
 
 def write_glb(mesh_path: Path, out_path: Path, max_faces: int) -> None:
-    """The mesh decimated (quadric error) to at most `max_faces` triangles, as binary glTF."""
+    """The mesh decimated (quadric error) to at most `max_faces` triangles, as binary glTF in glTF's axes
+    (+Y up: io/gltf.py), with its vertex colours and normals."""
     import open3d as o3d
     mesh = o3d.io.read_triangle_mesh(str(mesh_path))
     if len(mesh.triangles) == 0:
         raise StageError(f"{mesh_path}: the mesh is empty; nothing to export as glb")
     if len(mesh.triangles) > max_faces:
         mesh = mesh.simplify_quadric_decimation(target_number_of_triangles=max_faces)
+    mesh.remove_unreferenced_vertices()           # decimation leaves the vertices it merged away
     mesh.compute_vertex_normals()
-    tmp = out_path.with_name(f".{out_path.stem}.tmp.glb")
-    if not o3d.io.write_triangle_mesh(str(tmp), mesh):
-        raise StageError(f"{out_path}: Open3D could not write the glb")
-    tmp.replace(out_path)
+    colors = np.asarray(mesh.vertex_colors) if mesh.has_vertex_colors() else None
+    write_gltf(out_path, np.asarray(mesh.vertices), np.asarray(mesh.triangles), np.asarray(mesh.vertex_normals),
+               colors, opencv_axes=True)
