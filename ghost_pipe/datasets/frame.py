@@ -19,6 +19,26 @@ class DatasetError(ValueError):
         super().__init__(f"{path}: {problem}")
 
 
+def require_readable(path: str | Path, what: str) -> None:
+    """DatasetError with the real reason when `path` cannot be opened for reading: missing, a folder, or the
+    operating system's refusal (EACCES: permission denied, EIO, ...) named as such, so that an unreadable
+    file is never reported as a corrupt one."""
+    import errno
+    try:
+        with open(path, "rb"):
+            pass
+    except FileNotFoundError:
+        raise DatasetError(path, f"{what} is missing") from None
+    except IsADirectoryError:
+        raise DatasetError(path, f"{what} is a folder, not a file") from None
+    except PermissionError:
+        raise DatasetError(path, f"{what} cannot be read: permission denied (EACCES); the file exists, so "
+                                 "give this user read access (chmod / chown) or run as one that has it") from None
+    except OSError as exc:
+        code = errno.errorcode.get(exc.errno or 0, "?")
+        raise DatasetError(path, f"{what} cannot be read: {exc.strerror} ({code})") from None
+
+
 @dataclass
 class Frame:
     """One frame of a sequence, with whatever ground truth the dataset has.

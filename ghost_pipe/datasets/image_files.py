@@ -8,15 +8,14 @@ from pathlib import Path
 import cv2
 import numpy as np
 
-from ghost_pipe.datasets.frame import DatasetError
+from ghost_pipe.datasets.frame import DatasetError, require_readable
 
 IMAGE_SUFFIXES = (".jpg", ".jpeg", ".png", ".bmp", ".tif", ".tiff", ".webp")
 
 
 def read_rgb(path: Path) -> np.ndarray:
     """An image file as uint8 H x W x 3 in RGB order (OpenCV decodes BGR)."""
-    if not path.is_file():
-        raise DatasetError(path, "colour image is missing")
+    require_readable(path, "colour image")
     bgr = cv2.imread(str(path), cv2.IMREAD_COLOR)
     if bgr is None:
         raise DatasetError(path, "cannot decode colour image (corrupt or not an image)")
@@ -36,8 +35,7 @@ def read_depth_png(
     `invalid_value` is the raw code a sensor writes for "no depth" (7-Scenes: 65535); depths below
     `min_depth` or above `max_depth` (metres) are also set to 0, as the evaluation loaders do.
     """
-    if not path.is_file():
-        raise DatasetError(path, "depth image is missing")
+    require_readable(path, "depth image")
     raw = cv2.imread(str(path), cv2.IMREAD_UNCHANGED)
     if raw is None:
         raise DatasetError(path, "cannot decode depth image (corrupt or not an image)")

@@ -12,7 +12,7 @@ from pathlib import Path
 
 import numpy as np
 
-from ghost_pipe.datasets.frame import DatasetError, Frame, IndexedFrameSource
+from ghost_pipe.datasets.frame import DatasetError, Frame, IndexedFrameSource, require_readable
 from ghost_pipe.datasets.geometry import OPENGL_TO_OPENCV, intrinsic_matrix, invert_pose
 from ghost_pipe.datasets.image_files import read_depth_png, read_rgb
 from ghost_pipe.datasets.sampling import select_frames
@@ -75,8 +75,7 @@ def read_nrgbd_poses(path: Path, num_frames: int) -> tuple[np.ndarray, list[int]
     those frames); the identity is set in the file's OpenGL convention and then flipped like every other
     pose. The indices are returned so that callers can warn about them.
     """
-    if not path.is_file():
-        raise DatasetError(path, "NRGBD poses file is missing")
+    require_readable(path, "NRGBD poses file")
     try:
         values = np.loadtxt(path, dtype=np.float64, ndmin=2)
     except ValueError as error:

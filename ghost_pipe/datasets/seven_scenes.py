@@ -19,7 +19,7 @@ from typing import Literal
 import cv2
 import numpy as np
 
-from ghost_pipe.datasets.frame import DatasetError, Frame, IndexedFrameSource
+from ghost_pipe.datasets.frame import DatasetError, Frame, IndexedFrameSource, require_readable
 from ghost_pipe.datasets.geometry import intrinsic_matrix, invert_pose
 from ghost_pipe.datasets.image_files import read_depth_png, read_rgb
 from ghost_pipe.datasets.point_cloud_files import read_ply
@@ -92,6 +92,7 @@ class SevenScenesSequence(IndexedFrameSource):
 
 def read_text_matrix(path: Path, shape: tuple[int, int], what: str, noun: str) -> np.ndarray:
     """A whitespace-separated matrix text file of exactly `shape`, as float64; DatasetError otherwise."""
+    require_readable(path, what)
     try:
         matrix = np.loadtxt(path, dtype=np.float64)
     except ValueError as error:

@@ -7,7 +7,7 @@ from pathlib import Path
 
 import cv2
 
-from ghost_pipe.datasets.frame import DatasetError, Frame, FrameSource
+from ghost_pipe.datasets.frame import DatasetError, Frame, FrameSource, require_readable
 
 
 class VideoFile(FrameSource):
@@ -37,8 +37,7 @@ class VideoFile(FrameSource):
             capture.release()
 
     def _open(self) -> cv2.VideoCapture:
-        if not self.path.is_file():
-            raise DatasetError(self.path, "video file is missing")
+        require_readable(self.path, "video file")
         capture = cv2.VideoCapture(str(self.path))
         if not capture.isOpened():
             raise DatasetError(self.path, "cannot open video (corrupt, or a codec OpenCV lacks)")

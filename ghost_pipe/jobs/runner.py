@@ -259,7 +259,9 @@ class Runner:
         d = self.spec.data
         ident = self.stage_identity(record)
         keys: dict[str, str] = {}
-        keys["decode"] = sha256_json({"stage": "decode", "v": STAGES["decode"].version, "params": d["decode"],
+        from ghost_pipe.stages.decode import DecodeParams
+        decode = {k: v for k, v in d["decode"].items() if k not in DecodeParams.NOT_IN_KEY}
+        keys["decode"] = sha256_json({"stage": "decode", "v": STAGES["decode"].version, "params": decode,
                                       "input": ident["decode"]})
         keys["stream"] = sha256_json({"stage": "stream", "v": STAGES["stream"].version, "up": keys["decode"],
                                       "model": ident["stream"], "params": d["stream"]})

@@ -44,6 +44,12 @@ class DecodeParams:
     target_frames: int = 0        # > 0: choose the stride so that about this many frames remain
     max_frames: int = 0           # > 0: at most this many frames
     reduce: str = "first"         # how max_frames cuts: keep the first ones, or "linspace" spread them
+    require_all_frames: bool = False  # refuse an input that decodes fewer frames than it declares (a video
+                                      # cut short: the container says 30, 15 decode); false: warn and go on
+
+    # Parameters that cannot change what decode writes (it either writes the same frames or refuses): left
+    # out of the stage key, so setting them never re-runs a finished decode.
+    NOT_IN_KEY = ("require_all_frames",)
 
     def validate(self) -> None:
         if self.width < 14 or self.width % 14:
@@ -292,9 +298,21 @@ def run_decode(ctx: StageContext, input_path: str | Path, kind: str, p: DecodePa
     if n == 0:
         shutil.rmtree(tmp, ignore_errors=True)
         raise StageError(f"{input_path}: no frames decoded (selection {asdict(p)})")
+    missing = (total or 0) - n
+    if missing > 0:
+        # The source declared more than it gave (a video whose index survived a cut, a container's count).
+        last = columns["source_frame_index"][-1]
+        message = (f"{input_path}: declares {len(source)} frames ({total} selected) but only {n} decoded; the "
+                   f"input ends after source frame {last} (a truncated or damaged file?)")
+        if p.require_all_frames:
+            shutil.rmtree(tmp, ignore_errors=True)
+            raise StageError(message + "; [decode] require_all_frames = true refuses it")
+        ctx.warn(message + "; the run goes on with what decoded ([decode] require_all_frames = true refuses)")
+        ctx.emit("input_truncated", declared=len(source), selected=total, decoded=n, last_source_frame=last)
     meta = {"source_path": str(Path(input_path).resolve()), "source_kind": kind,
             "source_frames": len(source), "fps": getattr(source, "fps", None),
             "preprocess_mode": p.mode, "target_width": p.width}
     write_table_atomic(make_table(columns, FRAMES_SCHEMA, meta), tmp / Path(FRAMES_TABLE).name)
     commit_dir(tmp, final)
-    return {"frames": n, "height": size[0], "width": size[1], "kind": kind, "source_frames": len(source)}
+    return {"frames": n, "height": size[0], "width": size[1], "kind": kind, "source_frames": len(source),
+            **({"frames_selected": total, "frames_missing": missing} if missing > 0 else {})}
