@@ -58,19 +58,15 @@ def test_a_truncated_video_is_said_loudly_and_refused_on_request(tmp_path):
     manifest = json.loads((run_dir / "manifests" / "decode.json").read_text())
     assert manifest["summary"]["frames_missing"] == FRAMES - decodable
 
-    strict = write_job(tmp_path / "strict.toml", {**data, "job": {"name": "strict"},
-                                                   "decode": {**data["decode"], "require_all_frames": True}})
-    result = cli("run", str(strict), "--root", str(tmp_path / "out"))
+    # The same job, now asking for every frame: decode re-runs under the option and refuses, in one line.
+    result = cli("run", str(job), "--root", str(tmp_path / "out"), "--set", "decode.require_all_frames=true")
     assert result.exit_code != 0
     assert "require_all_frames = true refuses it" in result.output and "Traceback" not in result.output
-    assert not (tmp_path / "out" / "strict" / "frames").exists()
+    assert not (run_dir / "frames").exists()
 
-    # The option cannot change what decode writes: setting it on a finished run re-runs nothing.
-    whole = write_job(tmp_path / "whole.toml", job_dict("whole", BUILDING, decode={"max_frames": 3}))
-    assert cli("run", str(whole), "--root", str(tmp_path / "out"), "--until", "decode").exit_code == 0
-    plan = cli("plan", str(whole), "--root", str(tmp_path / "out"), "--no-spec", "--until", "decode",
-               "--set", "decode.require_all_frames=true").output
-    assert "decode    skip" in plan, plan
+    # Left at its default, the option leaves the stage key as it was before the option existed.
+    from ghost_pipe.jobs.runner import key_params
+    assert "require_all_frames" not in key_params({"decode": dict(data["decode"], require_all_frames=False)}, "decode")
 
 
 def _unprivileged(args: list[str]) -> list[str]:

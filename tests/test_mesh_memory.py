@@ -29,8 +29,11 @@ def test_300_tiny_frames_mesh_with_default_settings_in_bounded_memory(tmp_path):
     assert done.returncode == 0, done.stderr
     peak_gib = resource.getrusage(resource.RUSAGE_CHILDREN).ru_maxrss / 2**20
     assert peak_gib < 2.0 or peak_gib <= before / 2**20, f"peak RSS {peak_gib:.2f} GiB"
-    assert "using" in done.stderr and "would need more than 2.0 GB" in done.stderr     # said, not silent
+    # Said, not silent: warned, and recorded as a substitution in the stage's summary.
+    assert "mesh.voxel_size" in done.stderr and "would need more than max_memory_gb = 2.0 GB" in done.stderr
     events = [json.loads(line) for line in (tmp_path / "out" / "long" / "events.jsonl").read_text().splitlines()]
     mesh = next(e for e in events if e["event"] == "stage_done" and e["stage"] == "mesh")["summary"]
     assert mesh["method"] == "tsdf" and mesh["faces"] > 0 and mesh["frames_integrated"] == 300
     assert mesh["grid_bytes"] == grid_bytes(mesh["blocks"], 8) <= 2 * 2**30
+    (sub,) = mesh["substitutions"]
+    assert sub["parameter"] == "mesh.voxel_size" and sub["used"] == mesh["voxel_size"] > sub["requested"]

@@ -38,7 +38,7 @@ from ghost_pipe.jobs.stage_process import StageCrashed, StageRaised
 from ghost_pipe.jobs.state import (cancel_requested, checkpoint_request, record_process_failure, request_checkpoint,
                                    write_state)
 from ghost_pipe.stages.context import CheckpointStop, StageContext, StageError, StopRequested
-from ghost_pipe.stages.registry import STAGE_NAMES, STAGES
+from ghost_pipe.stages.registry import SECTIONS, STAGE_NAMES, STAGES
 
 FORCED = "forced (--force)"
 HASH_LIMIT = 16 << 20   # outputs up to this size get a SHA-256 in the manifest (bigger: size only)
@@ -118,6 +118,17 @@ def remove_leftovers(run_dir: Path) -> list[str]:
                 shutil.rmtree(child) if child.is_dir() and not child.is_symlink() else child.unlink()
                 removed.append(str(child.relative_to(run_dir)))
     return sorted(removed)
+
+
+def key_params(data: dict, section: str) -> dict:
+    """A section's parameters as they enter its stage's key. Options its parameter class lists in
+    KEY_WHEN_SET (added after runs existed, e.g. strict) enter only when they differ from their default, so
+    the default keeps every older run folder's key (nothing re-runs on upgrade), and setting one re-runs the
+    stage under it (a strict stage then refuses what it substituted before)."""
+    cls = SECTIONS.get(section)
+    optional = getattr(cls, "KEY_WHEN_SET", ())
+    defaults = {f: getattr(cls, f) for f in optional}
+    return {k: v for k, v in data[section].items() if not (k in optional and v == defaults[k])}
 
 
 class Runner:
@@ -259,17 +270,16 @@ class Runner:
         d = self.spec.data
         ident = self.stage_identity(record)
         keys: dict[str, str] = {}
-        from ghost_pipe.stages.decode import DecodeParams
-        decode = {k: v for k, v in d["decode"].items() if k not in DecodeParams.NOT_IN_KEY}
-        keys["decode"] = sha256_json({"stage": "decode", "v": STAGES["decode"].version, "params": decode,
-                                      "input": ident["decode"]})
+        keys["decode"] = sha256_json({"stage": "decode", "v": STAGES["decode"].version,
+                                      "params": key_params(d, "decode"), "input": ident["decode"]})
         keys["stream"] = sha256_json({"stage": "stream", "v": STAGES["stream"].version, "up": keys["decode"],
-                                      "model": ident["stream"], "params": d["stream"]})
+                                      "model": ident["stream"], "params": key_params(d, "stream")})
         previous = keys["stream"]
         # Every later stage: its own parameters and the key before it (a change re-runs it and what follows).
         for stage in STAGE_NAMES[2:]:
             (section,) = STAGES[stage].sections
-            keys[stage] = sha256_json({"stage": stage, "v": STAGES[stage].version, "up": previous, "params": d[section]})
+            keys[stage] = sha256_json({"stage": stage, "v": STAGES[stage].version, "up": previous,
+                                       "params": key_params(d, section)})
             previous = keys[stage]
         return keys
 

@@ -160,6 +160,12 @@ def render(run: RunData, entries: list[FigureEntry]) -> str:
                     'metrics mean nothing; memory, retention and timing are real.</p>')
     body.append(f"<nav>{nav}</nav>")
     body.append("<h2>Summary</h2>" + _table(_summary(run)))
+    for stage, manifest in run.manifests.items():
+        for sub in (manifest.get("summary") or {}).get("substitutions") or []:
+            body.append(f'<p class="warn">Substituted by the {escape(stage)} stage: {escape(sub["parameter"])} '
+                        f'{sub["requested"]:.4g} was asked for, {sub["used"]:.4g} was used ({escape(sub["reason"])}). '
+                        f'Every figure below comes from {sub["used"]:.4g}; <code>strict = true</code> in the '
+                        f'section refuses instead.</p>')
     for key, title in SECTIONS:
         body.append(f'<h2 id="{key}">{escape(title)}</h2>')
         body += [_figure(e) for e in entries if e.section == key]

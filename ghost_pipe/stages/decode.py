@@ -47,9 +47,9 @@ class DecodeParams:
     require_all_frames: bool = False  # refuse an input that decodes fewer frames than it declares (a video
                                       # cut short: the container says 30, 15 decode); false: warn and go on
 
-    # Parameters that cannot change what decode writes (it either writes the same frames or refuses): left
-    # out of the stage key, so setting them never re-runs a finished decode.
-    NOT_IN_KEY = ("require_all_frames",)
+    # Added after runs existed: in the stage key only when set (jobs/runner.key_params), so older
+    # run folders keep their keys.
+    KEY_WHEN_SET = ("require_all_frames",)
 
     def validate(self) -> None:
         if self.width < 14 or self.width % 14:

@@ -30,6 +30,7 @@ from ghost_pipe.model.preprocess import target_size
 from ghost_pipe.stages.context import StageContext, StageError, throughput
 from ghost_pipe.io.run_folder import FRAMES_TABLE, METRICS_JSON
 from ghost_pipe.stages.decode import GT_KINDS, DecodeParams, open_source
+from ghost_pipe.stages.substitution import run_substitutions
 from ghost_pipe.stages.stream_outputs import ROW_COLUMNS, arrays_for, iter_frames, read_stream_table
 RECONSTRUCTION_KINDS = ("7scenes", "nrgbd")
 
@@ -211,6 +212,10 @@ def run_evaluate(ctx: StageContext, input_path: str | Path, kind: str, decode: D
                     metrics["pose"] = pose
     except ValueError as exc:
         raise StageError(f"evaluation failed: {exc}") from None
+    substituted = run_substitutions(ctx.run_dir, ("decode", "stream", "fuse", "mesh"))
+    if substituted:
+        # What the figures above were computed with, where it is not what the job asked for.
+        metrics["substitutions"] = substituted
     write_json_atomic(ctx.path(METRICS_JSON), metrics)
     # Beside the metrics, not in metrics.json: a file of the run's results stays the same bytes run to run.
     return {**metrics, "throughput": throughput(started, frames=len(rows))}

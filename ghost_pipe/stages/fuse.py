@@ -17,6 +17,7 @@ import numpy as np
 
 from ghost_pipe.io.ply import write_point_cloud
 from ghost_pipe.stages.context import StageContext, StageError, throughput
+from ghost_pipe.stages.substitution import Substitution, substitute
 from ghost_pipe.io.run_folder import FUSED_PLY
 from ghost_pipe.stages.decode import load_rgb
 from ghost_pipe.stages.stream_outputs import arrays_for, iter_frames, read_stream_table, scene_scale
@@ -38,6 +39,9 @@ class FuseParams:
                                       # kept the 3,000-frame benchmark's fuse at 1.75 GB peak RSS, 4 M at 2.7 GB)
     max_points: int = 4_000_000       # the cloud's cap: past it the voxel doubles (exactly: the grids nest), so
                                       # memory and file size are bounded by the grid, not by the frame count
+    strict: bool = False              # refuse instead of doubling the voxel past max_points
+
+    KEY_WHEN_SET = ("strict",)  # in the key only when set (jobs/runner.key_params): older keys hold
 
     def validate(self) -> None:
         if self.source not in ("points", "depth"):
@@ -177,9 +181,11 @@ def run_fuse(ctx: StageContext, p: FuseParams) -> dict:
         raise StageError(f"fused cloud is empty: 0 of {seen} points passed the confidence filter "
                          f"({p.conf_filter}, percentile {p.conf_percentile}, threshold {p.conf_threshold}); "
                          "lower the threshold")
+    substitutions = []
     if voxel_now[0] != voxel:
-        ctx.warn(f"fuse: the cloud passed [fuse] max_points = {p.max_points:,} at voxel {voxel:.4g}; "
-                 f"fused at voxel {voxel_now[0]:.4g} instead")
+        substitutions.append(substitute(ctx, Substitution(
+            "fuse", "fuse.voxel_size", voxel, voxel_now[0],
+            f"the cloud passed max_points = {p.max_points:,} occupied voxels"), strict=p.strict))
     xyz, rgb, confidence = acc.mean()
     write_point_cloud(ctx.path(FUSED_PLY), xyz, rgb, confidence,
                       comments=["ghost-pipe fused cloud", "scale_units normalized",
@@ -187,4 +193,5 @@ def run_fuse(ctx: StageContext, p: FuseParams) -> dict:
     return {"points": int(len(acc)), "points_in": int(seen), "points_kept": int(kept), "points_outside_grid": outside,
             "voxel_size": voxel_now[0], "voxel_size_requested": voxel, "scene_scale": scale,
             "conf_threshold_median": float(np.median(thresholds)) if thresholds else None,
+            **({"substitutions": substitutions} if substitutions else {}),
             "throughput": throughput(started, frames=n, points=seen)}

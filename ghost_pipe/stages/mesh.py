@@ -24,6 +24,7 @@ from ghost_pipe.stages.decode import load_rgb
 from ghost_pipe.io.run_folder import FUSED_PLY, MESH_PLY
 from ghost_pipe.stages.fuse import FuseParams, frame_mask
 from ghost_pipe.stages.stream_outputs import iter_frames, read_stream_table, scene_scale
+from ghost_pipe.stages.substitution import Substitution, substitute
 
 
 @dataclass(frozen=True)
@@ -38,11 +39,14 @@ class MeshParams:
     weight_threshold: float = 3.0      # voxels seen by fewer frames than this are not surfaced
     block_resolution: int = 8
     # TSDF memory limit (grid + extracted mesh): the voxel blocks the frames touch are counted before
-    # integrating; over it, the voxel is doubled until they fit (a warning and the summary say so), or the
-    # stage refuses naming the voxel that would fit.
+    # integrating; over it, the voxel is doubled until they fit (a substitution: warned, in the summary,
+    # metrics.json and the report; `strict` refuses), or the stage refuses naming the voxel that would fit.
     max_memory_gb: float = 2.0
     poisson_depth: int = 8
     poisson_density_quantile: float = 0.02
+    strict: bool = False               # refuse instead of coarsening the voxel (stages/substitution.py)
+
+    KEY_WHEN_SET = ("strict",)  # in the key only when set (jobs/runner.key_params): older keys hold
 
     def validate(self) -> None:
         if self.method not in ("tsdf", "poisson", "none"):
@@ -205,8 +209,12 @@ def _tsdf(ctx: StageContext, p: MeshParams, scale: float) -> tuple[np.ndarray, n
         raise StageError(f"[mesh] the TSDF grid needs {grid_bytes(blocks, p.block_resolution) / 2**30:.1f} GiB even at "
                          f"voxel {voxel / 2:.4g} ({blocks:,} blocks), over max_memory_gb = {p.max_memory_gb}: "
                          f"set [mesh] voxel_size >= {voxel:.4g} or raise max_memory_gb")
+    substitutions = []
     if voxel != requested:
-        ctx.warn(f"mesh: voxel {requested:.4g} would need more than {p.max_memory_gb} GB; using {voxel:.4g}")
+        substitutions.append(substitute(ctx, Substitution(
+            "mesh", "mesh.voxel_size", requested, voxel,
+            f"the TSDF grid at {requested:.4g} would need more than max_memory_gb = {p.max_memory_gb} GB"),
+            strict=p.strict))
     try:
         vertices, colors, faces, normals, done = integrate_tsdf(
             views(), voxel, depth_max, p.trunc_voxels, p.block_resolution, p.weight_threshold,
@@ -214,7 +222,8 @@ def _tsdf(ctx: StageContext, p: MeshParams, scale: float) -> tuple[np.ndarray, n
     finally:
         bar.close()
     info = {"voxel_size": voxel, "voxel_size_requested": requested, "blocks": blocks,
-            "grid_bytes": grid_bytes(blocks, p.block_resolution), "depth_max": depth_max, "frames_integrated": done}
+            "grid_bytes": grid_bytes(blocks, p.block_resolution), "depth_max": depth_max, "frames_integrated": done,
+            **({"substitutions": substitutions} if substitutions else {})}
     if len(faces) == 0:
         raise StageError(f"TSDF mesh is empty after integrating {done} frames (voxel {voxel:.4g}, depth_max "
                          f"{depth_max:.4g}, weight_threshold {p.weight_threshold}, conf_percentile "
