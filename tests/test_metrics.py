@@ -258,3 +258,32 @@ def test_icp_on_a_collapsed_cloud_is_bounded():
     transform, fitness = icp_point_to_point(blob, blob + 1e-5, 0.1)
     assert fitness == 1.0 and np.abs(transform[:3, 3]).max() < 1e-4
     assert np.allclose(transform[:3, :3] @ transform[:3, :3].T, np.eye(3), atol=1e-9)
+
+
+def test_metrics_of_a_collapsed_prediction_in_closed_form():
+    """A wrong checkpoint's cloud: 100,000 copies of three points against a 1 m box's surface. Acc is the
+    mean of the three points' distances to the box (weighted by their copies), Comp each GT point's distance
+    to the nearest of the three, computed here by brute force; it must not cost O(copies x queries) (that
+    ran for 17 minutes in evaluate: a k-d tree cannot split copies of a point)."""
+    gt = box_surface(count=20_000)
+    three = np.array([[0.5, 0.5, 0.5], [0.2, 0.3, 0.1], [2.0, 0.5, 0.5]])
+    copies = np.repeat(three, [50_000, 30_000, 20_000], axis=0)
+    pred = copies[np.random.default_rng(1).permutation(len(copies))]
+    m = reconstruction_metrics(pred, gt)
+    to_gt = np.sqrt(((three[:, None, :] - gt[None]) ** 2).sum(-1)).min(axis=1)
+    assert m["acc"] == pytest.approx((50_000 * to_gt[0] + 30_000 * to_gt[1] + 20_000 * to_gt[2]) / 100_000, rel=1e-12)
+    to_pred = np.sqrt(((gt[:, None, :] - three[None]) ** 2).sum(-1)).min(axis=1)
+    assert m["comp"] == pytest.approx(to_pred.mean(), rel=1e-12)
+    assert m["comp_med"] == pytest.approx(np.median(to_pred), rel=1e-12)
+    assert 0.0 <= m["nc"] <= 1.0
+
+
+def test_distinct_points_keep_a_cloud_without_copies_as_it_is():
+    from ghost_pipe.stages.metrics.reconstruction import distinct_points
+    cloud = box_surface(count=500)
+    same, index = distinct_points(cloud)
+    assert same is cloud and np.array_equal(index, np.arange(500))
+    doubled = np.concatenate([cloud[:10], cloud, cloud[::-1]])
+    uniq, index = distinct_points(doubled)
+    np.testing.assert_array_equal(uniq, cloud)            # first appearances, in order
+    np.testing.assert_array_equal(uniq[index], doubled)

@@ -3,7 +3,8 @@
 Accuracy (pred -> GT) and Completeness (GT -> pred) are exact Euclidean nearest-neighbour distances
 (SciPy cKDTree, all workers), mean and median, with no threshold or outlier rejection. Normal
 consistency averages |n_P . n_G| over both directions, normals estimated independently on each cloud
-with Open3D's default 30-nearest-neighbour PCA (unoriented, so the sign of a normal never matters).
+with Open3D's default 30-nearest-neighbour PCA (unoriented, so the sign of a normal never matters), on the
+cloud's distinct points (copies of a point carry no geometry; each copy gets its point's normal).
 GHOST's Long3D Chamfer distance is the sum of the two clipped mean distances after a 100 k random
 sub-sample and a 5 cm voxel grid.
 """
@@ -25,12 +26,18 @@ CHAMFER_MAX_DISTANCE = 1.0  # GHOST's --long3d_chamfer_max_dist default
 def reconstruction_metrics(pred_points: np.ndarray, gt_points: np.ndarray) -> dict[str, float]:
     """Acc, Comp and NC (means and medians) of aligned clouds pred (N x 3) and GT (M x 3), metres."""
     pred, gt = _as_points(pred_points, "pred_points"), _as_points(gt_points, "gt_points")
-    pred_normals, gt_normals = estimate_normals(pred), estimate_normals(gt)
+    # Trees and normals on each cloud's distinct points: a k-d tree cannot split copies of one point, so a
+    # collapsed prediction (an untrained or wrong model: thousands of identical points) made every query
+    # scan all of them (evaluate ran for over 17 minutes on one). Distances to a set do not depend on its
+    # copies, so Acc and Comp are unchanged, and a cloud without copies gives the same numbers bit for bit.
+    pred_set, pred_of = distinct_points(pred)
+    gt_set, gt_of = distinct_points(gt)
+    pred_normals, gt_normals = estimate_normals(pred_set), estimate_normals(gt_set)
     # Accuracy: each predicted point to its nearest GT point; completeness: the other way round.
-    acc_distance, nearest_gt = cKDTree(gt).query(pred, k=1, workers=-1)
-    comp_distance, nearest_pred = cKDTree(pred).query(gt, k=1, workers=-1)
-    nc_pred = np.abs(np.sum(pred_normals * gt_normals[nearest_gt], axis=1))
-    nc_gt = np.abs(np.sum(gt_normals * pred_normals[nearest_pred], axis=1))
+    acc_distance, nearest_gt = cKDTree(gt_set).query(pred, k=1, workers=-1)
+    comp_distance, nearest_pred = cKDTree(pred_set).query(gt, k=1, workers=-1)
+    nc_pred = np.abs(np.sum(pred_normals[pred_of] * gt_normals[nearest_gt], axis=1))
+    nc_gt = np.abs(np.sum(gt_normals[gt_of] * pred_normals[nearest_pred], axis=1))
     return {
         "acc": float(np.mean(acc_distance)),
         "acc_med": float(np.median(acc_distance)),
@@ -40,6 +47,18 @@ def reconstruction_metrics(pred_points: np.ndarray, gt_points: np.ndarray) -> di
         "nc": float((np.mean(nc_pred) + np.mean(nc_gt)) / 2),
         "nc_med": float((np.median(nc_pred) + np.median(nc_gt)) / 2),
     }
+
+
+def distinct_points(points: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """(the distinct rows of `points` in order of first appearance, index of each row among them): `points`
+    itself and 0..N-1 when no row repeats."""
+    _, first, inverse = np.unique(points, axis=0, return_index=True, return_inverse=True)
+    if len(first) == len(points):
+        return points, np.arange(len(points))
+    order = np.argsort(first)
+    rank = np.empty_like(order)
+    rank[order] = np.arange(len(order))
+    return points[first[order]], rank[inverse.reshape(-1)]
 
 
 def estimate_normals(points: np.ndarray) -> np.ndarray:
