@@ -259,8 +259,20 @@ _INTERRUPTED = {
 _INTERRUPTED_DEFAULT = "interrupted; `ghost-pipe resume JOB` continues from the last snapshot"
 
 
+# Exit codes (README, "Exit codes"): what a script that requeues needs to tell apart.
+EXIT_FAILED = 1            # a stage failed or the job was refused (click's error exit)
+EXIT_CONFIG = 2            # the job file or the command line is wrong (click's usage exit)
+EXIT_CHECKPOINTED = 75     # SIGUSR1: progress saved on request, `resume` continues (sysexits' EX_TEMPFAIL)
+EXIT_INTERRUPTED = 130     # Ctrl-C (128 + SIGINT): stopped, resumable
+EXIT_TERMINATED = 143      # SIGTERM (128 + SIGTERM: a scheduler's or kill's stop): stopped, resumable
+
+
+class Terminated(KeyboardInterrupt):
+    """SIGTERM, raised where Ctrl-C would be, so that the same clean stop runs; exits EXIT_TERMINATED."""
+
+
 def _job_errors(func):
-    """Map the jobs layer's expected errors onto one-line click errors (2: config, 1: failure)."""
+    """Map the jobs layer's expected errors onto one-line click errors and the exit codes above."""
     import functools
     interrupted = _INTERRUPTED.get(func.__name__, _INTERRUPTED_DEFAULT)
 
@@ -290,10 +302,10 @@ def _job_errors(func):
             raise click.ClickException(disk_error_message(exc, Path.cwd())) from None
         except JobCheckpointed as exc:
             click.echo(str(exc), err=True)
-            raise SystemExit(130) from None
-        except KeyboardInterrupt:
+            raise SystemExit(EXIT_CHECKPOINTED) from None
+        except KeyboardInterrupt as exc:
             click.echo(interrupted, err=True)
-            raise SystemExit(130) from None
+            raise SystemExit(EXIT_TERMINATED if isinstance(exc, Terminated) else EXIT_INTERRUPTED) from None
         finally:
             if previous is not None:
                 signal.signal(signal.SIGTERM, previous)
@@ -301,7 +313,7 @@ def _job_errors(func):
 
 
 def _interrupt(signum, frame) -> None:
-    raise KeyboardInterrupt()
+    raise Terminated()
 
 
 def _log(message: str) -> None:

@@ -40,7 +40,7 @@ def _checkpointed_run(job_file, root, frame: int):
     """The job run until a real SIGUSR1 reaches its stream process after `frame` frames."""
     done = cli_subprocess("run", str(job_file), "--root", str(root),
                           env={"GHOST_PIPE_STAGE_FAULT": f"ckpt/stream:usr1@{frame}"})
-    assert done.returncode == 130, done.stderr
+    assert done.returncode == 75, done.stderr            # checkpointed: resume me (not 130/143: stopped)
     assert f"checkpointed during stream after frame {frame}" in done.stderr
     return root / "ckpt"
 
@@ -109,3 +109,32 @@ def test_a_suspended_npy_file_continues_to_the_bytes_of_one_pass(tmp_path):
         NpyRowWriter(tmp_path / "two.npy", np.float64, 5, (3, 2), written=2)
     with pytest.raises(ValueError, match="shorter"):
         NpyRowWriter(tmp_path / "two.npy", np.float32, 5, (3, 2), written=9)
+
+
+def test_exit_codes_tell_checkpointed_from_stopped(job_file, reference, tmp_path):
+    """A script that requeues reads the exit code: 75 after a checkpoint (SIGUSR1: resume me), 143 after a
+    real SIGTERM of the runner mid-stream (stopped; resumable too), and resume then finishes with the
+    uninterrupted run's outputs."""
+    import os
+    import signal
+    import subprocess
+    import sys
+    import time
+    root = tmp_path / "out"
+    proc = subprocess.Popen([sys.executable, "-c", "from ghost_pipe.cli import main; main()", "run", str(job_file),
+                             "--root", str(root)], stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True,
+                            env={**os.environ, "OMP_NUM_THREADS": "1"})
+    run_dir = root / "ckpt"
+    deadline = time.monotonic() + 120
+    while time.monotonic() < deadline and proc.poll() is None:
+        if (run_dir / "events.jsonl").is_file() and _events(run_dir, "chunk_done"):
+            break
+        time.sleep(0.05)
+    assert proc.poll() is None, "the run ended before the first chunk could be interrupted"
+    proc.send_signal(signal.SIGTERM)
+    _, stderr = proc.communicate(timeout=120)
+    assert proc.returncode == 143, stderr
+    assert job_status(run_dir)["state"] == "interrupted" and "Traceback" not in stderr
+    done = cli_subprocess("resume", "ckpt", "--root", str(root))
+    assert done.returncode == 0, done.stderr
+    assert_same_outputs(reference, run_dir)
