@@ -22,7 +22,7 @@ def _stage_lines(output: str) -> dict[str, tuple[str, str]]:
     out = {}
     for line in output.splitlines():
         parts = line.split(None, 2)
-        if line.startswith("  ") and len(parts) == 3 and parts[0] in ("decode", "stream", "fuse", "mesh", "evaluate"):
+        if line.startswith("  ") and len(parts) == 3 and parts[0] in ("decode", "stream", "refine", "fuse", "mesh", "evaluate"):
             out[parts[0]] = (parts[1], parts[2])
     return out
 

@@ -52,7 +52,7 @@ def test_policy_errors_name_the_registry():
 def test_spec_sections_are_the_stage_registry_sections():
     assert set(defaults()) == {"job", "input", "limits", "slurm"} | set(SECTIONS)
     assert {s for stage in STAGES.values() for s in stage.sections} <= set(defaults())
-    assert STAGE_NAMES == ("decode", "stream", "fuse", "mesh", "evaluate")
+    assert STAGE_NAMES == ("decode", "stream", "refine", "fuse", "mesh", "evaluate")
 
 
 def test_spec_validation_is_each_sections_own(tmp_path):

@@ -119,6 +119,37 @@ SIGNALS_SCHEMA = pa.schema([
 ])
 
 
+# The refine stage (stages/refine.py), refine/frames.parquet: one row per frame. The refined world is the
+# stream's world moved by each frame's Sim(3) correction; it is the stream's world at frame 0 (the gauge).
+REFINE_FRAMES_SCHEMA = pa.schema([
+    pa.field("frame_index", pa.int64(), nullable=False),
+    pa.field("keyframe", pa.bool_(), nullable=False),              # a node of the pose graph (else interpolated)
+    pa.field("correction", pa.list_(_F64, 16), nullable=False),   # Sim(3) [[s R, t], [0, 1]], row-major
+    pa.field("correction_scale", _F64, nullable=False),            # s
+    pa.field("correction_rotation_deg", _F64, nullable=False),     # angle of R
+    pa.field("correction_translation", _F64, nullable=False),      # |t|, stream units
+    pa.field("cam_from_world", pa.list_(_F64, 16), nullable=False),   # refined camera, row-major
+])
+
+# refine/loops.parquet: every loop candidate measured, accepted or rejected (`reason` says why).
+REFINE_LOOPS_SCHEMA = pa.schema([
+    pa.field("query_frame", pa.int64(), nullable=False),            # the earlier keyframe i
+    pa.field("match_frame", pa.int64(), nullable=False),            # the later keyframe j
+    pa.field("similarity", _F64, nullable=False),                   # descriptor cosine (NaN: forced)
+    pa.field("forced", pa.bool_(), nullable=False),                 # from [refine] forced_pairs
+    pa.field("accepted", pa.bool_(), nullable=False),
+    pa.field("reason", pa.string(), nullable=False),                # "accepted" or why not
+    pa.field("inlier_ratio_query", _F64, nullable=False),           # weighted share of points within inlier_distance
+    pa.field("inlier_ratio_match", _F64, nullable=False),
+    pa.field("residual_query", _F64, nullable=False),              # weighted median residual / scene scale
+    pa.field("residual_match", _F64, nullable=False),
+    pa.field("overlap", _F64, nullable=False),                      # co-visibility of i and j in the window run
+    pa.field("loop_rotation_deg", _F64, nullable=False),            # the loop's correction C_j^-1 C_i
+    pa.field("loop_translation", _F64, nullable=False),             # its |t| / scene scale
+    pa.field("loop_scale", _F64, nullable=False),                   # its s
+    pa.field("window_frames", pa.list_(pa.int64()), nullable=False),   # frames of the fresh run, in order
+])
+
 def file_metadata(extra: dict[str, Any] | None = None) -> dict[str, str]:
     """The key-value metadata every table of a run carries (values are strings; non-strings as JSON)."""
     meta: dict[str, Any] = {

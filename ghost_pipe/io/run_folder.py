@@ -9,6 +9,7 @@
                  stream/chunk-00000/    per-frame arrays of chunk 0 (.npy)
                  stream/parts|retention|signals/part-00000.parquet
                  snapshots/snap-00000/  the streaming state after chunk 0
+                 refine/                loop closure: per-frame Sim(3) corrections, refined cameras, loops
                  fused.ply  mesh.ply  metrics.json  report/  export/<format>/
                  demo_summary.json      `ghost-pipe demo`'s figures
                  progress.json, task.json  a stage running as a Ray task: its progress, the driver's token
@@ -44,6 +45,12 @@ PARTS_DIR = "stream/parts"
 RETENTION_DIR = "stream/retention"
 SIGNALS_DIR = "stream/signals"
 SNAPSHOT_DIR = "snapshots"
+REFINE_DIR = "refine"
+REFINE_CORRECTIONS = "refine/corrections.npy"     # [n, 4, 4] float64 Sim(3) [[s R, t], [0, 1]] per frame
+REFINE_CAMERAS = "refine/cam_from_world.npy"      # [n, 4, 4] float64 refined cameras (rigid)
+REFINE_FRAMES = "refine/frames.parquet"           # one row per frame: its correction and refined camera
+REFINE_LOOPS = "refine/loops.parquet"             # every loop candidate tried: accepted or why not
+REFINE_SUMMARY = "refine/refine.json"
 FUSED_PLY = "fused.ply"
 MESH_PLY = "mesh.ply"
 METRICS_JSON = "metrics.json"

@@ -244,6 +244,8 @@ class Runner:
                  "device": self.stream_device()}
         if self.stream_device() == "cpu" and self.spec.params("model").cpu_dtype() != "fp32":
             model["cpu_dtype"] = self.spec.params("model").cpu_dtype()    # absent for fp32: older keys hold
+        if d["model"]["predictor"] == "oracle" and self.spec.params("oracle").drifts:
+            model["oracle"] = d["oracle"]                                 # absent without drift: older keys hold
         return {"decode": {"path": d["input"]["path"], "kind": d["input"]["kind"],
                            "fingerprint": input_fingerprint(self.spec.input_path)},
                 "stream": model}

@@ -9,11 +9,24 @@ of everything after the model, for tests and for users checking a set-up.
 Units are the GT's (metres), not normalised; confidences are 2 where GT depth is valid and 1 elsewhere, and
 invalid pixels have depth 0 (TSDF integration skips them) and non-finite points (fusion drops them). There is
 no KV cache: the oracle runs with policy "full", and its state is the frame counter alone.
+
+Drift (`[oracle] drift_*`, all 0 by default: the exact ground truth, the same bytes as without drift): a
+seeded random walk of Sim(3) errors that grows along the path, as a streaming model's drift does. Each frame
+adds an increment about the current (drifted) camera centre: a rotation of `drift_rotation_deg` / 100
+degrees about an axis, a translation of `drift_translation` / 100 x the scene scale (frame 0's median GT
+depth) along a direction, and a log-scale step of +-`drift_scale` / 100; axis, direction and the scale
+step's sign wander slowly (seeded by `drift_seed`), so the error after 100 frames is about the given
+figures and keeps growing. Frame t's points are the drift D_t applied to its GT points, its depth is s_t
+times the GT depth, its camera the GT camera seen from the drifted world (still rigid): a consistent
+prediction in a slowly warped world, which only loop closure can undo. `window_outputs` answers a short
+window of frames without drift, in the first window frame's GT camera: what a fresh run of a model (no
+state) gives, locally consistent.
 """
 
 from __future__ import annotations
 
 import math
+from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
@@ -24,12 +37,62 @@ from ghost_pipe.datasets.frame import DatasetError, IndexedFrameSource
 from ghost_pipe.model import StepOutput, StreamState
 from ghost_pipe.model.kv_cache import KVCache
 from ghost_pipe.model.pose_encoding import rotation_to_quat
+from ghost_pipe.stages import sim3
 from ghost_pipe.stages.context import StageError
 from ghost_pipe.io.run_folder import FRAMES_TABLE
 from ghost_pipe.stages.decode import DecodeParams, open_source
 from ghost_pipe.stages.evaluate_stage import gt_at_model_resolution
 
 VALID_CONF, INVALID_CONF = 2.0, 1.0
+DRIFT_WANDER = 0.05        # radians per frame the drift's axis, direction and scale phase wander by
+
+
+@dataclass(frozen=True)
+class OracleParams:
+    """[oracle]: the oracle predictor's seeded drift (module docstring); only read with predictor = "oracle"."""
+
+    drift_rotation_deg: float = 0.0    # degrees of rotation drift per 100 frames
+    drift_translation: float = 0.0     # translation drift per 100 frames, a fraction of the scene scale
+    drift_scale: float = 0.0           # scale drift per 100 frames (0.02: 2 %)
+    drift_seed: int = 0
+
+    def validate(self) -> None:
+        if min(self.drift_rotation_deg, self.drift_translation, self.drift_scale) < 0:
+            raise ValueError("[oracle] drift_rotation_deg, drift_translation and drift_scale must be >= 0")
+
+    @property
+    def drifts(self) -> bool:
+        return bool(self.drift_rotation_deg or self.drift_translation or self.drift_scale)
+
+
+def _wander(rng: np.random.Generator, n: int) -> np.ndarray:
+    """n unit vectors, each a small random turn of the one before."""
+    out = np.empty((n, 3))
+    v = rng.normal(size=3)
+    for i in range(n):
+        v = v / np.linalg.norm(v)
+        out[i] = v
+        v = v + DRIFT_WANDER * rng.normal(size=3)
+    return out
+
+
+def drift_walk(p: OracleParams, camera_centres: np.ndarray, scene_scale: float) -> np.ndarray:
+    """The drift D_t [n, 4, 4] (Sim(3), module docstring) of frames with true camera centres [n, 3] (in the
+    model's world); D_0 = identity."""
+    n = len(camera_centres)
+    rng = np.random.default_rng(p.drift_seed)
+    axes, directions = _wander(rng, n), _wander(rng, n)
+    phase = rng.choice([0.0, np.pi]) + np.cumsum(DRIFT_WANDER * rng.normal(size=n))
+    drift = np.empty((n, 4, 4))
+    drift[0] = np.eye(4)
+    for t in range(1, n):
+        centre = sim3.apply(drift[t - 1], camera_centres[t])
+        rotation = sim3.so3_exp(np.deg2rad(p.drift_rotation_deg / 100.0) * axes[t])
+        scale = float(np.exp(p.drift_scale / 100.0 * np.cos(phase[t])))
+        step = sim3.matrix(scale, rotation, centre - scale * rotation @ centre
+                           + p.drift_translation / 100.0 * scene_scale * directions[t])
+        drift[t] = step @ drift[t - 1]
+    return drift
 
 
 class OraclePredictor:
@@ -37,7 +100,8 @@ class OraclePredictor:
 
     has_kv_cache = False
 
-    def __init__(self, run_dir: str | Path, input_path: str | Path, input_kind: str, decode: DecodeParams) -> None:
+    def __init__(self, run_dir: str | Path, input_path: str | Path, input_kind: str, decode: DecodeParams,
+                 params: OracleParams | None = None) -> None:
         try:
             source, kind = open_source(input_path, input_kind)
         except DatasetError as exc:
@@ -53,6 +117,14 @@ class OraclePredictor:
         self.first_from_world = self._pose(0)
         self.device = torch.device("cpu")
         self.compute_dtype = "ground truth (no model)"
+        self.params = params or OracleParams()
+        self.drift = None
+        if self.params.drifts:
+            self.compute_dtype = "ground truth with seeded drift (no model)"
+            centres = np.stack([sim3.inverse(self._pose(t) @ np.linalg.inv(self.first_from_world))[:3, 3]
+                                for t in range(len(self.source_index))])
+            depth, _ = self._gt(0)
+            self.drift = drift_walk(self.params, centres, float(np.median(depth[depth > 0])))
 
     def _pose(self, frame_index: int) -> np.ndarray:
         pose = self.source[self.source_index[frame_index]].cam_from_world
@@ -65,24 +137,48 @@ class OraclePredictor:
         """The frame counter alone: no KV cache, so no policy is bound (the job spec allows only "full")."""
         return StreamState(cache=KVCache([]), camera_cache=KVCache([]), device="cpu")
 
-    @torch.no_grad()
-    def step(self, image: torch.Tensor, state: StreamState) -> StepOutput:
-        t = state.frames_seen
+    def _gt(self, t: int) -> tuple[np.ndarray, np.ndarray]:
         frame = self.source[self.source_index[t]]
         depth, K = gt_at_model_resolution(frame, self.decode, self.height, self.width)
         if K is None:
             raise StageError(f"frame {self.source_index[t]}: no GT intrinsics; the oracle needs them")
-        valid = np.isfinite(depth) & (depth > 0)
-        depth = np.where(valid, depth, 0.0)
-        # Camera i in the model's world (frame 0's camera): cam_i_from_first = cam_i_from_world world_from_first.
-        cam_from_first = self._pose(t) @ np.linalg.inv(self.first_from_world)
+        return np.where(np.isfinite(depth) & (depth > 0), depth, 0.0), K
+
+    def geometry(self, t: int, reference_from_world: np.ndarray, drift: np.ndarray | None = None) -> dict:
+        """Frame t's depth, K, points, confidence and cam_from_reference in the world of the camera
+        `reference_from_world` (GT units), moved by the Sim(3) `drift` when given (module docstring)."""
+        depth, K = self._gt(t)
+        valid = depth > 0
+        cam_from_ref = self._pose(t) @ np.linalg.inv(reference_from_world)
         v, u = np.meshgrid(np.arange(self.height, dtype=np.float64), np.arange(self.width, dtype=np.float64),
                            indexing="ij")
         cam = np.stack([(u - K[0, 2]) / K[0, 0] * depth, (v - K[1, 2]) / K[1, 1] * depth, depth], axis=-1)
-        rotation, translation = cam_from_first[:3, :3], cam_from_first[:3, 3]
+        rotation, translation = cam_from_ref[:3, :3], cam_from_ref[:3, 3]
         points = (cam - translation) @ rotation                    # R^T (X_cam - t), row vectors
+        if drift is not None:
+            points = sim3.apply(drift, points)
+            cam_from_ref = sim3.correct_camera(cam_from_ref, drift)
+            depth = depth * sim3.parts(drift)[0]
         points[~valid] = np.nan
         conf = np.where(valid, VALID_CONF, INVALID_CONF)
+        return {"depth": depth, "K": K, "points": points, "conf": conf, "cam_from_world": cam_from_ref}
+
+    def window_outputs(self, frames: list[int]) -> list[dict]:
+        """Frames answered as one fresh run would answer them: no drift, in the first frame's GT camera."""
+        reference = self._pose(frames[0])
+        return [self.geometry(t, reference) for t in frames]
+
+    def retrieval_descriptor(self, image: torch.Tensor) -> np.ndarray:
+        """The oracle has no encoder tokens: its retrieval descriptor is the image's own (stages/retrieval.py)."""
+        from ghost_pipe.stages.retrieval import image_descriptor
+        return image_descriptor(image)
+
+    @torch.no_grad()
+    def step(self, image: torch.Tensor, state: StreamState) -> StepOutput:
+        t = state.frames_seen
+        g = self.geometry(t, self.first_from_world, None if self.drift is None else self.drift[t])
+        depth, K, points, conf, cam_from_first = g["depth"], g["K"], g["points"], g["conf"], g["cam_from_world"]
+        rotation = cam_from_first[:3, :3]
         extrinsic = torch.from_numpy(cam_from_first[:3, :4]).float()
         quat = rotation_to_quat(torch.from_numpy(rotation).float())
         fov_h = 2.0 * math.atan((self.height / 2.0) / K[1, 1])

@@ -6,6 +6,7 @@ adding a stage is adding a record here.
 
     decode   -> frames/                 (input, decode)
     stream   -> stream/, snapshots/     (model, stream)    holds the model: the GPU stage
+    refine   -> refine/                 (refine)           loop closure; runs the predictor on short windows
     fuse     -> fused.ply               (fuse)
     mesh     -> mesh.ply                (mesh)
     evaluate -> metrics.json            (evaluate)
@@ -18,17 +19,21 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
-from ghost_pipe.io.run_folder import FRAMES_DIR, FUSED_PLY, MESH_PLY, METRICS_JSON, SNAPSHOT_DIR, STREAM_DIR
+from ghost_pipe.io.run_folder import FRAMES_DIR, FUSED_PLY, MESH_PLY, METRICS_JSON, REFINE_DIR, SNAPSHOT_DIR, STREAM_DIR
 from ghost_pipe.stages.context import StageContext
 from ghost_pipe.stages.decode import DecodeParams
 from ghost_pipe.stages.evaluate_stage import EvaluateParams
 from ghost_pipe.stages.fuse import FuseParams
 from ghost_pipe.stages.mesh import MeshParams
+from ghost_pipe.stages.oracle import OracleParams
+from ghost_pipe.stages.refine import RefineParams
 from ghost_pipe.stages.stream import ModelParams, StreamParams
 
 # Job-file sections with a parameter class (its defaults are the spec's defaults, its validate() the checks).
-SECTIONS: dict[str, type] = {"decode": DecodeParams, "model": ModelParams, "stream": StreamParams,
-                             "fuse": FuseParams, "mesh": MeshParams, "evaluate": EvaluateParams}
+# [oracle] belongs to no stage of its own: the oracle predictor's drift, part of the stream's identity.
+SECTIONS: dict[str, type] = {"decode": DecodeParams, "model": ModelParams, "oracle": OracleParams,
+                             "stream": StreamParams, "refine": RefineParams, "fuse": FuseParams, "mesh": MeshParams,
+                             "evaluate": EvaluateParams}
 
 
 @dataclass(frozen=True)
@@ -71,8 +76,17 @@ def _stream(ctx: StageContext, job: StageJob) -> dict:
     meta = {"job": job.name, "checkpoint_sha256": (
         "none (oracle: ground truth)" if model.predictor == "oracle"
         else job.checkpoint_sha256 or "none (fixed random weights)")}
-    return run_stream(ctx, model, job.params["stream"], job.key, table_meta=meta,
-                      oracle_input=(job.input_path, job.input_kind, job.params["decode"]))
+    return run_stream(ctx, model, job.params["stream"], job.key, table_meta=meta, oracle_input=_oracle_input(job))
+
+
+def _oracle_input(job: StageJob) -> tuple:
+    """What the oracle predictor reads: the input, its kind, the decode parameters, the [oracle] drift."""
+    return job.input_path, job.input_kind, job.params["decode"], job.params["oracle"]
+
+
+def _refine(ctx: StageContext, job: StageJob) -> dict:
+    from ghost_pipe.stages.refine import run_refine
+    return run_refine(ctx, job.params["refine"], job.params["model"], _oracle_input(job))
 
 
 def _fuse(ctx: StageContext, job: StageJob) -> dict:
@@ -92,15 +106,18 @@ def _evaluate(ctx: StageContext, job: StageJob) -> dict:
 
 
 # Bumped versions so far: decode 2 / stream 2 (source-resolution intrinsics), stream 3 (kv_alloc_bytes),
-# fuse 2 (max_points), evaluate 2 (rotation error).
+# fuse 2 (max_points), evaluate 2 (rotation error), stream 4 (retrieval descriptors), evaluate 3 (ATE, RPE).
 REGISTRY: tuple[Stage, ...] = (
     Stage("decode", 2, ("input", "decode"), (FRAMES_DIR,), _decode,
           doc="video, image folder or benchmark sequence -> frames at model resolution (PNG + Parquet)"),
-    Stage("stream", 3, ("model", "stream"), (STREAM_DIR, SNAPSHOT_DIR), _stream, checked=(STREAM_DIR,),
+    Stage("stream", 4, ("model", "stream"), (STREAM_DIR, SNAPSHOT_DIR), _stream, checked=(STREAM_DIR,),
           uses_gpu=True, doc="frames through StreamVGGT with the eviction policy, in chunks with snapshots"),
+    # uses_gpu: its loop edges are fresh runs of the model (a few steps per loop).
+    Stage("refine", 1, ("refine",), (REFINE_DIR,), _refine, uses_gpu=True,
+          doc="loop closure: retrieval, fresh window runs, verified Sim(3) loops, pose graph, per-frame corrections"),
     Stage("fuse", 2, ("fuse",), (FUSED_PLY,), _fuse, doc="confidence-filtered point maps -> one voxel cloud"),
     Stage("mesh", 1, ("mesh",), (MESH_PLY,), _mesh, doc="TSDF (or Poisson) mesh"),
-    Stage("evaluate", 2, ("evaluate",), (METRICS_JSON,), _evaluate,
+    Stage("evaluate", 3, ("evaluate",), (METRICS_JSON,), _evaluate,
           doc="metrics against the input's ground truth (EVALUATION.md)"),
 )
 STAGES: dict[str, Stage] = {stage.name: stage for stage in REGISTRY}

@@ -5,6 +5,8 @@
                        points.npy       [n, H, W, 3]  world points (point head), world = frame 0's camera
                        points_conf.npy  [n, H, W]
                        cam_from_world.npy [n, 4, 4] float64, intrinsic.npy [n, 3, 3] float64 (pixels)
+                       descriptor.npy   [n, 128] float32  retrieval descriptor (stages/retrieval.py: the
+                                        patch tokens pooled; the oracle's: its image's), for refine's loops
     stream/parts/part-00000.parquet     one row per frame (schema: ghost_pipe.io.parquet_schemas)
     stream/retention/part-00000.parquet what each global layer retains after chunk 0, by source-frame bin
     stream/signals/part-00000.parquet   GHOST's per-frame signals (for any policy: what GHOST would use)
@@ -56,7 +58,8 @@ from ghost_pipe.io.run_folder import (FRAMES_TABLE, PART_DIRS, PARTS_DIR, RETENT
                                       STREAM_DIR, chunk_dir, chunk_name, is_temporary, part_name)
 from ghost_pipe.stages.decode import load_frame
 from ghost_pipe.stages.host_frames import HostFrame, HostFrames, StepTimer
-from ghost_pipe.stages.stream_outputs import FRAME_ARRAYS, POSE_ARRAYS, nonfinite_camera_frames
+from ghost_pipe.stages.retrieval import DESCRIPTOR_DIM, token_descriptor
+from ghost_pipe.stages.stream_outputs import DESCRIPTOR_ARRAY, FRAME_ARRAYS, POSE_ARRAYS, nonfinite_camera_frames
 from ghost_pipe.stages.stream_partial import (PartialChunk, discard_partials, load_partial, partial_name, save_partial,
                                               take_partial)
 
@@ -180,7 +183,7 @@ def _kv_tokens(state) -> int:
 
 def _chunk_complete(stream_dir: Path, index: int) -> bool:
     cdir = stream_dir / chunk_name(index)
-    return (all((cdir / f"{name}.npy").is_file() for name in FRAME_ARRAYS + POSE_ARRAYS)
+    return (all((cdir / f"{name}.npy").is_file() for name in FRAME_ARRAYS + POSE_ARRAYS + (DESCRIPTOR_ARRAY,))
             and all((stream_dir / sub / part_name(index)).is_file() for sub in PART_DIRS))
 
 
@@ -436,6 +439,8 @@ class _StreamRun:
                 image = load_frame(ctx.path(frame["image_path"]))
                 if tuple(image.shape[1:]) != (height, width):
                     raise StageError(f"{frame['image_path']}: size {tuple(image.shape[1:])} != {(height, width)}")
+                own_descriptor = getattr(model, "retrieval_descriptor", None)     # the oracle's: from the image
+                descriptor = own_descriptor(image) if own_descriptor is not None else None
                 image = self.host.upload(image)
                 timer = StepTimer(model.device)
                 out = model.step(image, state)
@@ -443,7 +448,8 @@ class _StreamRun:
                 # Host-side figures of the state after the step (lengths and byte counts: no device sync).
                 live = {"kv_bytes": state.kv_bytes(), "kv_tokens": _kv_tokens(state),
                         "camera_kv_bytes": state.camera_cache.nbytes, "kv_alloc_bytes": state.kv_alloc_bytes(),
-                        "kv_layer_tokens": [layer.length for layer in state.cache.layers]}
+                        "kv_layer_tokens": [layer.length for layer in state.cache.layers],
+                        "descriptor": descriptor}
                 host = self.host.take(out, _policy_signals(state, out))
                 self.writer.submit(outputs.write_frame, host, r, timer, live)
                 self._flush_events()
@@ -635,6 +641,9 @@ class _ChunkOutputs:
         # OSError (ENOSPC) the runner reports, not the SIGBUS a memory-mapped store would raise.
         self.arrays = {name: NpyRowWriter(self.tmp / f"{name}.npy", self.run.dtype, self.k, shape, written=self.start)
                        for name, shape in shapes.items()}
+        # float32 whatever array_dtype is: 512 bytes a frame, and cosine similarities want the precision.
+        self.arrays[DESCRIPTOR_ARRAY] = NpyRowWriter(self.tmp / f"{DESCRIPTOR_ARRAY}.npy", np.float32, self.k,
+                                                     (DESCRIPTOR_DIM,), written=self.start)
 
     def write_frame(self, host: HostFrame, r: int, timer: StepTimer, live: dict) -> None:
         run = self.run
@@ -644,6 +653,9 @@ class _ChunkOutputs:
             run.step_total += step_ms / 1000.0
             for name in FRAME_ARRAYS:
                 self.arrays[name].write(getattr(host, name).float().numpy())
+            descriptor = live["descriptor"]
+            self.arrays[DESCRIPTOR_ARRAY].write(token_descriptor(host.patch_tokens) if descriptor is None
+                                                else descriptor)
             row = _frame_row(host, self.frames[r], self.c, r, step_ms, live["kv_bytes"], live["kv_tokens"])
             row.update(camera_kv_bytes=live["camera_kv_bytes"], kv_alloc_bytes=live["kv_alloc_bytes"],
                        kv_layer_tokens=live["kv_layer_tokens"])
@@ -656,8 +668,8 @@ class _ChunkOutputs:
             run.host.give_back(host)
 
     def commit(self) -> None:
-        for name in FRAME_ARRAYS:
-            self.arrays[name].close()
+        for writer in self.arrays.values():
+            writer.close()
         self.arrays.clear()
         np.save(self.tmp / "cam_from_world.npy", self.poses[0])
         np.save(self.tmp / "intrinsic.npy", self.poses[1])

@@ -1,6 +1,7 @@
 """Reading what the stream stage wrote: the one reader fuse, mesh, evaluate, export and the report share.
 
     read_stream_table(run)       every Parquet row (one per frame), ordered by frame
+    read_descriptors(run)        every frame's retrieval descriptor, in frame order (for refine's loops)
     iter_frames(run, arrays=...) frame by frame, each frame's arrays as read-only views of its chunk's
                                  memory-mapped .npy files (one chunk open at a time: memory stays bounded
                                  however many frames the run has)
@@ -20,6 +21,7 @@ from ghost_pipe.io.run_folder import FRAMES_TABLE, PARTS_DIR, STREAM_DIR, chunk_
 FRAME_ARRAYS = ("depth", "depth_conf", "points", "points_conf")    # [n, H, W(, 3)] float32 or float16
 POSE_ARRAYS = ("cam_from_world", "intrinsic")                      # [n, 4, 4], [n, 3, 3] float64
 ARRAYS = FRAME_ARRAYS + POSE_ARRAYS
+DESCRIPTOR_ARRAY = "descriptor"                                     # [n, 128] float32 (stages/retrieval.py)
 ROW_COLUMNS = ("frame_index", "source_frame_index", "chunk_index", "row_in_chunk")
 
 
@@ -36,6 +38,12 @@ def open_chunk(run_dir: str | Path, chunk: int, names: Iterable[str] = ARRAYS,
     """The arrays of one chunk, memory-mapped (read-only) by default."""
     cdir = Path(run_dir) / STREAM_DIR / chunk_name(chunk)
     return {name: np.load(cdir / f"{name}.npy", mmap_mode="r" if mmap else None) for name in names}
+
+
+def read_descriptors(run_dir: str | Path) -> np.ndarray:
+    """Every frame's retrieval descriptor [n, D] float32, in frame order (chunks are in frame order)."""
+    return np.concatenate([np.load(Path(run_dir) / STREAM_DIR / chunk_name(c) / f"{DESCRIPTOR_ARRAY}.npy")
+                           for c in chunk_indices(run_dir)])
 
 
 def chunk_indices(run_dir: str | Path) -> list[int]:

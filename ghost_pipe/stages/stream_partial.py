@@ -28,7 +28,7 @@ from ghost_pipe.io.atomic import fsync_dir, fsync_file
 from ghost_pipe.io.npy_rows import complete_rows
 from ghost_pipe.io.parquet_schemas import SIGNALS_SCHEMA, STREAM_SCHEMA, make_table
 from ghost_pipe.io.snapshot import SnapshotError, read_snapshot, write_snapshot
-from ghost_pipe.stages.stream_outputs import FRAME_ARRAYS
+from ghost_pipe.stages.stream_outputs import DESCRIPTOR_ARRAY, FRAME_ARRAYS
 
 PREFIX = "partial-"
 ROWS_FILE = "rows.parquet"
@@ -118,11 +118,11 @@ def load_partial(stream_dir: Path, snap_dir: Path, chunk: int, stage_key: str, c
                 raise SnapshotError("made with other inputs or parameters")
             if meta.get("chunk_index") != chunk or not 0 < count < chunk_rows:
                 raise SnapshotError(f"holds {count} rows of chunk {meta.get('chunk_index')}, not of chunk {chunk}")
-            missing = [n for n in (*[f"{a}.npy" for a in FRAME_ARRAYS], "cam_from_world.npy", "intrinsic.npy",
+            missing = [n for n in (*[f"{a}.npy" for a in FRAME_ARRAYS + (DESCRIPTOR_ARRAY,)], "cam_from_world.npy", "intrinsic.npy",
                                    ROWS_FILE, SIGNALS_FILE) if not (folder / n).is_file()]
             if missing:
                 raise SnapshotError(f"its frames are missing ({', '.join(missing)})")
-            torn = [a for a in FRAME_ARRAYS if complete_rows(folder / f"{a}.npy") < count]
+            torn = [a for a in FRAME_ARRAYS + (DESCRIPTOR_ARRAY,) if complete_rows(folder / f"{a}.npy") < count]
             if torn:
                 raise SnapshotError(f"its frames are torn ({', '.join(torn)} shorter than {count} rows)")
             rows, signal_rows = _table_rows(folder / ROWS_FILE), _table_rows(folder / SIGNALS_FILE)

@@ -1,0 +1,81 @@
+"""The Sim(3) pose graph of the refine stage, optimised with gtsam (Similarity3 factors, Levenberg-Marquardt).
+
+Nodes are the keyframes' corrections C_k: the Sim(3) that takes the stream's world, as the stream saw it at
+keyframe k, to the refined world (x' = s R x + t). The stream's own poses are the odometry: between
+consecutive keyframes it claims C_a^-1 C_b = identity, with a standard deviation that grows with the square
+root of the frames between them (drift is a random walk). A loop between keyframes i and j measured by a
+fresh window run says C_j^-1 C_i = M (stages/refine.py), with a Huber kernel (convex: a loop far from the
+initial identity still pulls all the way, a wrong one is bounded). A tight prior holds node 0 at the identity:
+the gauge (Sim(3) has 7 free directions no edge fixes).
+
+gtsam's Similarity3(R, t, s) maps p -> s (R p + t); `to_gtsam`/`from_gtsam` convert from the project's
+[[s R, t], [0, 1]] (stages/sim3.py). Its tangent order is rotation (3), translation (3), log-scale (1).
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+
+from ghost_pipe.stages import sim3
+
+GAUGE_SIGMA = 1e-6
+HUBER_K = 1.345               # in standard deviations: 95 % efficiency on Gaussian errors
+
+
+@dataclass(frozen=True)
+class Sigmas:
+    """Standard deviations of an edge: rotation (radians), translation (world units), log-scale."""
+
+    rotation: float
+    translation: float
+    scale: float
+
+    def vector(self, factor: float = 1.0) -> np.ndarray:
+        return factor * np.array([self.rotation] * 3 + [self.translation] * 3 + [self.scale])
+
+
+@dataclass(frozen=True)
+class Edge:
+    a: int                    # node indices: the measurement is C_a^-1 C_b
+    b: int
+    measurement: np.ndarray   # Sim(3) 4 x 4
+    sigmas: np.ndarray        # [7], gtsam's tangent order
+    robust: bool
+
+
+def to_gtsam(m: np.ndarray):
+    import gtsam
+    s, r, t = sim3.parts(m)
+    return gtsam.Similarity3(gtsam.Rot3(r), np.asarray(t / s, dtype=np.float64), float(s))
+
+
+def from_gtsam(g) -> np.ndarray:
+    s = float(g.scale())
+    return sim3.matrix(s, g.rotation().matrix(), s * np.asarray(g.translation(), dtype=np.float64))
+
+
+def optimise(num_nodes: int, edges: list[Edge], max_iterations: int = 100) -> tuple[np.ndarray, dict]:
+    """The corrections [num_nodes, 4, 4] minimising the edges' (robust) errors, node 0 held at the identity,
+    from the identity; and a record (initial and final error, iterations)."""
+    import gtsam
+    graph = gtsam.NonlinearFactorGraph()
+    graph.add(gtsam.PriorFactorSimilarity3(0, gtsam.Similarity3(), gtsam.noiseModel.Isotropic.Sigma(7, GAUGE_SIGMA)))
+    for e in edges:
+        noise = gtsam.noiseModel.Diagonal.Sigmas(np.asarray(e.sigmas, dtype=np.float64))
+        if e.robust:
+            noise = gtsam.noiseModel.Robust.Create(gtsam.noiseModel.mEstimator.Huber.Create(HUBER_K), noise)
+        graph.add(gtsam.BetweenFactorSimilarity3(e.a, e.b, to_gtsam(e.measurement), noise))
+    initial = gtsam.Values()
+    for k in range(num_nodes):
+        initial.insert(k, gtsam.Similarity3())
+    params = gtsam.LevenbergMarquardtParams()
+    params.setMaxIterations(max_iterations)
+    params.setRelativeErrorTol(1e-10)
+    params.setAbsoluteErrorTol(1e-12)
+    optimizer = gtsam.LevenbergMarquardtOptimizer(graph, initial, params)
+    result = optimizer.optimize()
+    nodes = np.stack([from_gtsam(result.atSimilarity3(k)) for k in range(num_nodes)])
+    return nodes, {"error_initial": float(graph.error(initial)), "error_final": float(graph.error(result)),
+                   "iterations": int(optimizer.iterations())}

@@ -1,0 +1,54 @@
+"""Per-frame retrieval descriptors, recorded by the stream stage for loop closure (stages/refine.py).
+
+A model run: the patch encoder's tokens of the frame (DINO features, which the step computes anyway), each
+L2-normalised, averaged over the frame, then a fixed seeded random projection to DESCRIPTOR_DIM floats and
+L2-normalised again. A random projection keeps cosine similarities (Johnson-Lindenstrauss) and needs no
+training, so no second network and no second pass over the video (SwiftVGGT pools VGGT's tokens likewise).
+The oracle has no tokens: its descriptor is the image's own, a tiny colour thumbnail, zero-mean and
+L2-normalised (the classic "tiny image" place descriptor). It sees what a model sees, the pixels, and
+nothing of the ground truth.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+import torch
+
+DESCRIPTOR_DIM = 128
+PROJECTION_SEED = 20_241_227
+THUMBNAIL = (8, 8)          # rows, columns of the oracle's thumbnail (x 3 colours: 192 values, then projected)
+_projections: dict[int, np.ndarray] = {}
+
+
+def _projection(width: int) -> np.ndarray:
+    if width not in _projections:
+        rng = np.random.default_rng(PROJECTION_SEED + width)
+        _projections[width] = (rng.standard_normal((width, DESCRIPTOR_DIM)) / np.sqrt(DESCRIPTOR_DIM)).astype(np.float32)
+    return _projections[width]
+
+
+def _unit(v: np.ndarray) -> np.ndarray:
+    norm = float(np.linalg.norm(v))
+    return (v / norm if norm > 0 and np.isfinite(norm) else np.zeros_like(v)).astype(np.float32)
+
+
+def token_descriptor(patch_tokens: torch.Tensor) -> np.ndarray:
+    """[DESCRIPTOR_DIM] float32 of a frame's patch tokens [N, C]."""
+    tokens = patch_tokens.detach().float().cpu().numpy()
+    norms = np.linalg.norm(tokens, axis=1, keepdims=True)
+    pooled = (tokens / np.maximum(norms, 1e-12)).mean(axis=0)
+    return _unit(pooled @ _projection(tokens.shape[1]))
+
+
+def image_descriptor(image: torch.Tensor) -> np.ndarray:
+    """[DESCRIPTOR_DIM] float32 of an image [3, H, W] in [0, 1]: the mean over THUMBNAIL cells, zero-mean."""
+    img = image.detach().float().cpu()
+    cells = torch.nn.functional.adaptive_avg_pool2d(img[None], THUMBNAIL)[0].numpy().reshape(-1)
+    return _unit((cells - cells.mean()) @ _projection(cells.size))
+
+
+def frame_descriptor(predictor, out, image: torch.Tensor) -> np.ndarray:
+    """The descriptor the stream records for one step: the predictor's own when it has one (the oracle),
+    else its patch tokens'."""
+    own = getattr(predictor, "retrieval_descriptor", None)
+    return own(image) if own is not None else token_descriptor(out.patch_tokens)
