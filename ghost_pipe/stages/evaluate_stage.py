@@ -30,7 +30,8 @@ from ghost_pipe.model.preprocess import target_size
 from ghost_pipe.stages.context import StageContext, StageError, throughput
 from ghost_pipe.io.run_folder import FRAMES_TABLE, METRICS_JSON
 from ghost_pipe.stages.decode import GT_KINDS, DecodeParams, open_source
-from ghost_pipe.stages.stream_outputs import ROW_COLUMNS, arrays_for, iter_frames, read_stream_table
+from ghost_pipe.stages.refine_outputs import iter_frames
+from ghost_pipe.stages.stream_outputs import ROW_COLUMNS, arrays_for, read_stream_table
 RECONSTRUCTION_KINDS = ("7scenes", "nrgbd")
 
 
@@ -40,6 +41,7 @@ class EvaluateParams:
     max_frames: int = 0                # evaluate at most this many frames, spread evenly; 0 = all
     long3d_max_points: int = 1_200_000
     pose_max_frames: int = 64          # frames (spread evenly) whose relative rotations are scored; 0 = none
+    trajectory_max_frames: int = 2000  # frames (spread evenly) of ATE / RPE (metrics/trajectory.py); 0 = none
     source: str = "points"             # the evaluated point maps: points (point head) or depth (+ camera), as [fuse]
 
     def validate(self) -> None:
@@ -49,6 +51,8 @@ class EvaluateParams:
             raise ValueError(f"[evaluate] source must be 'points' or 'depth', got {self.source!r}")
         if self.max_frames < 0 or self.long3d_max_points < 1 or self.pose_max_frames < 0:
             raise ValueError("[evaluate] max_frames and pose_max_frames must be >= 0, long3d_max_points >= 1")
+        if self.trajectory_max_frames < 0 or self.trajectory_max_frames in (1, 2):
+            raise ValueError("[evaluate] trajectory_max_frames must be 0 (none) or >= 3")
 
 
 def job_fields(model, stream) -> dict:
@@ -126,6 +130,34 @@ def _pose_metrics(run_dir: Path, source, max_frames: int) -> dict | None:
     pred = _pred(run_dir, kept, "cam_from_world")[:, :3, :3].astype(np.float64)
     errors = relative_rotation_errors(torch.from_numpy(pred), torch.from_numpy(np.stack(gt)))
     return {"rre_deg": errors["all_pairs"], "rre_consecutive_deg": errors["consecutive"], "frames": len(kept)}
+
+
+def _trajectory_metrics(run_dir: Path, source, max_frames: int) -> dict:
+    """ATE / RPE of the run's cameras (the refined ones when refine corrected the run, and then the stream's
+    as `trajectory_before_refine`) against the GT poses, over up to `max_frames` frames spread evenly."""
+    from ghost_pipe.stages import refine_outputs
+    from ghost_pipe.stages.metrics.trajectory import trajectory_errors
+    table = read_stream_table(run_dir, ["source_frame_index", "cam_from_world", "world_from_cam"])
+    picks = np.arange(len(table))
+    if len(picks) > max_frames:
+        picks = np.linspace(0, len(picks) - 1, max_frames, dtype=int)
+    gt, kept = [], []
+    sources = table.column("source_frame_index").to_pylist()
+    for i in picks:
+        pose = source[sources[i]].cam_from_world
+        if pose is not None and np.all(np.isfinite(pose)):
+            gt.append(np.linalg.inv(np.asarray(pose, dtype=np.float64)))
+            kept.append(i)
+    if len(kept) < 3:
+        return {}
+    gt = np.stack(gt)
+    out = {}
+    refined = refine_outputs.load(run_dir) is not None
+    for key, use_refined in (("trajectory", True), ("trajectory_before_refine", False)) if refined else (("trajectory", False),):
+        world_from_cam = refine_outputs.cameras(run_dir, table, refined=use_refined)[1][kept]
+        if np.all(np.isfinite(world_from_cam)):
+            out[key] = {**trajectory_errors(world_from_cam, gt), "refined": use_refined}
+    return out
 
 
 def _frames_of(run_dir: Path, rows: list[dict], arrays: tuple[str, ...]):
@@ -209,6 +241,8 @@ def run_evaluate(ctx: StageContext, input_path: str | Path, kind: str, decode: D
                 pose = _pose_metrics(ctx.run_dir, source, p.pose_max_frames)
                 if pose:
                     metrics["pose"] = pose
+            if p.trajectory_max_frames:
+                metrics.update(_trajectory_metrics(ctx.run_dir, source, p.trajectory_max_frames))
     except ValueError as exc:
         raise StageError(f"evaluation failed: {exc}") from None
     write_json_atomic(ctx.path(METRICS_JSON), metrics)

@@ -22,6 +22,7 @@ from ghost_pipe.io.nerfstudio import write_transforms
 from ghost_pipe.io.ply import write_point_cloud
 from ghost_pipe.stages.context import StageError
 from ghost_pipe.io.run_folder import EXPORT_DIR, FUSED_PLY, MESH_PLY, PARTS_DIR, manifest_file
+from ghost_pipe.stages import refine_outputs
 from ghost_pipe.stages.stream_outputs import image_paths, read_stream_table
 
 FORMATS = ("ply", "colmap", "nerfstudio", "tum", "glb")
@@ -90,7 +91,9 @@ def run_export(run_dir: str | Path, fmt: str, out_dir: str | Path | None = None,
     table = read_stream_table(run_dir)
     frames = image_paths(run_dir)
     idx = table.column("frame_index").to_pylist()
-    world_from_cam = np.asarray(table.column("world_from_cam").to_pylist()).reshape(-1, 4, 4)
+    # The refine stage's cameras when it corrected the run (refine_outputs.py), else the stream's.
+    refined = refine_outputs.load(run_dir) is not None
+    cam_from_world, world_from_cam = refine_outputs.cameras(run_dir, table)
     K = np.zeros((len(idx), 3, 3))
     K[:, 0, 0] = table.column("fx_px").to_numpy()
     K[:, 1, 1] = table.column("fy_px").to_numpy()
@@ -122,8 +125,14 @@ def run_export(run_dir: str | Path, fmt: str, out_dir: str | Path | None = None,
                           comments=["ghost-pipe camera centres; scalar_confidence holds the frame index"])
     elif fmt == "colmap":
         names = _copy_images(run_dir, [frames[i] for i in idx], out / "images")
-        quats = np.stack([table.column(f"cam_from_world_{c}").to_numpy() for c in ("qw", "qx", "qy", "qz")], axis=1)
-        trans = np.stack([table.column(f"cam_from_world_{c}").to_numpy() for c in ("tx", "ty", "tz")], axis=1)
+        if refined:
+            import torch
+            from ghost_pipe.model.pose_encoding import rotation_to_quat
+            xyzw = rotation_to_quat(torch.from_numpy(cam_from_world[:, :3, :3].copy())).numpy()
+            quats, trans = xyzw[:, [3, 0, 1, 2]], cam_from_world[:, :3, 3]
+        else:
+            quats = np.stack([table.column(f"cam_from_world_{c}").to_numpy() for c in ("qw", "qx", "qy", "qz")], axis=1)
+            trans = np.stack([table.column(f"cam_from_world_{c}").to_numpy() for c in ("tx", "ty", "tz")], axis=1)
         sparse = cloud if cloud is None else downsample_cloud(*cloud, max_points)
         for writer in (write_colmap_binary, write_colmap_text):
             writer(out / "sparse" / "0", names, widths, heights, K, quats, trans,

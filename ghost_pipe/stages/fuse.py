@@ -19,7 +19,8 @@ from ghost_pipe.io.ply import write_point_cloud
 from ghost_pipe.stages.context import StageContext, StageError, throughput
 from ghost_pipe.io.run_folder import FUSED_PLY
 from ghost_pipe.stages.decode import load_rgb
-from ghost_pipe.stages.stream_outputs import arrays_for, iter_frames, read_stream_table, scene_scale
+from ghost_pipe.stages.refine_outputs import iter_frames
+from ghost_pipe.stages.stream_outputs import arrays_for, read_stream_table, scene_scale
 _BITS = 21                 # per axis in the packed voxel key: +-2^20 voxels
 _OFFSET = 1 << (_BITS - 1)
 

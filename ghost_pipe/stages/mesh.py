@@ -23,7 +23,8 @@ from ghost_pipe.stages.context import StageContext, StageError, throughput
 from ghost_pipe.stages.decode import load_rgb
 from ghost_pipe.io.run_folder import FUSED_PLY, MESH_PLY
 from ghost_pipe.stages.fuse import FuseParams, frame_mask
-from ghost_pipe.stages.stream_outputs import iter_frames, read_stream_table, scene_scale
+from ghost_pipe.stages.refine_outputs import cameras, iter_frames
+from ghost_pipe.stages.stream_outputs import read_stream_table, scene_scale
 
 
 @dataclass(frozen=True)
@@ -229,8 +230,8 @@ def _poisson(ctx: StageContext, p: MeshParams) -> tuple[np.ndarray, np.ndarray, 
     cloud = o3d.io.read_point_cloud(str(ctx.path(FUSED_PLY)))
     if len(cloud.points) < 4:
         raise StageError(f"{ctx.path(FUSED_PLY)}: {len(cloud.points)} points, too few for Poisson meshing")
-    table = read_stream_table(ctx.run_dir, ["world_from_cam"])
-    centres = np.asarray(table.column("world_from_cam").to_pylist()).reshape(-1, 4, 4)[:, :3, 3]
+    table = read_stream_table(ctx.run_dir, ["cam_from_world", "world_from_cam"])
+    centres = cameras(ctx.run_dir, table)[1][:, :3, 3]
     extent = np.linalg.norm(np.asarray(cloud.get_max_bound()) - np.asarray(cloud.get_min_bound()))
     cloud.estimate_normals(o3d.geometry.KDTreeSearchParamHybrid(radius=0.05 * extent, max_nn=30))
     cloud.orient_normals_towards_camera_location(centres.mean(axis=0))

@@ -4,9 +4,10 @@ A model run: the patch encoder's tokens of the frame (DINO features, which the s
 L2-normalised, averaged over the frame, then a fixed seeded random projection to DESCRIPTOR_DIM floats and
 L2-normalised again. A random projection keeps cosine similarities (Johnson-Lindenstrauss) and needs no
 training, so no second network and no second pass over the video (SwiftVGGT pools VGGT's tokens likewise).
-The oracle has no tokens: its descriptor is the image's own, a tiny colour thumbnail, zero-mean and
-L2-normalised (the classic "tiny image" place descriptor). It sees what a model sees, the pixels, and
-nothing of the ground truth.
+The oracle has no tokens: its descriptor is the image's own, a hue-saturation histogram (16 x 8 bins = 128,
+square-rooted: cosine similarity is then the Hellinger affinity). It sees what a model sees, the pixels,
+and nothing of the ground truth. On the synthetic room (tests/test_refine*.py) it ranked true revisits above
+the 99th percentile of unrelated views more often than colour thumbnails (4 x 4 to 16 x 16) did.
 """
 
 from __future__ import annotations
@@ -16,7 +17,7 @@ import torch
 
 DESCRIPTOR_DIM = 128
 PROJECTION_SEED = 20_241_227
-THUMBNAIL = (8, 8)          # rows, columns of the oracle's thumbnail (x 3 colours: 192 values, then projected)
+HS_BINS = (16, 8)           # hue, saturation bins of the oracle's histogram: 128 = DESCRIPTOR_DIM
 _projections: dict[int, np.ndarray] = {}
 
 
@@ -41,10 +42,12 @@ def token_descriptor(patch_tokens: torch.Tensor) -> np.ndarray:
 
 
 def image_descriptor(image: torch.Tensor) -> np.ndarray:
-    """[DESCRIPTOR_DIM] float32 of an image [3, H, W] in [0, 1]: the mean over THUMBNAIL cells, zero-mean."""
-    img = image.detach().float().cpu()
-    cells = torch.nn.functional.adaptive_avg_pool2d(img[None], THUMBNAIL)[0].numpy().reshape(-1)
-    return _unit((cells - cells.mean()) @ _projection(cells.size))
+    """[DESCRIPTOR_DIM] float32 of an image [3, H, W] in [0, 1]: its square-rooted hue-saturation histogram."""
+    import cv2
+    rgb = np.clip(np.rint(image.detach().float().cpu().numpy().transpose(1, 2, 0) * 255), 0, 255).astype(np.uint8)
+    hsv = cv2.cvtColor(rgb, cv2.COLOR_RGB2HSV)
+    hist = cv2.calcHist([hsv], [0, 1], None, list(HS_BINS), [0, 180, 0, 256]).reshape(-1).astype(np.float64)
+    return _unit(np.sqrt(hist))
 
 
 def frame_descriptor(predictor, out, image: torch.Tensor) -> np.ndarray:

@@ -8,6 +8,7 @@ from ghost_pipe.stages.metrics.alignment import (
     gt_point_maps,
 )
 from ghost_pipe.stages.metrics.pose import relative_rotation_errors, rotation_angle_deg
+from ghost_pipe.stages.metrics.trajectory import align_trajectory, trajectory_errors
 from ghost_pipe.stages.metrics.depth import aggregate_depth_metrics, depth_metrics, l1_scale
 from ghost_pipe.stages.metrics.reconstruction import (
     chamfer_long3d,
@@ -19,5 +20,5 @@ from ghost_pipe.stages.metrics.reconstruction import (
 __all__ = [
     "AlignedClouds", "aggregate_depth_metrics", "align_long3d", "align_reconstruction", "central_crop",
     "chamfer_long3d", "depth_metrics", "relative_rotation_errors", "rotation_angle_deg", "estimate_normals", "gt_point_maps", "l1_scale", "mean_over_sequences",
-    "reconstruction_metrics",
+    "reconstruction_metrics", "align_trajectory", "trajectory_errors",
 ]
