@@ -118,7 +118,7 @@ def test_pose_graph_closes_a_known_loop():
     edges = [Edge(k, k + 1, np.eye(4), odo, False) for k in range(3)]
     # C_3^-1 C_0 = loop, so C_3 = loop^-1 (C_0 = I).
     edges.append(Edge(3, 0, loop, Sigmas(1e-4, 1e-4, 1e-4).vector(), True))
-    nodes, record = optimise(4, edges)
+    nodes, record = optimise(np.stack([np.eye(4)] * 4), edges)
     assert np.allclose(nodes[0], np.eye(4), atol=1e-6)
     assert np.allclose(sim3.inverse(nodes[3]) @ nodes[0], loop, atol=1e-4)
     # Spread over the three equal odometry edges: each a third of the rotation, about a third of the log-scale

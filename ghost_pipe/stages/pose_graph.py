@@ -1,12 +1,15 @@
 """The Sim(3) pose graph of the refine stage, optimised with gtsam (Similarity3 factors, Levenberg-Marquardt).
 
-Nodes are the keyframes' corrections C_k: the Sim(3) that takes the stream's world, as the stream saw it at
-keyframe k, to the refined world (x' = s R x + t). The stream's own poses are the odometry: between
-consecutive keyframes it claims C_a^-1 C_b = identity, with a standard deviation that grows with the square
-root of the frames between them (drift is a random walk). A loop between keyframes i and j measured by a
-fresh window run says C_j^-1 C_i = M (stages/refine.py), with a Huber kernel (convex: a loop far from the
-initial identity still pulls all the way, a wrong one is bounded). A tight prior holds node 0 at the identity:
-the gauge (Sim(3) has 7 free directions no edge fixes).
+Nodes are the keyframes' refined camera-to-world poses Q_k, as Sim(3) (a camera frame scaled with its
+world). The stream's own poses P_k are the odometry: between consecutive keyframes it claims Q_a^-1 Q_b =
+P_a^-1 P_b, in camera a's frame, with a standard deviation that grows with the square root of the frames
+between them (drift is a random walk of errors made in the moving camera's frame, which is why the edges
+are relative poses and not differences of world corrections: a small turn about a camera far from the
+origin is then a small turn, not a turn plus a large shift). A loop between keyframes i and j measured by
+a fresh window run (stages/refine.py) is an edge j -> i, with a Huber kernel (convex: a loop far from the
+initial guess still pulls all the way, a wrong one is bounded). A tight prior holds node 0 at its stream
+pose: the gauge (Sim(3) has 7 free directions no edge fixes). The refined world's correction of keyframe k
+is then C_k = Q_k P_k^-1.
 
 gtsam's Similarity3(R, t, s) maps p -> s (R p + t); `to_gtsam`/`from_gtsam` convert from the project's
 [[s R, t], [0, 1]] (stages/sim3.py). Its tangent order is rotation (3), translation (3), log-scale (1).
@@ -56,12 +59,14 @@ def from_gtsam(g) -> np.ndarray:
     return sim3.matrix(s, g.rotation().matrix(), s * np.asarray(g.translation(), dtype=np.float64))
 
 
-def optimise(num_nodes: int, edges: list[Edge], max_iterations: int = 100) -> tuple[np.ndarray, dict]:
-    """The corrections [num_nodes, 4, 4] minimising the edges' (robust) errors, node 0 held at the identity,
-    from the identity; and a record (initial and final error, iterations)."""
+def optimise(initial_nodes: np.ndarray, edges: list[Edge], max_iterations: int = 100) -> tuple[np.ndarray, dict]:
+    """The nodes [k, 4, 4] (Sim(3)) minimising the edges' (robust) errors, node 0 held where it starts,
+    from `initial_nodes`; and a record (initial and final error, iterations)."""
     import gtsam
+    num_nodes = len(initial_nodes)
     graph = gtsam.NonlinearFactorGraph()
-    graph.add(gtsam.PriorFactorSimilarity3(0, gtsam.Similarity3(), gtsam.noiseModel.Isotropic.Sigma(7, GAUGE_SIGMA)))
+    graph.add(gtsam.PriorFactorSimilarity3(0, to_gtsam(initial_nodes[0]),
+                                           gtsam.noiseModel.Isotropic.Sigma(7, GAUGE_SIGMA)))
     for e in edges:
         noise = gtsam.noiseModel.Diagonal.Sigmas(np.asarray(e.sigmas, dtype=np.float64))
         if e.robust:
@@ -69,7 +74,7 @@ def optimise(num_nodes: int, edges: list[Edge], max_iterations: int = 100) -> tu
         graph.add(gtsam.BetweenFactorSimilarity3(e.a, e.b, to_gtsam(e.measurement), noise))
     initial = gtsam.Values()
     for k in range(num_nodes):
-        initial.insert(k, gtsam.Similarity3())
+        initial.insert(k, to_gtsam(initial_nodes[k]))
     params = gtsam.LevenbergMarquardtParams()
     params.setMaxIterations(max_iterations)
     params.setRelativeErrorTol(1e-10)

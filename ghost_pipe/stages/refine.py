@@ -295,14 +295,19 @@ def measure_loop(loop: Loop, runner: _WindowRunner, run_dir: Path, n: int, p: Re
     return loop
 
 
-def _edges(keyframes: list[int], loops: list[Loop], p: RefineParams, scale: float) -> list[Edge]:
+def _edges(keyframes: list[int], poses: np.ndarray, loops: list[Loop], p: RefineParams, scale: float) -> list[Edge]:
+    """Odometry and loop edges over the keyframes' camera-to-world poses `poses` (pose_graph.py)."""
     node = {f: k for k, f in enumerate(keyframes)}
     odometry = Sigmas(math.radians(p.odometry_rotation_deg), p.odometry_translation * scale, p.odometry_scale)
-    edges = [Edge(k, k + 1, np.eye(4), odometry.vector(math.sqrt((keyframes[k + 1] - keyframes[k]) / 100.0)), False)
+    edges = [Edge(k, k + 1, np.linalg.inv(poses[k]) @ poses[k + 1],
+                  odometry.vector(math.sqrt((keyframes[k + 1] - keyframes[k]) / 100.0)), False)
              for k in range(len(keyframes) - 1)]
     closing = Sigmas(math.radians(p.loop_rotation_deg), p.loop_translation * scale, p.loop_scale).vector()
-    # C_j^-1 C_i = M: an edge from node j to node i.
-    edges += [Edge(node[lp.match], node[lp.query], lp.measurement, closing, True) for lp in loops if lp.accepted]
+    for lp in loops:
+        if lp.accepted:
+            # C_j^-1 C_i = M with C = Q P^-1: Q_j^-1 Q_i = P_j^-1 M P_i, an edge from node j to node i.
+            i, j = node[lp.query], node[lp.match]
+            edges.append(Edge(j, i, np.linalg.inv(poses[j]) @ lp.measurement @ poses[i], closing, True))
     return edges
 
 
@@ -395,9 +400,13 @@ def run_refine(ctx: StageContext, p: RefineParams, model_params, oracle_input: t
     finally:
         bar.close()
     accepted = [lp for lp in loops if lp.accepted]
-    nodes, record = optimise(len(keyframes), _edges(keyframes, loops, p, scale), p.max_iterations)
-    corrections = frame_corrections(keyframes, nodes, n)
     stream_cams = np.concatenate([np.load(f) for f in _camera_files(ctx.run_dir)])
+    # The stream's camera-to-world poses, made exactly rigid (a model's rotations are orthonormal to float32).
+    poses = np.stack([sim3.inverse(sim3.matrix(1.0, sim3.orthonormalize(c[:3, :3]), c[:3, 3]))
+                      for c in stream_cams[keyframes]])
+    refined, record = optimise(poses, _edges(keyframes, poses, loops, p, scale), p.max_iterations)
+    nodes = np.stack([q @ sim3.inverse(pose) for q, pose in zip(refined, poses)])
+    corrections = frame_corrections(keyframes, nodes, n)
     cameras = np.stack([sim3.correct_camera(cam, c) for cam, c in zip(stream_cams, corrections)])
     summary = {"frames": n, "keyframes": len(keyframes), "candidates": len(loops), "loops_accepted": len(accepted),
                "loops_rejected": len(loops) - len(accepted), "scene_scale": scale, **record,
