@@ -1,5 +1,6 @@
 """Where the camera went and what it saw: the predicted trajectory (top-down and side views, coloured by time,
-with the GT trajectory Sim(3)-aligned to it when the input has GT poses), and depth / confidence previews."""
+with the GT trajectory Sim(3)-aligned to it when the input has GT poses; after the refine stage, the refined
+trajectory with the stream's in grey and the loops accepted and rejected), and depth / confidence previews."""
 
 from __future__ import annotations
 
@@ -11,6 +12,7 @@ from matplotlib.colors import Normalize
 from ghost_pipe.report.data import RunData, gt_camera_centres
 from ghost_pipe.report.plotting import Plot, new_figure, pick_frames, styled
 from ghost_pipe.stages.decode import load_rgb
+from ghost_pipe.stages import refine_outputs
 from ghost_pipe.stages.stream_outputs import iter_frames
 
 FRAMES_SHOWN = 4
@@ -20,7 +22,14 @@ VIEWS = (("top-down", 0, 2, "x (right)", "z (forward)", 1.0), ("side", 2, 1, "z 
 
 
 def predicted_centres(run: RunData) -> np.ndarray:
+    """The stream's camera centres, as the model predicted them."""
     return np.asarray(run.stream["world_from_cam"], dtype=np.float64).reshape(-1, 4, 4)[:, :3, 3]
+
+
+def refined_centres(run: RunData) -> np.ndarray | None:
+    """The refine stage's camera centres (frame order), or None when refine did not correct the run."""
+    refinement = refine_outputs.load(run.run_dir)
+    return None if refinement is None else np.linalg.inv(refinement.cam_from_world)[:, :3, 3]
 
 
 def umeyama(src: np.ndarray, dst: np.ndarray) -> tuple[float, np.ndarray, np.ndarray]:
@@ -42,7 +51,10 @@ def umeyama(src: np.ndarray, dst: np.ndarray) -> tuple[float, np.ndarray, np.nda
 
 @styled
 def trajectory(run: RunData) -> Plot:
-    pred = predicted_centres(run)
+    stream = predicted_centres(run)
+    refined = refined_centres(run)
+    pred = stream if refined is None else refined
+    loops = refine_outputs.read_loops(run.run_dir) if refined is not None else []
     n = len(pred)
     gt = gt_camera_centres(run)
     note = ""
@@ -70,6 +82,14 @@ def trajectory(run: RunData) -> Plot:
         if gt_aligned is not None:
             g = gt_aligned[1]
             ax.plot(g[:, i], sign * g[:, j], "k--", lw=1, label="GT (aligned)")
+        if refined is not None:
+            ax.plot(stream[:, i], sign * stream[:, j], color="0.6", lw=1, label="stream (before refine)")
+            for k, lp in enumerate(loops):
+                a, b = pred[lp["query_frame"]], pred[lp["match_frame"]]
+                style = dict(color="tab:green", lw=1.2) if lp["accepted"] else dict(color="tab:red", lw=0.8, ls=":")
+                first = k == next(m for m, o in enumerate(loops) if o["accepted"] == lp["accepted"])
+                ax.plot([a[i], b[i]], [sign * a[j], sign * b[j]], zorder=5,
+                        label=("loop accepted" if lp["accepted"] else "loop rejected") if first else None, **style)
         ax.set_title(f"{title} view")
         ax.set_xlabel(xlabel)
         ax.set_ylabel(ylabel)
@@ -77,8 +97,15 @@ def trajectory(run: RunData) -> Plot:
         ax.autoscale_view()
         ax.legend(loc="best")
     fig.colorbar(points, ax=axes.tolist(), label="frame", pad=0.01)
-    fig.suptitle("Camera trajectory (predicted camera centres, world = first frame's camera)")
+    what = "predicted" if refined is None else "refined"
+    fig.suptitle(f"Camera trajectory ({what} camera centres, world = first frame's camera)")
     length = float(np.linalg.norm(np.diff(pred, axis=0), axis=1).sum())
+    if refined is not None:
+        accepted = sum(lp["accepted"] for lp in loops)
+        rejected = [lp for lp in loops if not lp["accepted"]]
+        reasons = "; ".join(f"{lp['query_frame']}-{lp['match_frame']}: {lp['reason']}" for lp in rejected[:5])
+        note += (f" Refined by loop closure: {accepted} loops accepted (green), {len(rejected)} rejected (red"
+                 f"{', e.g. ' + reasons if reasons else ''}); the stream's trajectory in grey.")
     return Plot(fig, f"{n} frames, path length {length:.3f} model units (scale normalised). {note}")
 
 

@@ -9,6 +9,7 @@ the stream's frames come through untouched, so every later stage writes what it 
     load(run)                           the Refinement, or None
     iter_frames(run, arrays, ...)       as stream_outputs.iter_frames, corrected
     cameras(run, table)                 cam_from_world and world_from_cam [n, 4, 4] of the table's frames
+    read_loops(run)                     refine/loops.parquet's rows (every candidate, accepted or why not)
 """
 
 from __future__ import annotations
@@ -19,7 +20,7 @@ from pathlib import Path
 
 import numpy as np
 
-from ghost_pipe.io.run_folder import REFINE_CAMERAS, REFINE_CORRECTIONS
+from ghost_pipe.io.run_folder import REFINE_CAMERAS, REFINE_CORRECTIONS, REFINE_LOOPS
 from ghost_pipe.stages import sim3
 from ghost_pipe.stages import stream_outputs
 from ghost_pipe.stages.stream_outputs import ARRAYS, StreamFrame
@@ -39,6 +40,15 @@ def load(run_dir: str | Path) -> Refinement | None:
     if not (run_dir / REFINE_CORRECTIONS).is_file():
         return None
     return Refinement(np.load(run_dir / REFINE_CORRECTIONS), np.load(run_dir / REFINE_CAMERAS))
+
+
+def read_loops(run_dir: str | Path) -> list[dict]:
+    """The loop candidates refine measured (REFINE_LOOPS_SCHEMA rows), [] when refine did not run."""
+    path = Path(run_dir) / REFINE_LOOPS
+    if not path.is_file():
+        return []
+    import pyarrow.parquet as pq
+    return pq.read_table(path).to_pylist()
 
 
 def corrected(frame: StreamFrame, refinement: Refinement) -> StreamFrame:
