@@ -126,14 +126,14 @@ def test_changing_a_fuse_parameter_reruns_fuse_and_later_only(job_file, referenc
     events = read_events(run_dir)
     last_start = max(i for i, e in enumerate(events) if e["event"] == "job_start")
     latest = events[last_start:]
-    assert [e["stage"] for e in latest if e["event"] == "stage_skip"] == ["decode", "stream"]
+    assert [e["stage"] for e in latest if e["event"] == "stage_skip"] == ["decode", "stream", "refine"]
     assert [e["stage"] for e in latest if e["event"] == "stage_start"] == ["fuse", "mesh", "evaluate"]
     assert all(p.stat().st_mtime_ns == stamps[p] for p in stream_files)
     assert (run_dir / "fused.ply").stat().st_size < before            # a stricter filter keeps fewer points
     # A third run with the same parameters does nothing.
     run_job(tmp_path / "outputs", load_job(tmp_path / "building.toml"))
     again = read_events(run_dir)
-    assert [e["event"] for e in again[len(events):]].count("stage_skip") == 5
+    assert [e["event"] for e in again[len(events):]].count("stage_skip") == 6
 
 
 def test_resume_removes_what_killed_writers_left(job_file, reference, tmp_path):

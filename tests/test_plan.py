@@ -117,14 +117,14 @@ def test_full_cache_that_cannot_fit_is_refused_before_the_stream_with_a_budget_t
 
 def test_forcing_a_stage_re_runs_every_stage_after_it(tmp_path):
     """--force fuse: fuse re-runs, and so do mesh and evaluate (their outputs go when fuse starts over),
-    decode and stream are kept; the job ends with every output there."""
+    decode, stream and refine are kept; the job ends with every output there."""
     job = write_job(tmp_path / "plan.toml", JOB)
     root = tmp_path / "out"
     assert cli("run", str(job), "--root", str(root)).exit_code == 0
     plan = _stage_lines(cli("plan", str(job), "--root", str(root), "--force", "fuse", "--calibrate", "0",
                             "--no-spec").output)
     assert plan == {"decode": ("skip", "up to date"), "stream": ("skip", "up to date"),
-                    "fuse": ("run", "forced (--force)"), "mesh": ("run", "the fuse stage before it re-runs"),
+                    "refine": ("skip", "up to date"), "fuse": ("run", "forced (--force)"), "mesh": ("run", "the fuse stage before it re-runs"),
                     "evaluate": ("run", "the fuse stage before it re-runs")}
     assert cli("run", str(job), "--root", str(root), "--force", "fuse").exit_code == 0
     starts = [e["stage"] for e in read_events(root / "plan") if e["event"] == "stage_start"]
