@@ -50,7 +50,7 @@ def test_every_output_exists(run):
     assert sorted(p.name for p in (run_dir / "snapshots").iterdir()) == ["snap-00001", "snap-00002"]  # the last two
     assert json.loads((run_dir / "state.json").read_text())["state"] == "done"
     events = [json.loads(line)["event"] for line in (run_dir / "events.jsonl").read_text().splitlines()]
-    assert events.count("snapshot") == 3 and events.count("stage_done") == 5 and events[-1] == "job_done"
+    assert events.count("snapshot") == 3 and events.count("stage_done") == 6 and events[-1] == "job_done"
 
 
 def test_frames_are_the_official_preprocessing_losslessly(run, scene):
@@ -218,7 +218,8 @@ def test_manifests_record_each_stage_registry_sections_and_outputs(run):
         manifest = json.loads((run_dir / "manifests" / f"{stage.name}.json").read_text())
         assert manifest["version"] == stage.version
         assert manifest["params"] == {section: job[section] for section in stage.sections}, stage.name
-        assert manifest["outputs"], stage.name
+        # refine writes nothing on a run too short to loop (its summary says why).
+        assert manifest["outputs"] or manifest["summary"].get("skipped"), stage.name
         for rel in manifest["outputs"]:
             assert (run_dir / rel).is_file()
             assert any(rel == out or rel.startswith(out + "/") for out in stage.checked_outputs), rel
