@@ -180,3 +180,23 @@ def test_refined_reader_moves_points_cameras_and_depth_consistently(short_scene,
         assert np.allclose(frame.arrays["cam_from_world"][:3, :3] @ frame.arrays["cam_from_world"][:3, :3].T,
                            np.eye(3), atol=1e-12)
     assert math.isclose(refinement.scale(0), 1.0, abs_tol=1e-6)
+
+
+def test_refine_with_the_model_runs_fresh_windows_and_records_its_verdicts(tmp_path):
+    """The model path: descriptors from the tiny model's own tokens, fresh window runs from an empty state; with
+    random weights the loops are whatever they are, but each is measured and judged, and the outputs are whole."""
+    from tests.pipeline_support import BUILDING
+    from ghost_pipe.stages.stream_outputs import read_descriptors
+    data = job_dict("model", BUILDING, decode={"max_frames": 9}, stream={"chunk_size": 6},
+                    refine={"min_frames": 8, "keyframe_interval": 2, "exclusion_frames": 6, "similarity": -1.0,
+                            "max_loops": 2, "suppression_frames": 0, "window": 2, "window_step": 1})
+    run_dir = _run(tmp_path, data)
+    descriptors = read_descriptors(run_dir)
+    assert descriptors.shape == (9, 128) and np.allclose(np.linalg.norm(descriptors, axis=1), 1.0, atol=1e-5)
+    loops = pq.read_table(run_dir / "refine" / "loops.parquet").to_pylist()
+    assert len(loops) == 2 and all(lp["reason"] for lp in loops)
+    assert all(len(lp["window_frames"]) >= 3 for lp in loops)      # two frames a side, clipped at frame 0
+    cams = np.load(run_dir / "refine" / "cam_from_world.npy")
+    assert cams.shape == (9, 4, 4) and np.isfinite(cams).all()
+    summary = json.loads((run_dir / "manifests" / "refine.json").read_text())["summary"]
+    assert summary["window_steps"] == sum(len(lp["window_frames"]) for lp in loops) and summary["candidates"] == 2
