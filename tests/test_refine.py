@@ -48,8 +48,8 @@ def _fused_errors(run_dir: Path, scene: Path) -> tuple[float, float]:
     first = np.loadtxt(scene / "seq-01" / "frame-000000.pose.txt")
     pts = read(run_dir / "fused.ply") @ first[:3, :3].T + first[:3, 3]
     reg = o3d.pipelines.registration.registration_icp(
-        o3d.geometry.PointCloud(o3d.utility.Vector3dVector(pts)), o3d.geometry.PointCloud(o3d.utility.Vector3dVector(gt)),
-        0.1, np.eye(4), o3d.pipelines.registration.TransformationEstimationPointToPoint(with_scaling=True))
+        o3d.geometry.PointCloud(o3d.utility.Vector3dVector(pts)),
+        o3d.geometry.PointCloud(o3d.utility.Vector3dVector(gt)), 0.1, np.eye(4), o3d.pipelines.registration.TransformationEstimationPointToPoint(with_scaling=True))
     pts = pts @ reg.transformation[:3, :3].T + reg.transformation[:3, 3]
     return float(cKDTree(gt).query(pts)[0].mean()), float(cKDTree(pts).query(gt)[0].mean())
 
@@ -103,7 +103,8 @@ def test_refine_closes_a_drifting_loop_and_rejects_a_false_one(loop_scene, tmp_p
     assert [(r["query_frame"], r["match_frame"]) for r in tried] == pairs
     assert all(not r["accepted"] and "not the same place" in r["reason"] for r in tried), tried
     # Rejected, so no worse: the same corrections, the same cloud.
-    assert np.array_equal(np.load(forced / "refine" / "corrections.npy"), np.load(drifted / "refine" / "corrections.npy"))
+    corrections = [np.load(run / "refine" / "corrections.npy") for run in (forced, drifted)]
+    assert np.array_equal(*corrections)
     assert (forced / "fused.ply").read_bytes() == (drifted / "fused.ply").read_bytes()
 
 

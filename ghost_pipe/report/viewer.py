@@ -25,7 +25,8 @@ from ghost_pipe.report.data import ReportError, load_run
 from ghost_pipe.report.retention import share_matrix
 from ghost_pipe.stages.context import StageError
 from ghost_pipe.stages.decode import load_rgb
-from ghost_pipe.stages.stream_outputs import iter_frames, open_chunk
+from ghost_pipe.stages.refine_outputs import iter_frames
+from ghost_pipe.stages.stream_outputs import open_chunk
 
 PANEL_WIDTH = 320          # pixels of the panel's images
 

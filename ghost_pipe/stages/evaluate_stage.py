@@ -153,7 +153,8 @@ def _trajectory_metrics(run_dir: Path, source, max_frames: int) -> dict:
     gt = np.stack(gt)
     out = {}
     refined = refine_outputs.load(run_dir) is not None
-    for key, use_refined in (("trajectory", True), ("trajectory_before_refine", False)) if refined else (("trajectory", False),):
+    versions = (("trajectory", True), ("trajectory_before_refine", False)) if refined else (("trajectory", False),)
+    for key, use_refined in versions:
         world_from_cam = refine_outputs.cameras(run_dir, table, refined=use_refined)[1][kept]
         if np.all(np.isfinite(world_from_cam)):
             out[key] = {**trajectory_errors(world_from_cam, gt), "refined": use_refined}

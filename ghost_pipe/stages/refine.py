@@ -176,8 +176,8 @@ class _WindowRunner:
 
     def __init__(self, ctx: StageContext, model_params, oracle_input: tuple | None) -> None:
         self.ctx = ctx
-        self.paths = {row["frame_index"]: row["image_path"]
-                      for row in pq.read_table(ctx.path(FRAMES_TABLE), columns=["frame_index", "image_path"]).to_pylist()}
+        rows = pq.read_table(ctx.path(FRAMES_TABLE), columns=["frame_index", "image_path"]).to_pylist()
+        self.paths = {row["frame_index"]: row["image_path"] for row in rows}
         if model_params.predictor == "oracle":
             from ghost_pipe.stages.oracle import OraclePredictor
             if oracle_input is None:
@@ -385,6 +385,22 @@ def run_refine(ctx: StageContext, p: RefineParams, model_params, oracle_input: t
         snap = [min(keyframes, key=lambda k: (abs(k - f), k)) for f in (a, b)]
         if snap[0] != snap[1]:
             loops.append(Loop(snap[0], snap[1], math.nan, forced=True))
+    threads = None
+    if loops and model_params.predictor != "oracle" and model_params.threads:
+        import torch
+        # As the stream: the same CPU thread count gives the same bits (a resumed refine then writes the same bytes).
+        threads = torch.get_num_threads()
+        torch.set_num_threads(model_params.threads)
+    try:
+        return _refine(ctx, p, model_params, oracle_input, table, n, descriptors, scale, loops, keyframes, started)
+    finally:
+        if threads is not None:
+            import torch
+            torch.set_num_threads(threads)
+
+
+def _refine(ctx: StageContext, p: RefineParams, model_params, oracle_input, table, n: int, descriptors,
+            scale: float, loops: list[Loop], keyframes: list[int], started: float) -> dict:
     runner = _WindowRunner(ctx, model_params, oracle_input) if loops else None
     ctx.emit("refine_start", frames=n, keyframes=len(keyframes), candidates=len(loops))
     bar = ctx.progress(total=len(loops), desc="refine")

@@ -24,7 +24,8 @@ _projections: dict[int, np.ndarray] = {}
 def _projection(width: int) -> np.ndarray:
     if width not in _projections:
         rng = np.random.default_rng(PROJECTION_SEED + width)
-        _projections[width] = (rng.standard_normal((width, DESCRIPTOR_DIM)) / np.sqrt(DESCRIPTOR_DIM)).astype(np.float32)
+        projection = rng.standard_normal((width, DESCRIPTOR_DIM)) / np.sqrt(DESCRIPTOR_DIM)
+        _projections[width] = projection.astype(np.float32)
     return _projections[width]
 
 
