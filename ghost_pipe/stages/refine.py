@@ -182,7 +182,8 @@ class _WindowRunner:
             from ghost_pipe.stages.oracle import OraclePredictor
             if oracle_input is None:
                 raise StageError("[model] predictor = \"oracle\" needs the job's input (its ground truth)")
-            self.oracle, self.model = OraclePredictor(ctx.run_dir, *oracle_input), None
+            # Its window runs answer without drift: the [oracle] drift (the 4th item) is left out.
+            self.oracle, self.model = OraclePredictor(ctx.run_dir, *oracle_input[:3]), None
         else:
             from ghost_pipe.stages.stream import load_model
             self.oracle, self.model = None, load_model(model_params)
