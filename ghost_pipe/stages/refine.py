@@ -6,9 +6,11 @@ short run of the predictor, and spreads the correction over the path:
 
 1. Keyframes every `keyframe_interval` frames (and the last frame) are the graph's nodes.
 2. Candidates: pairs of keyframes at least `exclusion_frames` apart whose retrieval descriptors (recorded
-   by the stream stage from the model's own tokens, stages/retrieval.py) have a cosine similarity of at
-   least `similarity`; the `top_k` best per keyframe, the best first, a pair within `suppression_frames` of
-   one already taken on both sides skipped, at most `max_loops`. `forced_pairs` adds pairs by hand.
+   by the stream stage from the model's own tokens, stages/retrieval.py), centred on the run's mean
+   descriptor (what every frame of the run shares says nothing about where it is), have a cosine
+   similarity of at least `similarity`; the `top_k` best per keyframe, the best first, a pair within
+   `suppression_frames` of one already taken on both sides skipped, at most `max_loops`. `forced_pairs` adds
+   pairs by hand.
 3. Each candidate (i, j): one fresh run (empty state) of the predictor on a window of frames around i and
    then around j. Around i, its point maps are aligned to the stream's on the same pixels by a weighted
    Sim(3) (Umeyama's optimal scale; confidence weights; IRLS with a Huber delta of `huber_delta` x the
@@ -64,7 +66,7 @@ class RefineParams:
     min_frames: int = 300             # shorter runs are left as streamed (a loop needs a path that comes back)
     keyframe_interval: int = 10       # frames between the pose graph's nodes
     exclusion_frames: int = 150       # a loop joins frames at least this far apart (VGGT-Long: 10)
-    similarity: float = 0.8           # least cosine similarity of two frames' descriptors for a candidate
+    similarity: float = 0.6           # least cosine similarity of two frames' centred descriptors for a candidate
     top_k: int = 3                    # candidates kept per keyframe, best first
     suppression_frames: int = 30      # a candidate this close (both ends) to a taken one is skipped
     max_loops: int = 32               # candidates measured at most: each costs 2 x `window` predictor steps
@@ -146,7 +148,11 @@ def keyframes_of(n: int, interval: int) -> list[int]:
 
 def find_candidates(descriptors: np.ndarray, keyframes: list[int], p: RefineParams) -> list[Loop]:
     """Loop candidates by descriptor cosine similarity (module docstring, step 2), best first."""
-    d = np.asarray(descriptors, dtype=np.float64)[keyframes]
+    d = np.asarray(descriptors, dtype=np.float64)
+    # Centred: on the synthetic room, the oracle's unrelated views fell from 0.87 to 0.51 (99th percentile)
+    # while true revisits kept 0.90 (median); the demo model's tokens, 0.99 for everything raw, separate.
+    d = d - d.mean(axis=0)
+    d = d[keyframes] / np.maximum(np.linalg.norm(d[keyframes], axis=1, keepdims=True), 1e-12)
     frames = np.asarray(keyframes)
     sim = d @ d.T
     scored = []
