@@ -22,7 +22,7 @@ def _stage_lines(output: str) -> dict[str, tuple[str, str]]:
     out = {}
     for line in output.splitlines():
         parts = line.split(None, 2)
-        if line.startswith("  ") and len(parts) == 3 and parts[0] in ("decode", "stream", "fuse", "mesh", "evaluate"):
+        if line.startswith("  ") and len(parts) == 3 and parts[0] in ("decode", "stream", "refine", "fuse", "mesh", "evaluate"):
             out[parts[0]] = (parts[1], parts[2])
     return out
 
@@ -117,14 +117,14 @@ def test_full_cache_that_cannot_fit_is_refused_before_the_stream_with_a_budget_t
 
 def test_forcing_a_stage_re_runs_every_stage_after_it(tmp_path):
     """--force fuse: fuse re-runs, and so do mesh and evaluate (their outputs go when fuse starts over),
-    decode and stream are kept; the job ends with every output there."""
+    decode, stream and refine are kept; the job ends with every output there."""
     job = write_job(tmp_path / "plan.toml", JOB)
     root = tmp_path / "out"
     assert cli("run", str(job), "--root", str(root)).exit_code == 0
     plan = _stage_lines(cli("plan", str(job), "--root", str(root), "--force", "fuse", "--calibrate", "0",
                             "--no-spec").output)
     assert plan == {"decode": ("skip", "up to date"), "stream": ("skip", "up to date"),
-                    "fuse": ("run", "forced (--force)"), "mesh": ("run", "the fuse stage before it re-runs"),
+                    "refine": ("skip", "up to date"), "fuse": ("run", "forced (--force)"), "mesh": ("run", "the fuse stage before it re-runs"),
                     "evaluate": ("run", "the fuse stage before it re-runs")}
     assert cli("run", str(job), "--root", str(root), "--force", "fuse").exit_code == 0
     starts = [e["stage"] for e in read_events(root / "plan") if e["event"] == "stage_start"]
