@@ -14,6 +14,7 @@ import pyarrow.parquet as pq
 import pytest
 
 from ghost_pipe.datasets.synthetic import write_scene
+from ghost_pipe.stages.registry import STAGE_NAMES
 from ghost_pipe.jobs.bench import budget_tag, load_matrix
 
 from pipeline_support import cli
@@ -261,7 +262,7 @@ def test_rerun_skips_finished_cells(bench):
         return {str(p.relative_to(out)): json.loads(p.read_text())["finished"] for p in out.glob("*/manifests/*.json")}
 
     finished = finished_times()
-    assert len(finished) == 4 * 5                                 # every stage of every cell
+    assert len(finished) == 4 * len(STAGE_NAMES)                  # every stage of every cell (refine too)
     before = pq.read_table(out / "results.parquet")
     result = cli("bench", str(path), "--out", str(out))
     assert result.exit_code == 0, result.output

@@ -68,6 +68,7 @@ def test_sigusr1_mid_chunk_saves_a_partial_snapshot_and_resume_loses_nothing(job
     assert_same_outputs(reference, run_dir)
 
 
+@pytest.mark.slow        # real faults in real processes, 20-45 s each: CI's slow run
 def test_a_torn_partial_snapshot_falls_back_to_the_last_full_one(job_file, reference, tmp_path):
     run_dir = _checkpointed_run(job_file, tmp_path / "out", 7)
     depth = run_dir / "stream" / "partial-00001" / "depth.npy"
@@ -80,6 +81,7 @@ def test_a_torn_partial_snapshot_falls_back_to_the_last_full_one(job_file, refer
     assert_same_outputs(reference, run_dir)
 
 
+@pytest.mark.slow        # real faults in real processes, 20-45 s each: CI's slow run
 def test_a_request_at_a_chunk_start_stops_on_the_full_snapshot(job_file, reference, tmp_path):
     run_dir = _checkpointed_run(job_file, tmp_path / "out", 4)
     assert sorted(p.name for p in (run_dir / "snapshots").iterdir()) == ["snap-00000"]
@@ -111,6 +113,7 @@ def test_a_suspended_npy_file_continues_to_the_bytes_of_one_pass(tmp_path):
         NpyRowWriter(tmp_path / "two.npy", np.float32, 5, (3, 2), written=9)
 
 
+@pytest.mark.slow        # real faults in real processes, 20-45 s each: CI's slow run
 def test_exit_codes_tell_checkpointed_from_stopped(job_file, reference, tmp_path):
     """A script that requeues reads the exit code: 75 after a checkpoint (SIGUSR1: resume me), 143 after a
     real SIGTERM of the runner mid-stream (stopped; resumable too), and resume then finishes with the

@@ -55,6 +55,7 @@ def _leftovers(run_dir: Path) -> list[Path]:
     return [p for p in run_dir.rglob(".*") if ".tmp-" in p.name]
 
 
+@pytest.mark.slow        # real faults in real processes, 20-45 s each: CI's slow run
 def test_stream_refused_before_it_starts_when_its_outputs_cannot_fit(tmp_path, mount_point, reference):
     # Room for the decoded frames (~0.2 MB) but not for the stream's arrays (~0.3 MB a frame): the stage is
     # refused before its first frame, with what it needs and what is free.
@@ -73,6 +74,7 @@ def test_stream_refused_before_it_starts_when_its_outputs_cannot_fit(tmp_path, m
     assert_same_outputs(reference, run_dir)
 
 
+@pytest.mark.slow        # real faults in real processes, 20-45 s each: CI's slow run
 def test_disk_full_during_stream_then_resume(tmp_path, mount_point, reference):
     # The check before the stage turned off: the disk fills up while the stream writes.
     _mount(mount_point, "900k")
@@ -98,6 +100,7 @@ def test_read_only_root_is_one_line(tmp_path, mount_point):
     _one_line_error(result, "Read-only file system", str(mount_point))
 
 
+@pytest.mark.slow        # real faults in real processes, 20-45 s each: CI's slow run
 def test_run_folder_turns_read_only_between_stages(tmp_path, mount_point, reference):
     _mount(mount_point, "64m")
     job = write_job(tmp_path / "disk.toml", JOB)

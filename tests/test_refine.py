@@ -121,6 +121,7 @@ def short_scene(tmp_path_factory) -> Path:
     return root
 
 
+@pytest.mark.slow        # real faults in real processes, 20-45 s each: CI's slow run
 def test_kill_during_refine_then_resume_is_byte_identical(short_scene, tmp_path):
     data = _job("killed", short_scene, oracle=DRIFT, refine=SHORT, stream={"chunk_size": 16},
                 mesh={"method": "tsdf", "voxel_size": 0.03, "weight_threshold": 1.0})

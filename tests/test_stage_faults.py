@@ -66,6 +66,7 @@ def _resume_and_compare(root: Path, run_dir: Path, reference: Path) -> None:
     assert_same_outputs(run_dir, reference)
 
 
+@pytest.mark.slow        # real faults in real processes, 20-45 s each: CI's slow run
 def test_native_crash_in_mesh_is_a_recorded_failure_then_resume(tmp_path, reference):
     root = tmp_path / "out"
     job = write_job(tmp_path / "faults.toml", JOB)
@@ -84,6 +85,7 @@ def test_native_crash_in_mesh_is_a_recorded_failure_then_resume(tmp_path, refere
     _resume_and_compare(root, run_dir, reference)
 
 
+@pytest.mark.slow        # real faults in real processes, 20-45 s each: CI's slow run
 def test_hang_past_the_time_limit_is_stopped_with_sigkill_then_resume(tmp_path, reference):
     root = tmp_path / "out"
     job = write_job(tmp_path / "faults.toml", {**JOB, "limits": {"grace_s": 1.0, "minutes": {"evaluate": 0.05}}})
@@ -114,6 +116,7 @@ def test_stage_over_its_memory_limit_is_killed_and_named(tmp_path):
     assert _state(tmp_path / "out" / "faults")["failures"][-1]["kind"] == "memory_limit"
 
 
+@pytest.mark.slow        # real faults in real processes, 20-45 s each: CI's slow run
 def test_sigkill_of_the_runner_takes_the_stage_process_with_it(tmp_path, reference):
     """GHOST_PIPE_FAULT kills the runner (the process that writes events) right after the first snapshot;
     the stream stage's process must not outlive it, and resume continues from that snapshot."""
@@ -131,6 +134,7 @@ def test_sigkill_of_the_runner_takes_the_stage_process_with_it(tmp_path, referen
     assert_same_outputs(run_dir, reference)
 
 
+@pytest.mark.slow        # real faults in real processes, 20-45 s each: CI's slow run
 def test_worker_goes_on_after_a_native_crash_and_retries_it_once(tmp_path, reference):
     root = tmp_path / "out"
     for i, name in enumerate(("faults", "second", "third")):
