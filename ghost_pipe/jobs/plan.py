@@ -100,11 +100,11 @@ def matmul_gflops(seconds: float = 0.2) -> float:
     return 2 * 512**3 * n / (time.perf_counter() - start) / 1e9
 
 
-def flop_estimate(spec: JobSpec, height: int, width: int) -> dict[str, Any]:
+def flop_estimate(spec: JobSpec, height: int, width: int, frames: int) -> dict[str, Any]:
     """Seconds per frame from the FLOP count: every weight multiplies every token once (2 FLOPs), plus the
     global attention over the cache (QK^T and AV: 4 x dim FLOPs per query-key pair, the cache at its budget
-    or, for the full cache, half the video), at this machine's matmul rate. A floor: real steps also pay
-    small ops, memory traffic and the heads' convolutions at full resolution."""
+    or, for the full cache, its mean length over the video: half the frames), at this machine's matmul rate.
+    A floor: real steps also pay small ops, memory traffic and the heads' convolutions at full resolution."""
     import torch
 
     from ghost_pipe.model import StreamVGGT, get_config
@@ -113,14 +113,15 @@ def flop_estimate(spec: JobSpec, height: int, width: int) -> dict[str, Any]:
         params = sum(p.numel() for p in StreamVGGT(cfg).parameters())
     tokens = cfg.tokens_per_frame(height, width)
     s = spec.data["stream"]
-    keys = s["budget"] / cfg.depth if s["policy"] != "full" else tokens * 64
+    keys = s["budget"] / cfg.depth if s["policy"] != "full" else tokens * max(frames, 1) / 2
     flops = 2 * params * tokens + 4 * cfg.embed_dim * tokens * keys * cfg.depth
     rate = matmul_gflops()
     return {"source": "estimate", "seconds_per_frame": flops / (rate * 1e9), "gflop_per_frame": flops / 1e9,
             "gflops": rate}
 
 
-def eta(spec: JobSpec, device: str, height: int, width: int, calibrate_steps: int) -> dict[str, Any] | None:
+def eta(spec: JobSpec, device: str, height: int, width: int, frames: int,
+        calibrate_steps: int) -> dict[str, Any] | None:
     """The stream's seconds per frame: measured now (--calibrate), recorded on this machine, or estimated."""
     if spec.data["model"]["predictor"] == "oracle":
         return None
@@ -133,7 +134,7 @@ def eta(spec: JobSpec, device: str, height: int, width: int, calibrate_steps: in
                 "frames": recorded["frames"], "at": recorded["at"], "device": recorded["device"]}
     if device.startswith("cuda"):
         return None                # the GPU's rate is not measured without initialising CUDA here
-    return flop_estimate(spec, height, width)
+    return flop_estimate(spec, height, width, frames)
 
 
 def make_plan(run_dir: Path, spec: JobSpec, *, force=(), until: str | None = None,
@@ -158,7 +159,7 @@ def make_plan(run_dir: Path, spec: JobSpec, *, force=(), until: str | None = Non
         free = shutil.disk_usage(existing).free
     except OSError:
         free = None
-    timing = eta(spec, device, height, width, calibrate_steps) if "stream" in running else None
+    timing = eta(spec, device, height, width, frames, calibrate_steps) if "stream" in running else None
     return {"job": spec.name, "run_dir": str(run_dir), "exists": exists, "input": str(spec.input_path),
             "kind": info["kind"], "frames": frames, "height": height, "width": width, "stages": stages,
             "policy": spec.data["stream"]["policy"], "budget": spec.data["stream"]["budget"],
@@ -201,8 +202,8 @@ def format_plan(plan: dict[str, Any], show_spec: bool = True) -> str:
                                     f"{c['gflops']:,.0f} GFLOP/s matmul rate, a floor; `--calibrate 3` measures")}
         lines.append(f"ETA: stream about {_duration(plan['eta_s'])} ({c['seconds_per_frame']:.3f} s a frame, "
                      f"{how[c['source']]()}; a full cache slows as it grows)")
-    elif plan["calibration"] is None and any(s["stage"] == "stream" and s["action"] == "run" for s in plan["stages"]) \
-            and plan["device"].startswith("cuda"):
+    elif plan["device"].startswith("cuda") and any(s["stage"] == "stream" and s["action"] == "run"
+                                                  for s in plan["stages"]):
         lines.append("ETA: not known for this GPU yet (no stream of this shape recorded here); "
                      "`--calibrate 3` measures")
     if show_spec:
