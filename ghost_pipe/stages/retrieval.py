@@ -50,9 +50,3 @@ def image_descriptor(image: torch.Tensor) -> np.ndarray:
     hist = cv2.calcHist([hsv], [0, 1], None, list(HS_BINS), [0, 180, 0, 256]).reshape(-1).astype(np.float64)
     return _unit(np.sqrt(hist))
 
-
-def frame_descriptor(predictor, out, image: torch.Tensor) -> np.ndarray:
-    """The descriptor the stream records for one step: the predictor's own when it has one (the oracle),
-    else its patch tokens'."""
-    own = getattr(predictor, "retrieval_descriptor", None)
-    return own(image) if own is not None else token_descriptor(out.patch_tokens)
