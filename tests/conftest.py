@@ -1,6 +1,8 @@
 from __future__ import annotations
 
+import atexit
 import os
+import shutil
 import tempfile
 from pathlib import Path
 
@@ -9,6 +11,7 @@ from pathlib import Path
 os.environ.setdefault("OMP_WAIT_POLICY", "PASSIVE")
 # The streams the tests run record their step times (io/step_times.py) here, not in the user's ~/.cache.
 os.environ["GHOST_PIPE_CACHE"] = tempfile.mkdtemp(prefix="ghost-pipe-test-cache-")
+atexit.register(shutil.rmtree, os.environ["GHOST_PIPE_CACHE"], ignore_errors=True)
 
 import pytest  # noqa: E402
 import torch  # noqa: E402
