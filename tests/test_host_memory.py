@@ -14,7 +14,11 @@ import pytest
 REPO = Path(__file__).resolve().parents[1]
 
 PROBE = r"""
-import hashlib, json, resource, torch
+import ctypes, hashlib, json, resource, torch
+# No transparent huge pages for this process (PR_SET_THP_DISABLE): one fault per 4 KiB page in both probes.
+# Whether the kernel hands out huge pages unasked depends on how busy and fragmented the machine is, which
+# made the default's count, and so the comparison, vary from run to run.
+ctypes.CDLL(None).prctl(41, 1, 0, 0, 0)
 from ghost_pipe.model import load_streamvggt
 from ghost_pipe.model.host_memory import keep_freed_memory
 
@@ -57,7 +61,7 @@ def test_kept_memory_removes_the_steps_page_faults_and_changes_no_output():
     assert kept["outputs"] == default["outputs"]                     # the same bytes computed
     pages = 10 * (1 << 26) // 4096                                   # ten 64 MiB blocks in 4 KiB pages
     assert kept["block_faults"] <= pages // 100                      # reused from the heap
-    # Mapped afresh each time: a fault per page (fewer where the kernel hands out huge pages unasked).
+    # Mapped afresh each time: a fault per page.
     assert default["block_faults"] >= 10 * max(kept["block_faults"], 10)
     # Three tiny-model steps at 518x392 after the first: what faults remain is the cache growing.
     assert kept["step_faults"] * 5 <= default["step_faults"], (kept, default)
