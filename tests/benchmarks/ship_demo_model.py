@@ -30,6 +30,7 @@ REPO = Path(__file__).resolve().parents[2]
 sys.path.insert(0, str(REPO))
 
 from ghost_pipe.io.atomic import sha256_file, write_json_atomic, write_text_atomic  # noqa: E402
+from ghost_pipe.io.step_times import cpu_model  # noqa: E402
 from ghost_pipe.model.builtin import WEIGHTS_DIR  # noqa: E402
 from ghost_pipe.training.model_card import render_markdown  # noqa: E402
 
@@ -57,18 +58,6 @@ def scene_diagonal(scene_dir: Path) -> float:
     cloud = o3d.io.read_point_cloud(str(scene_dir / "seq-01" / "gt_cloud.ply"))
     pts = np.asarray(cloud.points)
     return float(np.linalg.norm(pts.max(0) - pts.min(0)))
-
-
-def cpu_model() -> str:
-    """The CPU the figures come from (their last digits depend on it: tests/test_demo.py's TOLERANCE)."""
-    import platform
-    try:
-        for line in Path("/proc/cpuinfo").read_text().splitlines():
-            if line.startswith("model name"):
-                return line.split(":", 1)[1].strip()
-    except OSError:
-        pass
-    return platform.processor() or platform.machine()
 
 
 def ghost_pipe(*args: str) -> None:
