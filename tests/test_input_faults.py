@@ -14,6 +14,7 @@ import cv2
 import numpy as np
 import pytest
 
+from ghost_pipe.jobs.events import read_events
 from tests.pipeline_support import BUILDING, cli, job_dict, write_job
 
 FRAMES = 30
@@ -39,8 +40,7 @@ def truncated_video(path, frames: int = FRAMES):
 
 
 def _events(run_dir, name):
-    return [json.loads(line) for line in (run_dir / "events.jsonl").read_text().splitlines()
-            if json.loads(line)["event"] == name]
+    return [e for e in read_events(run_dir) if e["event"] == name]
 
 
 def test_a_truncated_video_is_said_loudly_and_refused_on_request(tmp_path):
