@@ -63,5 +63,10 @@ def test_kept_memory_removes_the_steps_page_faults_and_changes_no_output():
     assert kept["block_faults"] <= pages // 100                      # reused from the heap
     # Mapped afresh each time: a fault per page.
     assert default["block_faults"] >= 10 * max(kept["block_faults"], 10)
-    # Three tiny-model steps at 518x392 after the first: what faults remain is the cache growing.
-    assert kept["step_faults"] * 5 <= default["step_faults"], (kept, default)
+    # Three tiny-model steps at 518x392 after the first. How many faults the default makes here depends on the
+    # machine (which blocks the convolutions' kernels allocate, and whether they exceed glibc's adaptive
+    # 32 MiB ceiling): 96.5 k against 4.5 k kept on an AVX2-only AMD EPYC, but 7.9 k against 6.5 k on CI's
+    # machine. The block loop above is the machine-independent measure of the setting; here it must never
+    # cost faults: what remains kept is the cache growing, which both probes share (a few hundred pages of
+    # slack for the allocator's own bookkeeping).
+    assert kept["step_faults"] <= default["step_faults"] + 512, (kept, default)
