@@ -55,7 +55,7 @@ def probe(keep: str) -> dict:
 
 
 @pytest.mark.skipif(not sys.platform.startswith("linux"), reason="glibc's mallopt: Linux only")
-def test_kept_memory_removes_the_steps_page_faults_and_changes_no_output():
+def test_kept_memory_reuses_freed_blocks_and_changes_no_output():
     default, kept = probe("0"), probe("1")
     assert default["kept"] is False and kept["kept"] is True
     assert kept["outputs"] == default["outputs"]                     # the same bytes computed
