@@ -339,8 +339,55 @@ def _spec_options(func):
 def _spec_from(job_file: str, kwargs: dict):
     """The job file with the decode shortcuts (--start, --end, ...) and then the `--set` overrides applied."""
     from ghost_pipe.jobs.spec import load_job
+    return load_job(job_file, _overrides(kwargs))
+
+
+def _overrides(kwargs: dict) -> tuple[str, ...]:
+    """The decode shortcuts (--start, --end, ...) and --checkpoint as overrides, then the --set ones."""
+    import json
     shortcuts = _shortcut_overrides(kwargs, "decode", ("start", "end", "stride", "target_frames", "max_frames"))
-    return load_job(job_file, shortcuts + tuple(kwargs.pop("overrides", ())))
+    checkpoint = kwargs.pop("checkpoint", None)
+    if checkpoint:                  # a path on the command line is the shell's: relative to the working folder
+        checkpoint = checkpoint if checkpoint.startswith("hf://") else str(Path(checkpoint).resolve())
+        shortcuts += (f"model.checkpoint={json.dumps(checkpoint)}",)
+    return shortcuts + tuple(kwargs.pop("overrides", ()))
+
+
+def _targets_options(func):
+    """JOB_FILE|INPUT... and what builds a job from an input (jobs/inputs.py)."""
+    options = [
+        click.argument("targets", nargs=-1, required=True, metavar="JOB_FILE|INPUT..."),
+        click.option("--job", "template", type=click.Path(dir_okay=False, path_type=str), default=None,
+                     help="With INPUTs: the job file they run with (its input and name replaced) [default: the "
+                          "defaults; with no checkpoint or preset chosen, the built-in demo model]."),
+        click.option("--name", default=None, help="With one INPUT: its job's name [default: the input's name]."),
+        click.option("--checkpoint", default=None, metavar="FILE|hf://OWNER/REPO/FILE",
+                     help="model.checkpoint: the official checkpoints.pth, model.pt or .safetensors."),
+    ]
+    return _with_options(func, options)
+
+
+def _specs_from(targets: tuple[str, ...], kwargs: dict, root: str | None) -> list:
+    """The jobs the command line names: each job file (*.toml) with the overrides, then each INPUT (a video,
+    an image folder, a dataset sequence, a folder of videos, a glob) as a job built by jobs/inputs.py."""
+    from ghost_pipe.jobs.inputs import expand_inputs, input_specs, is_job_file
+    template, name = kwargs.pop("template", None), kwargs.pop("name", None)
+    overrides = _overrides(kwargs)
+    files = [t for t in targets if is_job_file(t)]
+    if files and (template or name):
+        option = "--job" if template else "--name"
+        raise click.UsageError(f"{option} is for INPUTs; {files[0]} is a job file (its [job] section says it)")
+    from ghost_pipe.jobs.spec import load_job
+    specs = [load_job(target, overrides) for target in files]
+    inputs = [t for t in targets if not is_job_file(t)]
+    if inputs:
+        specs += input_specs(expand_inputs(inputs), Path(root) if root else None, template=template,
+                             overrides=overrides, name=name, log=_log)
+    names = [spec.name for spec in specs]
+    clash = next((n for n in names if names.count(n) > 1), None)
+    if clash:
+        raise ConfigError(f"two jobs of this command are both named {clash!r}: give each its own name")
+    return specs
 
 
 def _print_summary(run_dir, summaries: dict) -> None:
@@ -363,7 +410,7 @@ def _print_summary(run_dir, summaries: dict) -> None:
 
 
 @main.command("run")
-@click.argument("job_file", type=click.Path(dir_okay=False, path_type=str))
+@_targets_options
 @_root_option
 @click.option("--force", "force", multiple=True, metavar="STAGE",
               help="Re-run this stage (and so the later ones) even if it is up to date. Repeatable.")
@@ -372,36 +419,59 @@ def _print_summary(run_dir, summaries: dict) -> None:
 @click.option("--dry-run", is_flag=True, help="Print the plan (`ghost-pipe plan`) and stop.")
 @_spec_options
 @_job_errors
-def run_cmd(job_file: str, root: str | None, force: tuple[str, ...], until: str | None, progress: bool | None,
-            dry_run: bool, **spec_options) -> None:
-    """Run JOB_FILE (TOML) in the foreground: decode -> stream -> fuse -> mesh -> evaluate.
+def run_cmd(targets: tuple[str, ...], root: str | None, force: tuple[str, ...], until: str | None,
+            progress: bool | None, dry_run: bool, **spec_options) -> None:
+    """Run each JOB_FILE (TOML) or INPUT in the foreground: decode -> stream -> refine -> fuse -> mesh ->
+    evaluate. An INPUT (a video, an image folder, a dataset sequence, a folder of videos, a glob) needs no job
+    file: its job is the defaults (or --job TEMPLATE.toml) with --set on top, named after the input.
 
     Stages already done with the same inputs and parameters are skipped; an interrupted stream resumes from
-    its last snapshot. Outputs go to ROOT/<job name>/.
+    its last snapshot. Outputs go to ROOT/<job name>/. With several jobs, one that fails does not stop the
+    others; the command fails at the end if any did.
     """
     from ghost_pipe.jobs.queue import run_job
-    spec = _spec_from(job_file, spec_options)
+    from ghost_pipe.jobs.runner import JobFailed
+    from ghost_pipe.stages.context import StageError
+    specs = _specs_from(targets, spec_options, root)
     if dry_run:
-        _print_plan(spec, root, force=force, until=until)
+        for spec in specs:
+            _print_plan(spec, root, force=force, until=until)
         return
-    run_dir, summaries = run_job(_root(root, spec), spec, show_progress=progress, log=_log,
-                                 force=force, until=until)
-    _print_summary(run_dir, summaries)
+    if len(specs) == 1:
+        run_dir, summaries = run_job(_root(root, specs[0]), specs[0], show_progress=progress, log=_log,
+                                     force=force, until=until)
+        _print_summary(run_dir, summaries)
+        return
+    failed = []
+    for i, spec in enumerate(specs, 1):
+        _log(f"job {i}/{len(specs)}: {spec.name} ({spec.input_path})")
+        try:
+            run_dir, summaries = run_job(_root(root, spec), spec, show_progress=progress, log=_log,
+                                         force=force, until=until)
+        except (JobFailed, StageError) as exc:
+            failed.append(spec.name)
+            _log(f"{spec.name}: failed: {exc}")
+            continue
+        _print_summary(run_dir, summaries)
+    if failed:
+        raise click.ClickException(f"{len(failed)} of {len(specs)} jobs failed: {', '.join(failed)} "
+                                   "(`ghost-pipe status` says why)")
 
 
 @main.command("submit")
-@click.argument("job_file", type=click.Path(dir_okay=False, path_type=str))
+@_targets_options
 @_root_option
 @_backend_options
 @click.option("--dry-run", is_flag=True, help="Print the plan (`ghost-pipe plan`) and queue nothing.")
 @_spec_options
 @_slurm_options
 @_job_errors
-def submit_cmd(job_file: str, root: str | None, backend: str, address: str | None, dry_run: bool,
+def submit_cmd(targets: tuple[str, ...], root: str | None, backend: str, address: str | None, dry_run: bool,
                **spec_options) -> None:
-    """Validate JOB_FILE and queue it for `ghost-pipe worker` (of the same --backend). With --backend ray the
-    cluster is first checked for the resources every stage asks for (a GPU for the stream stage); with
-    --backend slurm the job is submitted with sbatch at once (its [slurm] settings, or the options here)."""
+    """Validate each JOB_FILE or INPUT (as `run` takes them: one job per video of a folder or glob) and queue
+    it for `ghost-pipe worker` (of the same --backend). With --backend ray the cluster is first checked for the
+    resources every stage asks for (a GPU for the stream stage); with --backend slurm each job is submitted
+    with sbatch at once (its [slurm] settings, or the options here)."""
     from ghost_pipe.jobs.executor import make_executor
     from ghost_pipe.jobs.queue import submit
     slurm = _slurm_overrides(spec_options)
@@ -409,19 +479,22 @@ def submit_cmd(job_file: str, root: str | None, backend: str, address: str | Non
         raise click.UsageError("--partition, --account, --time-limit, --gpus, --cpus, --mem-gb and --sbatch "
                                "are for --backend slurm")
     spec_options["overrides"] = tuple(spec_options.get("overrides", ())) + slurm
-    spec = _spec_from(job_file, spec_options)
+    specs = _specs_from(targets, spec_options, root)
     with make_executor(backend, address=address) as executor:
         if dry_run:
-            _print_plan(spec, root, executor=executor)
+            for spec in specs:
+                _print_plan(spec, root, executor=executor)
             return
-        run_dir = submit(_root(root, spec), spec, executor=executor)
-    if backend == "slurm":
-        from ghost_pipe.jobs.state import read_state
-        state = read_state(run_dir)
-        click.echo(f"submitted {run_dir.name} ({run_dir}) as Slurm job {state.get('slurm_job_id')}; "
-                   f"log: {state.get('slurm_log')}")
-        return
-    click.echo(f"queued {run_dir.name} ({run_dir})" + (f" for the {backend} backend" if backend != "local" else ""))
+        run_dirs = [submit(_root(root, spec), spec, executor=executor) for spec in specs]
+    for run_dir in run_dirs:
+        if backend == "slurm":
+            from ghost_pipe.jobs.state import read_state
+            state = read_state(run_dir)
+            click.echo(f"submitted {run_dir.name} ({run_dir}) as Slurm job {state.get('slurm_job_id')}; "
+                       f"log: {state.get('slurm_log')}")
+        else:
+            click.echo(f"queued {run_dir.name} ({run_dir})"
+                       + (f" for the {backend} backend" if backend != "local" else ""))
 
 
 def _print_plan(spec, root: str | None, *, force=(), until: str | None = None, calibrate_steps: int = 0,
@@ -433,7 +506,7 @@ def _print_plan(spec, root: str | None, *, force=(), until: str | None = None, c
 
 
 @main.command("plan")
-@click.argument("job_file", type=click.Path(dir_okay=False, path_type=str))
+@_targets_options
 @_root_option
 @click.option("--force", "force", multiple=True, metavar="STAGE", help="As `run --force`.")
 @click.option("--until", "until", default=None, metavar="STAGE", help="As `run --until`.")
@@ -443,14 +516,14 @@ def _print_plan(spec, root: str | None, *, force=(), until: str | None = None, c
 @click.option("--spec/--no-spec", "show_spec", default=True, help="Print the resolved job.toml after the plan.")
 @_spec_options
 @_job_errors
-def plan_cmd(job_file: str, root: str | None, force: tuple[str, ...], until: str | None, calibrate_steps: int,
-             show_spec: bool, **spec_options) -> None:
-    """What `run JOB_FILE` would do, without doing it: the stages that run or are kept and why (the
+def plan_cmd(targets: tuple[str, ...], root: str | None, force: tuple[str, ...], until: str | None,
+             calibrate_steps: int, show_spec: bool, **spec_options) -> None:
+    """What `run JOB_FILE|INPUT...` would do, without doing it: the stages that run or are kept and why (the
     parameters that changed, old -> new), frames to decode, per-layer KV budgets, predicted KV memory
     against the device's and the full cache's, disk to be written, and an ETA (the step time recorded on this
     machine for this shape, else an estimate; --calibrate measures)."""
-    _print_plan(_spec_from(job_file, spec_options), root, force=force, until=until,
-                calibrate_steps=calibrate_steps, show_spec=show_spec)
+    for spec in _specs_from(targets, spec_options, root):
+        _print_plan(spec, root, force=force, until=until, calibrate_steps=calibrate_steps, show_spec=show_spec)
 
 
 @main.command("worker")
@@ -539,6 +612,35 @@ def status_cmd(job: str | None, root: str | None, as_json: bool) -> None:
         if r["state"] == "failed" and r.get("error"):
             again = " (a worker takes it once more)" if r.get("retry") else ""
             click.echo(f"\n{r['job']}: failed in {r.get('stage') or '-'}: {r['error']}{again}")
+
+
+@main.command("results")
+@click.argument("jobs", nargs=-1, metavar="[JOB...]")
+@_root_option
+@click.option("--format", "fmt", type=click.Choice(["text", "csv", "parquet"]), default="text", show_default=True,
+              help="text: a table for the terminal; csv and parquet: one row per job, every column.")
+@click.option("--out", "out_path", type=click.Path(dir_okay=False, path_type=str), default=None,
+              help="Write the table to this file [default: the terminal; parquet needs a file].")
+@_job_errors
+def results_cmd(jobs: tuple[str, ...], root: str | None, fmt: str, out_path: str | None) -> None:
+    """One row per job (every job under the root, or each JOB): state, frames, time, model frames/s, KV peak,
+    the metrics where the input has ground truth (Acc and Comp in metres, depth AbsRel, ATE) and the output
+    files. Parquet columns carry their meaning and unit as field metadata (`description`)."""
+    from ghost_pipe.io.atomic import write_text_atomic
+    from ghost_pipe.jobs.results import results, to_csv, to_parquet, to_text
+    rows = results(_root(root), jobs)
+    if fmt == "parquet":
+        if not out_path:
+            raise click.UsageError("--format parquet writes a file: give --out FILE.parquet")
+        to_parquet(rows, Path(out_path))
+        click.echo(f"{len(rows)} job{'s' if len(rows) != 1 else ''} -> {out_path}")
+        return
+    text = to_csv(rows) if fmt == "csv" else (to_text(rows) if rows else f"no jobs under {_root(root)}") + "\n"
+    if out_path:
+        write_text_atomic(Path(out_path), text)
+        click.echo(f"{len(rows)} job{'s' if len(rows) != 1 else ''} -> {out_path}")
+    else:
+        click.echo(text, nl=False)
 
 
 @main.command("resume")

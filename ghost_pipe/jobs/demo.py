@@ -17,13 +17,12 @@ from typing import Any, Callable
 from ghost_pipe.io.atomic import write_json_atomic
 from ghost_pipe.io.run_folder import DEMO_SUMMARY, JOB_FILE, METRICS_JSON
 from ghost_pipe.io.toml_writer import dumps
+from ghost_pipe.jobs.model_settings import BUDGET_FRAMES_PER_LAYER, model_sections
 from ghost_pipe.jobs.queue import run_job
 from ghost_pipe.jobs.spec import load_job
 
 DEMO_FRAMES = 240
 SCENE_SIZE = (378, 294)         # rendered frames: 3x the 126 x 98 model input, so decode only scales
-CPU_WIDTH = 126                 # 126 x 98, the demo model's training size: 18 x 14 patches of 7 px, 257 tokens
-BUDGET_FRAMES_PER_LAYER = 12    # GHOST keeps ~12 frames' tokens per layer: eviction from frame 12 on
 
 
 @dataclass
@@ -36,35 +35,13 @@ class DemoResult:
 def demo_job(out: Path, frames: int, checkpoint: Path | None, video: Path | None, width: int | None,
              scene_dir: Path | None) -> dict[str, Any]:
     """The job spec (as a TOML-ready dict) the demo runs."""
-    from ghost_pipe.model import get_config
-
-    from ghost_pipe.model.builtin import builtin_weights
-
-    preset = "vggt-1b" if checkpoint else "demo"
-    trained = bool(checkpoint) or builtin_weights(preset) is not None
-    width = width or (518 if checkpoint else CPU_WIDTH)
-    cfg = get_config(preset)
-    height = round(width * 3 / 4 / 14) * 14          # 4:3 input, as the synthetic scene and most videos
-    tokens = cfg.tokens_per_frame(height, width)
-    budget = BUDGET_FRAMES_PER_LAYER * tokens * cfg.depth
     spec: dict[str, Any] = {
         "job": {"name": "demo", "description": "ghost-pipe demo"},
         "input": ({"path": str(video), "kind": "video"} if video else {"path": str(scene_dir / "seq-01"), "kind": "7scenes"}),
-        "decode": {"width": width, "max_frames": frames},
-        # One torch thread for the small built-in model: its ops are too small for a second thread to pay for
-        # OpenMP's wake-ups (the CLI's OMP_WAIT_POLICY=PASSIVE), and the free core takes the stream's writes.
-        # Measured on 2 cores: 7.45 model frames/s against 5.26 with two threads, the same metrics
-        # (tests/benchmarks/README.md). The full-size model's large matmuls do use every core.
-        "model": {"preset": preset, "checkpoint": str(checkpoint) if checkpoint else "", "seed": 0,
-                  **({} if checkpoint else {"threads": 1})},
-        "stream": {"policy": "ghost", "budget": budget, "allocation": "uniform", "chunk_size": 64},
-        # Coarser voxels than the default keep the demo's cloud (and its evaluation) quick on a CPU.
-        "fuse": {"voxel_fraction": 1 / 96},
-        # Random weights give inconsistent depth that TSDF fusion cannot surface; Poisson meshes any cloud.
-        # TSDF voxels of 1/128 of the median depth: a mesh of about 10 MB at the demo's 126 x 98.
-        "mesh": {"method": "tsdf" if trained else "poisson", "poisson_depth": 8, "voxel_fraction": 1 / 128},
+        **model_sections(str(checkpoint) if checkpoint else "", width),
         "evaluate": {"max_frames": 4},   # 4 frames spread over the video keep ICP and the metrics quick
     }
+    spec["decode"]["max_frames"] = frames
     return spec
 
 

@@ -79,7 +79,8 @@ def parity_differences() -> dict[str, float]:
 def demo_differences(frames: int) -> dict[str, float]:
     from ghost_pipe.datasets.synthetic import SyntheticScene, to_uint8
     from ghost_pipe.eviction import new_state
-    from ghost_pipe.jobs.demo import BUDGET_FRAMES_PER_LAYER, SCENE_SIZE
+    from ghost_pipe.jobs.demo import SCENE_SIZE
+    from ghost_pipe.jobs.model_settings import BUDGET_FRAMES_PER_LAYER
     from ghost_pipe.model.builtin import builtin_weights
     from ghost_pipe.model.preprocess import preprocess_image
     scene = SyntheticScene(0, width=SCENE_SIZE[0], height=SCENE_SIZE[1])

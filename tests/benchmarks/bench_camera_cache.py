@@ -33,7 +33,8 @@ sys.path.insert(0, str(REPO))
 
 from ghost_pipe.datasets.synthetic import SyntheticScene, to_uint8  # noqa: E402
 from ghost_pipe.eviction import new_state  # noqa: E402
-from ghost_pipe.jobs.demo import BUDGET_FRAMES_PER_LAYER, SCENE_SIZE  # noqa: E402
+from ghost_pipe.jobs.demo import SCENE_SIZE  # noqa: E402
+from ghost_pipe.jobs.model_settings import BUDGET_FRAMES_PER_LAYER  # noqa: E402
 from ghost_pipe.model import load_streamvggt  # noqa: E402
 from ghost_pipe.model.builtin import builtin_weights  # noqa: E402
 from ghost_pipe.model.preprocess import preprocess_image  # noqa: E402

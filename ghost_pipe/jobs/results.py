@@ -1,0 +1,128 @@
+"""`ghost-pipe results`: one row per job across a run root (frames, time, KV peak, metrics, output paths), as
+a text table, CSV or Parquet, read from what the runs wrote (manifests, the stream table, metrics.json).
+
+A job that has not got as far as a column leaves it empty (None in Parquet, "" in CSV, "-" in text).
+"""
+
+from __future__ import annotations
+
+import csv
+import io
+import json
+import tomllib
+from pathlib import Path
+from typing import Any
+
+from ghost_pipe.io.run_folder import FUSED_PLY, JOB_FILE, MANIFEST_DIR, MESH_PLY, METRICS_JSON, manifest_file
+from ghost_pipe.jobs.queue import job_status, list_jobs, run_dir_of
+
+MIB = 1 << 20
+
+# (column, type, unit / meaning): the table's schema, in order; the CSV header and the Parquet fields.
+COLUMNS: tuple[tuple[str, str, str], ...] = (
+    ("job", "string", "job name (its run folder under the root)"),
+    ("state", "string", "queued / running / interrupted / done / failed / cancelled"),
+    ("input", "string", "the input's path"),
+    ("frames", "int64", "frames streamed"),
+    ("wall_s", "float64", "seconds the finished stages took, summed (each stage's finishing session)"),
+    ("model_fps", "float64", "model frames a second (the stream's last session)"),
+    ("kv_peak_mib", "float64", "most KV cache held after any step, MiB"),
+    ("acc_m", "float64", "accuracy: mean distance prediction -> GT, metres (lower is better)"),
+    ("comp_m", "float64", "completeness: mean distance GT -> prediction, metres (lower is better)"),
+    ("nc", "float64", "normal consistency (higher is better)"),
+    ("abs_rel", "float64", "depth absolute relative error (lower is better)"),
+    ("ate_m", "float64", "absolute trajectory error, RMSE after Sim(3) alignment, metres (lower is better)"),
+    ("fused_ply", "string", "the fused point cloud"),
+    ("mesh_ply", "string", "the mesh"),
+    ("metrics_json", "string", "every metric"),
+)
+NAMES = tuple(name for name, _, _ in COLUMNS)
+
+
+def _json(path: Path) -> dict[str, Any]:
+    try:
+        return json.loads(path.read_text())
+    except (OSError, ValueError):
+        return {}
+
+
+def job_row(run_dir: Path) -> dict[str, Any]:
+    status = job_status(run_dir)
+    try:
+        spec = tomllib.loads((run_dir / JOB_FILE).read_text())
+    except (OSError, ValueError):
+        spec = {}
+    stream = _json(run_dir / manifest_file("stream")).get("summary") or {}
+    wall = [m.get("seconds") for m in (_json(p) for p in sorted((run_dir / MANIFEST_DIR).glob("*.json")))
+            if isinstance(m.get("seconds"), (int, float))]
+    metrics = _json(run_dir / METRICS_JSON)
+    recon, depth, trajectory = (metrics.get(k) or {} for k in ("reconstruction", "depth", "trajectory"))
+    row = {
+        "job": status["job"], "state": status["state"], "input": (spec.get("input") or {}).get("path"),
+        "frames": stream.get("frames"), "wall_s": round(sum(wall), 3) if wall else None,
+        "model_fps": stream.get("model_fps"), "kv_peak_mib": _kv_peak_mib(run_dir) if stream else None,
+        "acc_m": recon.get("acc"), "comp_m": recon.get("comp"), "nc": recon.get("nc"),
+        "abs_rel": depth.get("abs_rel"), "ate_m": trajectory.get("ate_rmse"),
+    }
+    for column, name in (("fused_ply", FUSED_PLY), ("mesh_ply", MESH_PLY), ("metrics_json", METRICS_JSON)):
+        row[column] = str(run_dir / name) if (run_dir / name).is_file() else None
+    return row
+
+
+def _kv_peak_mib(run_dir: Path) -> float | None:
+    from ghost_pipe.stages.stream_outputs import read_stream_table
+    try:
+        kv = read_stream_table(run_dir, columns=["kv_bytes"]).column("kv_bytes").to_pylist()
+    except (OSError, ValueError, KeyError):
+        return None
+    return round(max(kv) / MIB, 3) if kv else None
+
+
+def results(root: Path, jobs: tuple[str, ...] = ()) -> list[dict[str, Any]]:
+    """The rows of `jobs` (names under `root` or run folders), or of every job under `root`."""
+    run_dirs = [run_dir_of(root, job) for job in jobs] if jobs else [Path(r["path"]) for r in list_jobs(root)]
+    return [job_row(d) for d in run_dirs]
+
+
+def to_csv(rows: list[dict[str, Any]]) -> str:
+    out = io.StringIO()
+    writer = csv.DictWriter(out, fieldnames=NAMES, lineterminator="\n")
+    writer.writeheader()
+    writer.writerows({k: ("" if v is None else v) for k, v in row.items()} for row in rows)
+    return out.getvalue()
+
+
+def to_parquet(rows: list[dict[str, Any]], path: Path) -> None:
+    """The rows as a Parquet file, each column's meaning in its field metadata (`description`)."""
+    import pyarrow as pa
+
+    from ghost_pipe.io.parquet_schemas import write_table_atomic
+    schema = pa.schema([pa.field(name, getattr(pa, kind)(), metadata={"description": text})
+                        for name, kind, text in COLUMNS])
+    table = pa.Table.from_pylist(rows, schema=schema)
+    write_table_atomic(table, path)
+
+
+def to_text(rows: list[dict[str, Any]]) -> str:
+    shown = ("job", "state", "frames", "wall_s", "model_fps", "kv_peak_mib", "acc_m", "comp_m", "abs_rel", "ate_m")
+    header = ("job", "state", "frames", "time", "fps", "KV MiB", "acc m", "comp m", "AbsRel", "ATE m")
+
+    def cell(name: str, value: Any) -> str:
+        if value is None:
+            return "-"
+        if name == "wall_s":
+            seconds = int(value)
+            return f"{seconds // 3600}:{seconds % 3600 // 60:02d}:{seconds % 60:02d}"
+        if isinstance(value, float):
+            return f"{value:,.1f}" if name == "kv_peak_mib" else f"{value:.4g}"
+        return str(value)
+
+    table = [header] + [tuple(cell(n, r[n]) for n in shown) for r in rows]
+    widths = [max(len(line[i]) for line in table) for i in range(len(header))]
+    lines = ["  ".join(c.ljust(w) if i < 2 else c.rjust(w) for i, (c, w) in enumerate(zip(line, widths)))
+             for line in table]
+    for r in rows:
+        outputs = [r[k] for k in ("fused_ply", "mesh_ply", "metrics_json") if r[k]]
+        if outputs:
+            lines.append(f"{r['job']}: " + "  ".join(outputs))
+    return "\n".join(lines)
