@@ -312,6 +312,13 @@ def _job_errors(func):
     return wrapper
 
 
+def _start_stage_server() -> None:
+    """First thing in a command that runs stages in this machine: the fork server's imports overlap the
+    command's own (jobs/fork_server.py)."""
+    from ghost_pipe.jobs.fork_server import start_early
+    start_early()
+
+
 def _interrupt(signum, frame) -> None:
     raise Terminated()
 
@@ -429,6 +436,8 @@ def run_cmd(targets: tuple[str, ...], root: str | None, force: tuple[str, ...], 
     its last snapshot. Outputs go to ROOT/<job name>/. With several jobs, one that fails does not stop the
     others; the command fails at the end if any did.
     """
+    if not dry_run:
+        _start_stage_server()
     from ghost_pipe.jobs.queue import run_job
     from ghost_pipe.jobs.runner import JobFailed
     from ghost_pipe.stages.context import StageError
@@ -544,6 +553,8 @@ def worker_cmd(root: str | None, watch: bool, poll_s: float, max_jobs: int | Non
     """Run queued (and interrupted) jobs one after another. A failed job is marked failed with its error
     and the worker goes on to the next (overnight mode). With --backend ray this process is the driver: it
     runs the jobs queued for ray, each stage a Ray task (the stream stage holding one GPU)."""
+    if backend == "local":
+        _start_stage_server()
     from ghost_pipe.jobs.executor import make_executor
     from ghost_pipe.jobs.queue import run_worker
     if backend != "ray" and parallel > 1:
@@ -652,6 +663,8 @@ def results_cmd(jobs: tuple[str, ...], root: str | None, fmt: str, out_path: str
 @_job_errors
 def resume_cmd(job: str, root: str | None, progress: bool | None, backend: str) -> None:
     """Continue JOB (a name under the root, or a run folder) from where it stopped, with its job.toml."""
+    if backend == "local":
+        _start_stage_server()
     from ghost_pipe.jobs.queue import resume_job, run_dir_of
     if backend == "slurm":
         from ghost_pipe.jobs.backends.slurm_backend import SlurmExecutor, resubmit
@@ -800,6 +813,7 @@ def demo_cmd(out_dir: str, frames: int, checkpoint: str | None, video: str | Non
              progress: bool | None, overrides: tuple[str, ...]) -> None:
     """The whole pipeline on a synthetic room with ground truth: scene -> decode -> stream (GHOST) -> fuse ->
     mesh -> evaluate, then a summary. No downloads, no GPU; a few minutes on two cores."""
+    _start_stage_server()
     from ghost_pipe.jobs.demo import run_demo
 
     if width is not None and width % 14:
@@ -893,6 +907,8 @@ def bench_cmd(matrix_file: str, out_dir: str | None, dry_run: bool, progress: bo
               overrides: tuple[str, ...]) -> None:
     """Run MATRIX_FILE's policies x budgets x sequences (one job per cell; cells already done are skipped)
     and write a results table laid out like the paper's: Acc / Comp / NC, KV GiB, frames/s."""
+    if not dry_run:
+        _start_stage_server()
     from ghost_pipe.jobs.bench import default_out, describe, load_matrix, mean_table, run_bench
 
     matrix = load_matrix(matrix_file, overrides)

@@ -26,7 +26,6 @@ SIGUSR1 once it reports N frames done (a checkpoint request at an exact frame).
 
 from __future__ import annotations
 
-import multiprocessing
 import os
 import signal
 import sys
@@ -37,16 +36,13 @@ from pathlib import Path
 from typing import Any
 
 from ghost_pipe.io.process_memory import resident_bytes
+from ghost_pipe.jobs import fork_server
 from ghost_pipe.jobs.spec import JobSpecError
 from ghost_pipe.stages.context import CheckpointStop, StageContext, StageError, StopRequested
 
 POLL_S = 0.2
 PROGRESS_EVERY_S = 0.5
 BEAT_EVERY_S = 5.0
-# Imported once by the fork server, so a stage process starts with them loaded (open3d and the metrics take
-# ~0.7 s to import; none of them starts a thread at import, so forking after them is safe).
-PRELOAD = ["ghost_pipe.stages.registry", "ghost_pipe.jobs.executor", "ghost_pipe.stages.metrics", "open3d",
-           "pyarrow.dataset", "tqdm"]
 
 
 class StageCrashed(RuntimeError):
@@ -75,14 +71,6 @@ class Limits:
     stall_minutes: float = 0.0
     memory_gb: float = 0.0
     grace_s: float = 20.0
-
-
-def _context():
-    methods = multiprocessing.get_all_start_methods()
-    ctx = multiprocessing.get_context("forkserver" if "forkserver" in methods else "spawn")
-    if ctx.get_start_method() == "forkserver":
-        ctx.set_forkserver_preload(PRELOAD)
-    return ctx
 
 
 def signal_name(number: int) -> str:
@@ -248,7 +236,7 @@ def run_stage_process(call, ctx: StageContext, limits: Limits) -> dict[str, Any]
     """Run `call` in a child process and return its summary; the stage's own errors are raised here as they
     would be in-process (StageError, StopRequested, KeyboardInterrupt, JobSpecError, OSError), a death of
     the process or a limit as StageCrashed."""
-    mp = _context()
+    mp = fork_server.context()
     parent_conn, child_conn = mp.Pipe()
     proc = mp.Process(target=_child_main, name=f"ghost-pipe {call.job} {call.stage}",
                       args=(call, child_conn, dict(os.environ), os.getcwd(), ctx.show_progress))

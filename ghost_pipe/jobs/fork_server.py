@@ -1,0 +1,36 @@
+"""The fork server that stage processes start from (jobs/stage_process.py), and starting it early.
+
+Each stage runs in a process of its own, forked from a server that imported torch, Open3D and the stages once
+(PRELOAD), so a stage starts in milliseconds. The server's own start costs those imports (about 3 s on two
+idle cores, 10 s on busy ones); left to the first stage, it comes after the command has imported torch
+itself, one after the other. `start_early()`, first thing in a command that runs stages here, lets the two
+imports overlap on a machine with two cores or more (tests/benchmarks/bench_cli_start.py).
+
+Nothing here imports more than the standard library: it must be cheap to call before anything else loads.
+"""
+
+from __future__ import annotations
+
+import multiprocessing
+
+# None of these starts a thread at import, so forking after them is safe.
+PRELOAD = ["ghost_pipe.stages.registry", "ghost_pipe.jobs.executor", "ghost_pipe.stages.metrics", "open3d",
+           "pyarrow.dataset", "tqdm"]
+
+
+def context():
+    """The multiprocessing context stage processes start in: the fork server where the platform has one
+    (Linux, macOS), else spawn."""
+    methods = multiprocessing.get_all_start_methods()
+    ctx = multiprocessing.get_context("forkserver" if "forkserver" in methods else "spawn")
+    if ctx.get_start_method() == "forkserver":
+        ctx.set_forkserver_preload(PRELOAD)
+    return ctx
+
+
+def start_early() -> None:
+    """Start the fork server now, in the background (it does not wait for the server's imports): the first
+    stage process then finds it ready or nearly so. A no-op where stages are spawned, or once it runs."""
+    if context().get_start_method() == "forkserver":
+        from multiprocessing import forkserver
+        forkserver.ensure_running()
