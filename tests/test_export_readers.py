@@ -8,6 +8,7 @@ import shutil
 
 import numpy as np
 import open3d as o3d
+import pyarrow as pa
 import pyarrow.parquet as pq
 import pycolmap
 import pytest
@@ -162,7 +163,7 @@ def test_glb_is_a_binary_gltf_in_y_up_axes_that_open3d_and_trimesh_open(run):
     assert np.isclose(got[:, 1].min(), -np.asarray(source.vertices)[:, 1].max(), atol=1e-6)
 
 
-def test_exports_refuse_non_finite_cameras_and_missing_inputs(run, tmp_path):
+def test_exports_leave_out_frames_with_unusable_cameras_and_refuse_missing_inputs(run, tmp_path):
     run_dir, _, root = run
     copy_root = tmp_path / "root"
     shutil.copytree(run_dir, copy_root / run_dir.name)
@@ -170,13 +171,36 @@ def test_exports_refuse_non_finite_cameras_and_missing_inputs(run, tmp_path):
     shutil.rmtree(bad / "export", ignore_errors=True)       # exports the other tests made
     part = bad / "stream" / "parts" / "part-00000.parquet"
     table = pq.read_table(part)
-    fx = table.column("fx_px").to_pylist()
-    fx[3] = float("inf")
     meta = table.schema.metadata
-    table = table.set_column(table.schema.get_field_index("fx_px"), "fx_px", [fx])
+    fx = table.column("fx_px").to_pylist()
+    fx[3] = float("inf")                                  # as the demo model's collapsing field of view
+    fx[5] = 1e5                                           # finite, but 0.07 deg across 126 px
+    pose = table.column("world_from_cam").to_pylist()
+    pose[7] = [float("nan")] * 16
+    for name, values in (("fx_px", fx), ("world_from_cam", pose)):
+        i = table.schema.get_field_index(name)
+        field = table.schema.field(i)
+        table = table.set_column(i, field, pa.array(values, type=field.type))
     pq.write_table(table.replace_schema_metadata(meta), part)
-    result = cli("export", bad.name, "--format", "nerfstudio", "--root", str(copy_root))
-    assert result.exit_code == 1 and "frame 3" in result.output and "non-finite" in result.output
+
+    result = cli("export", bad.name, "--format", "colmap", "--root", str(copy_root))
+    assert result.exit_code == 0, result.output
+    assert "3 of 12 frames left out" in result.output and "3, 5, 7" in result.output
+    out = bad / "export" / "colmap"
+    rec = pycolmap.Reconstruction()
+    rec.read_binary(str(out / "sparse" / "0"))
+    names = sorted(image.name for image in rec.images.values())
+    assert names == [f"{i:06d}.png" for i in range(FRAMES) if i not in (3, 5, 7)]
+    assert sorted(p.name for p in (out / "images").iterdir()) == names
+    reasons = dict(line.split(" ", 1) for line in (out / "skipped_frames.txt").read_text().splitlines()[1:])
+    assert reasons["3"] == "non-finite fx" and reasons["7"] == "non-finite pose"
+    assert reasons["5"].startswith("horizontal field of view 0.0")
+    # TUM carries poses only: the absurd focal lengths do not matter there, the lost pose does.
+    assert cli("export", bad.name, "--format", "tum", "--root", str(copy_root)).exit_code == 0
+    lines = (bad / "export" / "tum" / "trajectory.txt").read_text().splitlines()
+    assert len(lines) == 1 + FRAMES - 1
+    strict = cli("export", bad.name, "--format", "nerfstudio", "--strict", "--root", str(copy_root))
+    assert strict.exit_code == 1 and "3 of 12 frames have an unusable camera (3, 5, 7" in strict.output
     assert not (bad / "export" / "nerfstudio" / "transforms.json").exists()
     (bad / "mesh.ply").unlink()
     result = cli("export", bad.name, "--format", "glb", "--root", str(copy_root))

@@ -45,9 +45,11 @@ def scene(tmp_path_factory):
     return root / "seq-01"
 
 
-def _job(name: str, scene: Path, **slurm) -> dict:
+def _job(name: str, scene: Path, frames: int = 0, **slurm) -> dict:
+    """The scene's job; `frames` > 0 decodes only that many (a test that needs the stream running, not long)."""
     return job_dict(name, scene, kind="7scenes", stream={"chunk_size": 16, "policy": "ghost", "budget": 700},
-                    evaluate={"max_frames": 4}, slurm={"time_minutes": 30, "signal_s": 120, **slurm})
+                    decode={"max_frames": frames}, evaluate={"max_frames": 4},
+                    slurm={"time_minutes": 30, "signal_s": 120, **slurm})
 
 
 def _events(run_dir: Path, name: str) -> list[dict]:
@@ -130,7 +132,8 @@ def test_preempted_mid_stream_requeues_and_matches_the_local_backend(cluster, sc
 
 def test_a_vanished_allocation_shows_as_interrupted_and_resume_submits_it_again(cluster, scene, tmp_path):
     root = tmp_path / "slurm"
-    job_file = write_job(tmp_path / "gone.toml", _job("gone", scene))
+    # 40 frames: the kill lands once the stream has started; where in the job it lands does not matter.
+    job_file = write_job(tmp_path / "gone.toml", _job("gone", scene, frames=40))
     job_id = _submit(job_file, root)
     run_dir = root / "gone"
 

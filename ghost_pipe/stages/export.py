@@ -8,8 +8,12 @@
     glb         the mesh decimated to at most `max_faces` triangles as binary glTF, +Y up (browser viewers,
                 Blender, Open3D)
 
-Non-finite cameras are refused with the first bad frame named, never written; a format whose input a stage
-has not produced yet (no fused cloud, no mesh) is refused with the stage to run."""
+A frame whose camera no tool can use (a non-finite pose; for the formats that carry intrinsics, a non-finite
+focal length or principal point, or a field of view outside MIN_FOV_DEG..MAX_FOV_DEG: the model's
+prediction collapsing) is left out of every file of the export, named with its reason in
+`skipped_frames.txt` and in the returned summary; `strict` refuses the export instead, and an export with no
+usable frame at all is refused. A format whose input a stage has not produced yet (no fused cloud, no mesh)
+is refused with the stage to run."""
 
 from __future__ import annotations
 
@@ -72,13 +76,66 @@ def downsample_cloud(xyz: np.ndarray, rgb: np.ndarray, max_points: int) -> tuple
     return mean_xyz, np.round(mean_rgb).astype(np.uint8)
 
 
-def _first_bad_frame(frames: list[int], *arrays: np.ndarray) -> int | None:
-    bad = ~np.all([np.isfinite(a.reshape(len(frames), -1)).all(axis=1) for a in arrays], axis=0)
-    return frames[int(np.argmax(bad))] if bad.any() else None
+# A camera's plausible horizontal and vertical field of view. 2 deg is narrower than a 600 mm lens on full
+# frame (3.4 deg); the demo model's collapsing predictions reach fx = 1e4-2e5 px at 126 px wide (0.07-0.7 deg).
+MIN_FOV_DEG, MAX_FOV_DEG = 2.0, 175.0
+SKIPPED_FILE = "skipped_frames.txt"
+# The formats whose files carry intrinsics as well as poses; glb carries neither.
+CAMERA_FORMATS = {"ply": False, "tum": False, "colmap": True, "nerfstudio": True}
+
+
+def unusable_frames(frames: list[int], world_from_cam: np.ndarray, K: np.ndarray | None = None,
+                    sizes: list[tuple[int, int]] | None = None) -> dict[int, str]:
+    """{frame index: why its camera is unusable} over `frames`: a pose with a NaN or an infinity; with `K`
+    (and the model-resolution `sizes`, width x height), non-finite intrinsics or a field of view outside
+    MIN_FOV_DEG..MAX_FOV_DEG."""
+    out: dict[int, str] = {}
+    for i, frame in enumerate(frames):
+        if not np.isfinite(world_from_cam[i]).all():
+            out[frame] = "non-finite pose"
+            continue
+        if K is None:
+            continue
+        fx, fy, cx, cy = K[i, 0, 0], K[i, 1, 1], K[i, 0, 2], K[i, 1, 2]
+        bad = [name for name, v in (("fx", fx), ("fy", fy), ("cx", cx), ("cy", cy)) if not np.isfinite(v)]
+        if bad:
+            out[frame] = f"non-finite {', '.join(bad)}"
+            continue
+        width, height = sizes[i]
+        for axis, focal, extent in (("horizontal", fx, width), ("vertical", fy, height)):
+            fov = float(np.degrees(2 * np.arctan2(extent / 2, focal))) if focal > 0 else 180.0
+            if not MIN_FOV_DEG <= fov <= MAX_FOV_DEG:
+                out[frame] = f"{axis} field of view {fov:.3g} deg (f = {focal:.4g} px at {extent} px)"
+                break
+    return out
+
+
+def describe_frames(frames: list[int]) -> str:
+    """[146, 148, 149, 150] -> "146, 148-150"."""
+    runs: list[list[int]] = []
+    for f in sorted(frames):
+        if runs and f == runs[-1][-1] + 1:
+            runs[-1].append(f)
+        else:
+            runs.append([f])
+    return ", ".join(str(r[0]) if len(r) == 1 else f"{r[0]}-{r[-1]}" for r in runs)
+
+
+def _write_skipped(out: Path, fmt: str, skipped: dict[int, str]) -> None:
+    from ghost_pipe.io.atomic import write_text_atomic
+    path = out / SKIPPED_FILE
+    if not skipped:
+        path.unlink(missing_ok=True)
+        return
+    lines = [f"# frames left out of this {fmt} export: frame_index reason (their cameras are unusable)"]
+    lines += [f"{frame} {reason}" for frame, reason in sorted(skipped.items())]
+    write_text_atomic(path, "\n".join(lines) + "\n", durable=False)
 
 
 def run_export(run_dir: str | Path, fmt: str, out_dir: str | Path | None = None,
-               max_points: int = MAX_POINTS, max_faces: int = MAX_FACES) -> Path:
+               max_points: int = MAX_POINTS, max_faces: int = MAX_FACES,
+               strict: bool = False) -> tuple[Path, dict[int, str], int]:
+    """Write `fmt` for the run; returns (its folder, the frames left out with why, the frames written)."""
     run_dir = Path(run_dir)
     if fmt not in FORMATS:
         raise StageError(f"unknown export format {fmt!r}; known: {', '.join(FORMATS)}")
@@ -109,11 +166,25 @@ def run_export(run_dir: str | Path, fmt: str, out_dir: str | Path | None = None,
         K_src[:, r, c] = table.column(col).to_numpy()
     K_src[:, 2, 2] = 1.0
     src_sizes = list(zip(table.column("src_width_px").to_pylist(), table.column("src_height_px").to_pylist()))
-    written = {"ply": (world_from_cam,), "tum": (world_from_cam,), "glb": ()}.get(fmt, (world_from_cam, K))
-    bad = _first_bad_frame(idx, *written) if written else None
-    if bad is not None:
-        raise StageError(f"{run_dir}: frame {bad} has a non-finite camera (pose or intrinsics); refusing to "
-                         f"export {fmt} (the model's prediction for that frame is unusable)")
+    skipped: dict[int, str] = {}
+    if fmt in CAMERA_FORMATS:
+        intrinsics = CAMERA_FORMATS[fmt]
+        skipped = unusable_frames(idx, world_from_cam, K if intrinsics else None,
+                                  list(zip(widths, heights)) if intrinsics else None)
+    if skipped:
+        first = min(skipped)
+        what = (f"{len(skipped)} of {len(idx)} frames have an unusable camera ({describe_frames(list(skipped))}; "
+                f"frame {first}: {skipped[first]})")
+        if strict or len(skipped) == len(idx):
+            raise StageError(f"{run_dir}: {what}; refusing to export {fmt}"
+                             + ("" if len(skipped) == len(idx) else " (strict: without it, they are left out)"))
+        keep = np.array([i not in skipped for i in idx])
+        table = table.filter(keep)
+        idx = [i for i in idx if i not in skipped]
+        cam_from_world, world_from_cam, K, K_src = cam_from_world[keep], world_from_cam[keep], K[keep], K_src[keep]
+        widths = [w for w, k in zip(widths, keep) if k]
+        heights = [h for h, k in zip(heights, keep) if k]
+        src_sizes = [z for z, k in zip(src_sizes, keep) if k]
     cloud = _read_cloud(run_dir / FUSED_PLY) if fmt in ("ply", "colmap", "nerfstudio") else None
     if fmt == "ply":
         for name in (FUSED_PLY, MESH_PLY):
@@ -155,7 +226,8 @@ def run_export(run_dir: str | Path, fmt: str, out_dir: str | Path | None = None,
             ply_name = "sparse_pc.ply"
         write_transforms(out / "transforms.json", [f"images/{n}" for n in names], widths, heights, K,
                          world_from_cam, ply_name, source=(K_src, src_sizes))
-    return out
+    _write_skipped(out, fmt, skipped)
+    return out, skipped, len(idx)
 
 
 def _timestamps(run_dir: Path, table) -> np.ndarray:
