@@ -11,6 +11,8 @@ from pathlib import Path
 
 import click
 
+from ghost_pipe.jobs.backends.registry import BACKEND_NAMES, DEFAULT_BACKEND, RESUME_BACKENDS
+
 # OpenMP workers that spin while waiting make torch and Open3D up to ~50x slower on a machine whose cores are
 # busy with anything else (measured on 2 shared cores); sleeping workers cost little when the machine is idle.
 # Set before torch or Open3D is imported (both are imported lazily, inside the commands).
@@ -198,11 +200,11 @@ def _root(root: str | None, spec=None):
 
 
 def _backend_options(func):
-    """--backend local|ray|slurm and --address."""
+    """--backend (a name of the backends' registry) and --address."""
     func = click.option("--address", default=None, metavar="ADDR",
                         help="Ray cluster address (host:port, ray://host:port or auto) [default: $RAY_ADDRESS, "
                              "a running local cluster, else a new local Ray instance]. Ray backend only.")(func)
-    return click.option("--backend", type=click.Choice(["local", "ray", "slurm"]), default="local", show_default=True,
+    return click.option("--backend", type=click.Choice(BACKEND_NAMES), default=DEFAULT_BACKEND, show_default=True,
                         help="Where stages run: in this process, as Ray tasks on a cluster (pip install "
                              "'ghost-pipe[ray]'), or each job as a Slurm batch job (pip install 'ghost-pipe[slurm]'); "
                              "for ray and slurm the run root must be on storage every node sees.")(func)
@@ -481,10 +483,10 @@ def submit_cmd(targets: tuple[str, ...], root: str | None, backend: str, address
     it for `ghost-pipe worker` (of the same --backend). With --backend ray the cluster is first checked for the
     resources every stage asks for (a GPU for the stream stage); with --backend slurm each job is submitted
     with sbatch at once (its [slurm] settings, or the options here)."""
-    from ghost_pipe.jobs.executor import make_executor
+    from ghost_pipe.jobs.backends.registry import get_backend, make_executor
     from ghost_pipe.jobs.queue import submit
     slurm = _slurm_overrides(spec_options)
-    if slurm and backend != "slurm":
+    if slurm and "slurm" not in get_backend(backend).sections:
         raise click.UsageError("--partition, --account, --time-limit, --gpus, --cpus, --mem-gb and --sbatch "
                                "are for --backend slurm")
     spec_options["overrides"] = tuple(spec_options.get("overrides", ())) + slurm
@@ -495,12 +497,10 @@ def submit_cmd(targets: tuple[str, ...], root: str | None, backend: str, address
                 _print_plan(spec, root, executor=executor)
             return
         run_dirs = [submit(_root(root, spec), spec, executor=executor) for spec in specs]
+    submitted = get_backend(backend).submitted
     for run_dir in run_dirs:
-        if backend == "slurm":
-            from ghost_pipe.jobs.state import read_state
-            state = read_state(run_dir)
-            click.echo(f"submitted {run_dir.name} ({run_dir}) as Slurm job {state.get('slurm_job_id')}; "
-                       f"log: {state.get('slurm_log')}")
+        if submitted is not None:        # handed to the backend's scheduler (sbatch): its job id and log
+            click.echo(submitted(run_dir))
         else:
             click.echo(f"queued {run_dir.name} ({run_dir})"
                        + (f" for the {backend} backend" if backend != "local" else ""))
@@ -553,25 +553,25 @@ def worker_cmd(root: str | None, watch: bool, poll_s: float, max_jobs: int | Non
     """Run queued (and interrupted) jobs one after another. A failed job is marked failed with its error
     and the worker goes on to the next (overnight mode). With --backend ray this process is the driver: it
     runs the jobs queued for ray, each stage a Ray task (the stream stage holding one GPU)."""
-    if backend == "local":
+    from ghost_pipe.jobs.backends.registry import get_backend, make_executor
+    record = get_backend(backend)
+    if record.resumes_here:
         _start_stage_server()
-    from ghost_pipe.jobs.executor import make_executor
-    from ghost_pipe.jobs.queue import run_worker
-    if backend != "ray" and parallel > 1:
+    from ghost_pipe.jobs.queue import run_worker, submit_waiting
+    if not record.parallel and parallel > 1:
         raise click.UsageError("--parallel is for --backend ray; the local worker runs one job at a time")
-    if backend == "slurm":
-        # Slurm runs the jobs; the worker only hands it those that no Slurm job holds.
+    if record.submit_waiting is not None:
+        # Its scheduler (Slurm) runs the jobs; the worker only hands it those that none of its jobs holds.
         import time
-        from ghost_pipe.jobs.backends.slurm_backend import submit_waiting
-        with make_executor("slurm", address=address) as executor:
+        with make_executor(backend, address=address) as executor:
             while True:
                 count = submit_waiting(_root(root), executor, _log)
                 if not watch:
                     break
                 time.sleep(poll_s)
-        click.echo(f"worker: {count} job{'s' if count != 1 else ''} submitted to Slurm")
+        click.echo(f"worker: {count} job{'s' if count != 1 else ''} submitted to {record.scheduler}")
         return
-    options = {"max_retries": max_retries} if backend == "ray" else {}
+    options = {"max_retries": max_retries} if "max_retries" in record.options else {}
     with make_executor(backend, address=address, **options) as executor:
         counts = run_worker(_root(root), watch=watch, poll_s=poll_s, log=_log, show_progress=progress,
                             max_jobs=max_jobs, executor=executor, parallel=parallel or executor.default_parallel())
@@ -658,19 +658,22 @@ def results_cmd(jobs: tuple[str, ...], root: str | None, fmt: str, out_path: str
 @click.argument("job")
 @_root_option
 @click.option("--progress/--no-progress", default=None, help="tqdm bars [default: only on a terminal].")
-@click.option("--backend", type=click.Choice(["local", "slurm"]), default="local", show_default=True,
+@click.option("--backend", type=click.Choice(RESUME_BACKENDS), default=DEFAULT_BACKEND, show_default=True,
               help="local: continue here, in the foreground; slurm: submit it to Slurm again (sbatch).")
 @_job_errors
 def resume_cmd(job: str, root: str | None, progress: bool | None, backend: str) -> None:
     """Continue JOB (a name under the root, or a run folder) from where it stopped, with its job.toml."""
-    if backend == "local":
+    from ghost_pipe.jobs.backends.registry import get_backend, make_executor
+    record = get_backend(backend)
+    if record.resumes_here:
         _start_stage_server()
-    from ghost_pipe.jobs.queue import resume_job, run_dir_of
-    if backend == "slurm":
-        from ghost_pipe.jobs.backends.slurm_backend import SlurmExecutor, resubmit
+    from ghost_pipe.jobs.queue import resubmit, resume_job, run_dir_of
+    if record.resubmit is not None:      # back to the backend's scheduler (sbatch), not run here
         run_dir = run_dir_of(_root(root), job)
-        job_id = resubmit(run_dir, SlurmExecutor())
-        click.echo(f"submitted {run_dir.name} to Slurm again as job {job_id}; it resumes from its last snapshot")
+        with make_executor(backend) as executor:
+            job_id = resubmit(run_dir, executor)
+        click.echo(f"submitted {run_dir.name} to {record.scheduler} again as job {job_id}; "
+                   "it resumes from its last snapshot")
         return
     run_dir, summaries = resume_job(_root(root), job, show_progress=progress, log=_log)
     _print_summary(run_dir, summaries)

@@ -8,7 +8,8 @@ import sys
 
 import pytest
 
-from ghost_pipe.jobs.executor import RAY_MISSING, BackendError, StageCall, make_executor, stage_resources
+from ghost_pipe.jobs.backends.registry import make_executor
+from ghost_pipe.jobs.executor import RAY_MISSING, BackendError, StageCall, stage_resources
 from ghost_pipe.jobs.spec import load_job
 from ghost_pipe.jobs.state import write_state
 

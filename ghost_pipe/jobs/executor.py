@@ -2,7 +2,9 @@
 
 The runner keeps everything that is about the job (its lock and heartbeat, skip-if-done, manifests, state,
 the job-level events) and hands each stage that must run to an executor as a `StageCall`: a plain,
-picklable description (run folder, resolved spec, stage, stage key). Backends:
+picklable description (run folder, resolved spec, stage, stage key). This module is the interface the
+backends implement and knows none of them; `ghost_pipe.jobs.backends.registry` names them and makes their
+executors (`make_executor`). Backends:
 
 - `local` (`ghost_pipe.jobs.backends.local`, the default): the stage runs on this machine in a supervised
   child process (`ghost_pipe.jobs.stage_process`, the job's `[limits]`), or with `isolate = false` in this one.
@@ -23,7 +25,6 @@ from typing import Any
 from ghost_pipe.jobs.spec import JobSpec, JobSpecError
 from ghost_pipe.stages.context import StageContext
 
-BACKENDS = ("local", "ray", "slurm")
 RAY_MISSING = "the ray backend needs Ray, which is not installed: pip install 'ghost-pipe[ray]'"
 
 
@@ -129,24 +130,5 @@ class Executor:
         self.close()
 
 
-def make_executor(backend: str = "local", *, address: str | None = None, **options: Any) -> Executor:
-    """An executor by name. `address` (ray only): a cluster address, "auto", or None (RAY_ADDRESS, a running
-    local cluster, else a new local instance)."""
-    if backend == "local":
-        if address:
-            raise BackendError("--address is for --backend ray; the local backend runs in this process")
-        from ghost_pipe.jobs.backends.local import LocalExecutor
-        return LocalExecutor()
-    if backend == "ray":
-        from ghost_pipe.jobs.backends.ray_backend import RayExecutor
-        return RayExecutor(address=address, **options)
-    if backend == "slurm":
-        if address:
-            raise BackendError("--address is for --backend ray; Slurm is found through its own configuration")
-        from ghost_pipe.jobs.backends.slurm_backend import SlurmExecutor
-        return SlurmExecutor()
-    raise BackendError(f"unknown backend {backend!r}; known: {', '.join(BACKENDS)}")
-
-
-__all__ = ["BACKENDS", "BackendError", "Executor", "RAY_MISSING", "StageCall", "describe_resources",
-           "execute_stage", "make_executor", "stage_resources"]
+__all__ = ["BackendError", "Executor", "RAY_MISSING", "StageCall", "describe_resources", "execute_stage",
+           "stage_resources"]

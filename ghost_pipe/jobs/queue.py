@@ -2,9 +2,11 @@
 says where it stands. `submit` writes the folder in state `queued`; a worker takes queued and interrupted
 jobs (and once more a job whose stage's process crashed: state.py), oldest submission first, one at a time; `status` lists them all.
 
-Backends (`ghost_pipe.jobs.executor`): a job is queued for one (`state.json` `backend`, `local` when absent)
-and a worker takes only the jobs of its own backend, so a cluster's jobs are not run by someone's laptop
-worker and the other way round. A `ray` worker runs several jobs at once (`parallel`).
+Backends (`ghost_pipe.jobs.backends.registry`): a job is queued for one (`state.json` `backend`, `local`
+when absent) and a worker takes only the jobs of its own backend, so a cluster's jobs are not run by someone's
+laptop worker and the other way round. A `ray` worker runs several jobs at once (`parallel`). A backend whose
+own scheduler runs whole jobs (Slurm) gives its job-level hooks in its registry record, looked up by the name
+state.json records: its view of a job's status, its cancel, the sweep that hands it waiting jobs.
 """
 
 from __future__ import annotations
@@ -17,6 +19,7 @@ from concurrent.futures import FIRST_COMPLETED, Future, ThreadPoolExecutor, wait
 from pathlib import Path
 from typing import Any
 
+from ghost_pipe.jobs.backends.registry import DEFAULT_BACKEND, get_backend, job_backend, make_executor
 from ghost_pipe.jobs.lock import STALE_AFTER_S, JobLock, JobLockedError, heartbeat_age, read_holder
 from ghost_pipe.jobs.executor import Executor
 from ghost_pipe.io.run_folder import CANCEL_FILE, JOB_FILE
@@ -72,9 +75,10 @@ def submit(root: Path, spec: JobSpec, executor: Executor | None = None) -> Path:
     backend (local when None), after checking that the backend can run it (a cluster's resources)."""
     run_dir = root / spec.name
     check_run_dir(run_dir, spec)
-    runner = Runner(run_dir, spec)
+    # Validated as the local backend sees the job, whatever its backend (the checks of this machine).
+    runner = Runner(run_dir, spec, executor=make_executor())
     runner.validate()
-    backend = "local"
+    backend = DEFAULT_BACKEND
     if executor is not None:
         executor.check(spec)
         backend = executor.name
@@ -89,11 +93,16 @@ def submit(root: Path, spec: JobSpec, executor: Executor | None = None) -> Path:
     return run_dir
 
 
+def _runner(run_dir: Path, spec: JobSpec, executor: Executor | None = None, **runner_options) -> Runner:
+    """A runner with `executor`, or the local backend's where none is given."""
+    return Runner(run_dir, spec, executor=executor if executor is not None else make_executor(), **runner_options)
+
+
 def run_job(root: Path, spec: JobSpec, **runner_options) -> tuple[Path, dict[str, Any]]:
     """Run a job in the foreground in `<root>/<name>/` (created, or resumed when it exists)."""
     run_dir = root / spec.name
     check_run_dir(run_dir, spec)
-    runner = Runner(run_dir, spec, **runner_options)
+    runner = _runner(run_dir, spec, **runner_options)
     runner.validate()
     return run_dir, runner.run()
 
@@ -102,9 +111,20 @@ def resume_job(root: Path, job: str, **runner_options) -> tuple[Path, dict[str, 
     """Continue a job from its run folder's resolved job.toml (skips what is done, resumes the stream)."""
     run_dir = run_dir_of(root, job)
     spec = load_job(run_dir / JOB_FILE)
-    runner = Runner(run_dir, spec, **runner_options)
+    runner = _runner(run_dir, spec, **runner_options)
     runner.validate()
     return run_dir, runner.run()
+
+
+def resubmit(run_dir: Path, executor: Executor) -> str:
+    """Hand a job back to the scheduler of `executor`'s backend (`resume` of a Slurm job); its job id there."""
+    return get_backend(executor.name).resubmit(run_dir, executor, job_status(run_dir))
+
+
+def submit_waiting(root: Path, executor: Executor, log: Callable[[str], None] = print) -> int:
+    """The worker of a backend whose scheduler runs whole jobs (Slurm): hand it every job of the root that
+    none of its jobs holds. Returns how many were handed over."""
+    return get_backend(executor.name).submit_waiting(list_jobs(root), executor, log)
 
 
 def live(run_dir: Path) -> bool:
@@ -141,11 +161,11 @@ def job_status(run_dir: Path) -> dict[str, Any]:
                            "frames_done": state.get("frames_done"), "frames_total": state.get("frames_total"),
                            "rate_fps": None, "eta_s": None, "error": state.get("error"),
                            "updated": state.get("updated"), "submitted": state.get("submitted"), "path": str(run_dir),
-                           "backend": state.get("backend") or "local", "retries": state.get("retries") or 0,
+                           "backend": state.get("backend") or DEFAULT_BACKEND, "retries": state.get("retries") or 0,
                            "retry": retry_allowed(state) if status == "failed" else None}
-    if row["backend"] == "slurm":
-        from ghost_pipe.jobs.backends.slurm_backend import reconcile
-        row = reconcile(row, state)
+    backend = job_backend(state)
+    if backend is not None and backend.reconcile is not None:
+        row = backend.reconcile(row, state)        # the scheduler's view: pending, or its allocation gone
     if is_live and holder:
         row.update({k: holder.get(k) for k in ("stage", "frames_done", "frames_total", "rate_fps", "eta_s",
                                                 "kv_mib", "kv_tokens") if holder.get(k) is not None})
@@ -170,9 +190,9 @@ def cancel(root: Path, job: str) -> str:
     state = read_state(run_dir).get("state")
     if state in ("done", "failed", "cancelled"):
         return f"job {run_dir.name} is already {state}"
-    if read_state(run_dir).get("backend") == "slurm":
-        from ghost_pipe.jobs.backends.slurm_backend import cancel_slurm
-        return cancel_slurm(run_dir)
+    backend = job_backend(read_state(run_dir))
+    if backend is not None and backend.cancel is not None:
+        return backend.cancel(run_dir)
     if live(run_dir):
         (run_dir / CANCEL_FILE).write_text(str(time.time()))
         return f"job {run_dir.name}: cancel requested; it stops after the current frame"
@@ -191,7 +211,8 @@ def run_worker(root: Path, *, watch: bool = False, poll_s: float = 10.0, log: Ca
     `parallel` > 1 runs that many jobs at once, each driven from its own thread (for executors whose stages
     run elsewhere, such as Ray's).
     """
-    backend = executor.name if executor is not None else "local"
+    executor = executor if executor is not None else make_executor()
+    backend = executor.name
     counts = {"done": 0, "failed": 0, "cancelled": 0}
     tried_locked: set[str] = set()
     active: set[str] = set()
@@ -273,11 +294,10 @@ def run_worker(root: Path, *, watch: bool = False, poll_s: float = 10.0, log: Ca
                         counts[outcome] += 1
         except KeyboardInterrupt:
             # Every running job stops as at Ctrl-C (state interrupted, resumable), then the worker exits.
-            if executor is not None:
-                executor.interrupt()
+            executor.interrupt()
             wait(running)
             raise
 
 
-__all__ = ["DEFAULT_ROOT", "cancel", "check_run_dir", "default_root", "job_status", "list_jobs",
-           "resume_job", "run_dir_of", "run_job", "run_worker", "submit"]
+__all__ = ["DEFAULT_ROOT", "cancel", "check_run_dir", "default_root", "job_status", "list_jobs", "resubmit",
+           "resume_job", "run_dir_of", "run_job", "run_worker", "submit", "submit_waiting"]

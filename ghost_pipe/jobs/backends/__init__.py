@@ -1,1 +1,2 @@
-"""Executor backends: `local` (in this process) and `ray` (Ray tasks on a cluster; optional extra)."""
+"""Executor backends: `local` (this machine), `ray` (Ray tasks on a cluster) and `slurm` (each job a Slurm batch
+job), the last two optional extras. `registry` names them and is what the CLI and the queue read."""

@@ -217,14 +217,13 @@ def needs_submission(row: dict[str, Any]) -> bool:
             and (row["state"] in ("queued", "interrupted") or bool(row.get("retry"))))
 
 
-def resubmit(run_dir: Path, executor: SlurmExecutor, row: dict[str, Any] | None = None) -> str:
+def resubmit(run_dir: Path, executor: SlurmExecutor, row: dict[str, Any]) -> str:
     """sbatch a job of the run root again (resume, or a worker's sweep); refused while Slurm holds it.
-    `row`: its status row when the caller has just read it (Slurm is asked once)."""
+    `row`: its status row (`queue.job_status`, which asks Slurm), read by the caller: the queue sits above
+    this module."""
     from ghost_pipe.io.run_folder import CANCEL_FILE, JOB_FILE
-    from ghost_pipe.jobs.queue import job_status
     from ghost_pipe.jobs.spec import load_job
     from ghost_pipe.jobs.state import write_state
-    row = row or job_status(run_dir)
     if row.get("slurm_state") not in (None, "ended") and not row["slurm_state"].startswith("unknown"):
         raise BackendError(f"job {run_dir.name} is already with Slurm (job {row['slurm_job_id']}, "
                            f"{row['slurm_state']}); `ghost-pipe cancel {run_dir.name}` first to start it over")
@@ -237,17 +236,25 @@ def resubmit(run_dir: Path, executor: SlurmExecutor, row: dict[str, Any] | None 
     return executor.enqueue(run_dir, spec)
 
 
-def submit_waiting(root: Path, executor: SlurmExecutor, log) -> int:
-    """`worker --backend slurm`: sbatch every slurm-backend job that no Slurm job holds (queued, interrupted,
-    or retried once after a process death). Returns how many were submitted."""
-    from ghost_pipe.jobs.queue import list_jobs
+def submit_waiting(rows: list[dict[str, Any]], executor: SlurmExecutor, log) -> int:
+    """`worker --backend slurm`: sbatch every slurm-backend job of `rows` (the run root's status rows,
+    `queue.list_jobs`) that no Slurm job holds (queued, interrupted, or retried once after a process death).
+    Returns how many were submitted."""
     count = 0
-    for row in list_jobs(root):
+    for row in rows:
         if needs_submission(row):
             job_id = resubmit(Path(row["path"]), executor, row)
             log(f"worker: job {row['job']} ({row['state']}) submitted to Slurm as job {job_id}")
             count += 1
     return count
+
+
+def submitted_line(run_dir: Path) -> str:
+    """What `submit` says of a job it handed to Slurm: the Slurm job id and the log to read."""
+    from ghost_pipe.jobs.state import read_state
+    state = read_state(run_dir)
+    return (f"submitted {run_dir.name} ({run_dir}) as Slurm job {state.get('slurm_job_id')}; "
+            f"log: {state.get('slurm_log')}")
 
 
 # ---- inside the allocation -----------------------------------------------------------------------------------
@@ -304,4 +311,4 @@ def slurm_job_main(run_dir: str) -> str:
 
 
 __all__ = ["SLURM_MISSING", "SlurmExecutor", "cancel_slurm", "log_paths", "needs_submission", "reconcile",
-           "resubmit", "slurm_job_main", "slurm_job_state", "submit_waiting"]
+           "resubmit", "slurm_job_main", "slurm_job_state", "submit_waiting", "submitted_line"]
