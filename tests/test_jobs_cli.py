@@ -177,6 +177,7 @@ def test_worker_runs_the_queue_and_survives_a_failing_job(tmp_path):
 
 
 def test_cancel_a_running_job_then_resume(tmp_path):
+    from ghost_pipe.jobs.backends.registry import make_executor
     from ghost_pipe.jobs.runner import JobCancelled, Runner
     root = tmp_path / "out"
     job = write_job(tmp_path / "a.toml", job_dict("a", BUILDING))
@@ -186,7 +187,7 @@ def test_cancel_a_running_job_then_resume(tmp_path):
         if event == "snapshot" and fields["chunk"] == 0:
             messages.append(cancel(root, "a"))
     with pytest.raises(JobCancelled):
-        Runner(root / "a", load_job(job), on_event=cancel_after_first_snapshot).run()
+        Runner(root / "a", load_job(job), on_event=cancel_after_first_snapshot, executor=make_executor()).run()
     assert "cancel requested" in messages[0]
     assert job_status(root / "a")["state"] == "cancelled"
     assert not (root / "a" / "manifests" / "stream.json").exists()

@@ -98,10 +98,11 @@ def test_corrupt_newest_snapshot_falls_back_to_the_previous(ghost_job_file, ghos
     def crash_after_third_snapshot(event, fields):
         if event == "snapshot" and fields["chunk"] == 2:
             raise _Crash()
+    from ghost_pipe.jobs.backends.registry import make_executor
     from ghost_pipe.jobs.runner import Runner
     run_dir = root / "building_ghost"
     with pytest.raises(_Crash):
-        Runner(run_dir, load_job(job_file), on_event=crash_after_third_snapshot).run()
+        Runner(run_dir, load_job(job_file), on_event=crash_after_third_snapshot, executor=make_executor()).run()
     tensors = run_dir / "snapshots" / "snap-00002" / "tensors.safetensors"
     os.truncate(tensors, tensors.stat().st_size // 2)
     warnings = []

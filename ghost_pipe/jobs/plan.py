@@ -21,6 +21,7 @@ from typing import Any
 
 from ghost_pipe.io import step_times
 from ghost_pipe.io.run_folder import JOB_FILE
+from ghost_pipe.jobs.backends.registry import make_executor
 from ghost_pipe.jobs.disk_space import kv_bytes_at_end, predicted_bytes
 from ghost_pipe.jobs.limits import physical_memory_bytes
 from ghost_pipe.jobs.runner import Runner
@@ -139,7 +140,9 @@ def eta(spec: JobSpec, device: str, height: int, width: int, frames: int,
 
 def make_plan(run_dir: Path, spec: JobSpec, *, force=(), until: str | None = None,
               calibrate_steps: int = 0, executor=None) -> dict[str, Any]:
-    runner = Runner(run_dir, spec, force=force, until=until, executor=executor)
+    # No executor: the job as the local backend would run it here.
+    runner = Runner(run_dir, spec, force=force, until=until,
+                    executor=executor if executor is not None else make_executor())
     info = runner.validate()
     height, width, frames = info["height"], info["width"], info["frames_estimate"]
     exists = (run_dir / JOB_FILE).is_file()

@@ -7,8 +7,8 @@ Before a stage runs, its manifest and the outputs of the later stages are remove
 output that looks complete but belongs to other parameters. The stream stage resumes inside itself from
 its snapshots; the others are short and re-run whole.
 
-Where a stage runs is the executor's business (`ghost_pipe.jobs.executor`): on this machine in a supervised
-child process (`local`, the default) or as a Ray task (`ray`). The runner itself, with the job's lock, heartbeat, manifests, state and
+Where a stage runs is the executor's business (`ghost_pipe.jobs.executor`), handed to the runner: on this
+machine in a supervised child process (`local`, the default) or as a Ray task (`ray`). The runner itself, with the job's lock, heartbeat, manifests, state and
 job-level events, always runs in the process that called `run()` (the worker, the driver of a Ray job).
 """
 
@@ -136,7 +136,7 @@ class Runner:
 
     def __init__(self, run_dir: str | Path, spec: JobSpec, *, show_progress: bool | None = None,
                  log: Callable[[str], None] | None = None, force: Iterable[str] = (), until: str | None = None,
-                 on_event: Callable[[str, dict], None] | None = None, executor: Executor | None = None) -> None:
+                 on_event: Callable[[str, dict], None] | None = None, executor: Executor) -> None:
         self.run_dir = Path(run_dir)
         self.spec = spec
         self.show_progress = show_progress
@@ -147,9 +147,8 @@ class Runner:
             raise JobSpecError(f"unknown stage {sorted(unknown) or until}; stages: {', '.join(STAGE_NAMES)}")
         self.until = until
         self.on_event = on_event
-        if executor is None:
-            from ghost_pipe.jobs.backends.local import LocalExecutor
-            executor = LocalExecutor()
+        # Handed in (the queue gives the local backend's by default): the backends' registry sits above the
+        # runner, since the Slurm backend's batch job runs one.
         self.executor = executor
         self.events = EventLog(self.run_dir, spec.name)
         self.progress: dict[str, Any] = {}

@@ -22,6 +22,7 @@ from pathlib import Path
 import torch
 
 from ghost_pipe.jobs.events import read_events
+from ghost_pipe.jobs.backends.registry import make_executor
 from ghost_pipe.jobs.runner import Runner
 
 from cycled_photos import cycled_photos_job
@@ -44,7 +45,7 @@ def main() -> None:
                                  {"preset": args.preset, "device": args.device, "threads": args.threads},
                                  {"chunk_size": args.chunk, "policy": args.policy, "budget": args.budget})
         start = time.perf_counter()
-        Runner(work / "run", spec, show_progress=False, until="stream").run()
+        Runner(work / "run", spec, show_progress=False, until="stream", executor=make_executor()).run()
         total = time.perf_counter() - start
         snaps = [e for e in read_events(work / "run") if e["event"] == "snapshot"]
         print(f"# {args.preset} {args.width} px, {args.frames} frames, chunks of {args.chunk}, policy {args.policy}"

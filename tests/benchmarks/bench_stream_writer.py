@@ -30,6 +30,7 @@ from pathlib import Path
 import numpy as np
 import torch
 
+from ghost_pipe.jobs.backends.registry import make_executor
 from ghost_pipe.jobs.runner import Runner
 from ghost_pipe.stages.context import StageContext
 from ghost_pipe.stages.stream import run_stream
@@ -89,7 +90,7 @@ def main() -> None:
                                  {"chunk_size": args.chunk, "policy": args.policy, "budget": args.budget,
                                   **({"allocation": args.allocation} if args.allocation else {})})
         decoded = work / "decoded"
-        runner = Runner(decoded, spec, show_progress=False, until="decode")
+        runner = Runner(decoded, spec, show_progress=False, until="decode", executor=make_executor())
         runner.run()
         key = runner.stage_keys()["stream"]
         results: dict[int, list[dict]] = {0: [], 4: []}
