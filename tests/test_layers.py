@@ -8,7 +8,10 @@ from __future__ import annotations
 import ast
 from pathlib import Path
 
-PACKAGE = Path(__file__).resolve().parents[1] / "ghost_pipe"
+import ghost_pipe
+
+# The package the tests import (the checkout's own, or another's on PYTHONPATH): its source is what is read.
+PACKAGE = Path(ghost_pipe.__file__).resolve().parent
 LAYER = {"model": 0, "weights": 0, "eviction": 1, "io": 1, "datasets": 1, "stages": 2, "report": 3,
          "jobs": 4, "training": 4, "cli": 5}
 
