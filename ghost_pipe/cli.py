@@ -555,7 +555,7 @@ def worker_cmd(root: str | None, watch: bool, poll_s: float, max_jobs: int | Non
     runs the jobs queued for ray, each stage a Ray task (the stream stage holding one GPU)."""
     from ghost_pipe.jobs.backends.registry import get_backend, make_executor
     record = get_backend(backend)
-    if record.resumes_here:
+    if record.runs_here:
         _start_stage_server()
     from ghost_pipe.jobs.queue import run_worker, submit_waiting
     if not record.parallel and parallel > 1:
@@ -665,7 +665,7 @@ def resume_cmd(job: str, root: str | None, progress: bool | None, backend: str) 
     """Continue JOB (a name under the root, or a run folder) from where it stopped, with its job.toml."""
     from ghost_pipe.jobs.backends.registry import get_backend, make_executor
     record = get_backend(backend)
-    if record.resumes_here:
+    if record.runs_here:
         _start_stage_server()
     from ghost_pipe.jobs.queue import resubmit, resume_job, run_dir_of
     if record.resubmit is not None:      # back to the backend's scheduler (sbatch), not run here

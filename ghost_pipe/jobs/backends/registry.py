@@ -32,7 +32,7 @@ class Backend:
     make: Callable[..., Executor]      # (address=None, **options) -> the executor; BackendError when it cannot
     options: tuple[str, ...] = ()      # keyword options of `make` beyond address (the worker's flags set them)
     parallel: bool = False             # a worker may run several of its jobs at once (`--parallel`)
-    resumes_here: bool = False         # `resume` continues a job of this backend in the foreground, here
+    runs_here: bool = False            # its stages run on this machine: `resume` continues its jobs here
     sections: tuple[str, ...] = ()     # job-file sections only this backend reads (their CLI shortcut flags)
     scheduler: str | None = None       # the scheduler that runs its whole jobs, as messages name it
     # Job-level hooks (None: the queue's own behaviour).
@@ -75,7 +75,7 @@ def _make_slurm(address: str | None = None, **options: Any) -> Executor:
 
 
 REGISTRY: tuple[Backend, ...] = (
-    Backend("local", _make_local, resumes_here=True),
+    Backend("local", _make_local, runs_here=True),
     Backend("ray", _make_ray, options=("max_retries",), parallel=True),
     Backend("slurm", _make_slurm, sections=("slurm",), scheduler="Slurm",
             reconcile=lambda row, state: _slurm().reconcile(row, state),
@@ -87,7 +87,7 @@ REGISTRY: tuple[Backend, ...] = (
 BACKENDS: dict[str, Backend] = {backend.name: backend for backend in REGISTRY}
 BACKEND_NAMES: tuple[str, ...] = tuple(BACKENDS)
 # `resume --backend`: a backend whose jobs continue here, or one that takes a job back to its scheduler.
-RESUME_BACKENDS: tuple[str, ...] = tuple(b.name for b in REGISTRY if b.resumes_here or b.resubmit is not None)
+RESUME_BACKENDS: tuple[str, ...] = tuple(b.name for b in REGISTRY if b.runs_here or b.resubmit is not None)
 
 
 def get_backend(name: str) -> Backend:
