@@ -4,8 +4,8 @@ uninterrupted run's, byte for byte (timing columns aside).
 The kill schedule comes from a seeded generator (the seed is in the test, so a failure replays): for each
 kill, the stage to kill in and a delay after that stage started. The runner's whole process group is
 SIGKILLed (the runner and its stage process), as the OOM killer or a power cut would. The default suite
-runs a short job with three kills; the slow suite (CI) a 3,000-frame job with seven (decode, three in the
-stream, then fuse, mesh and evaluate): 14 minutes on two cores, one of them busy (`pytest -m long`)."""
+runs a short job with three kills; the slow suite (CI) a 2,128-frame job (Long3D's shortest scene) with
+seven (decode, three in the stream, then fuse, mesh and evaluate; `pytest -m long`)."""
 
 from __future__ import annotations
 
@@ -122,10 +122,12 @@ def test_three_random_kills_then_resume_equal_an_uninterrupted_run(tmp_path):
 
 @pytest.mark.slow
 @pytest.mark.long
-def test_seven_random_kills_over_a_3000_frame_run(tmp_path):
+def test_seven_random_kills_over_a_2128_frame_run(tmp_path):
     seed = 3000
     from ghost_pipe.datasets.synthetic import write_scene
-    write_scene(tmp_path / "scene", 3000, seed=7, width=168, height=126, gt_stride=8)
+    # Long3D's shortest scene has 2,128 frames: the length a multi-thousand-frame night starts at. (It was
+    # 3,000 frames, 20 of the slow suite's 32 minutes on a busy 2-core machine, which put CI past its time.)
+    write_scene(tmp_path / "scene", 2128, seed=7, width=168, height=126, gt_stride=8)
     data = job_dict("long", tmp_path / "scene" / "seq-01", "7scenes", decode={"width": 126},
                     # 12 frames a layer (68 tokens a frame, 4 layers), as the long-run benchmark
                     stream={"chunk_size": 256, "policy": "ghost", "budget": 3264}, evaluate={"max_frames": 16})
