@@ -83,6 +83,7 @@ def test_without_network_or_cache_the_error_says_where_to_put_the_file(tmp_path)
     assert result.exit_code == 2 and "OWNER/REPO/FILE" in result.output
 
 
+@pytest.mark.slow     # three CLI processes (23 s); the cache lookups (fetch-checkpoint) run in the default suite
 def test_a_job_names_the_checkpoint_by_hub_path(tmp_path, tiny_checkpoint):
     """The same weights by hf:// name and by local path: the same stream, and the manifest's SHA-256 is the
     blob's. Not in the cache: the job fails before any work, saying how to fetch it."""

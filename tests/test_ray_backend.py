@@ -11,6 +11,8 @@ from pathlib import Path
 import pytest
 
 ray = pytest.importorskip("ray")
+# A Ray instance and two whole jobs on it and on the local backend: over a minute, so with the slow ones (CI).
+pytestmark = pytest.mark.slow
 
 from ghost_pipe.datasets.synthetic import write_scene  # noqa: E402
 from ghost_pipe.jobs.events import read_events  # noqa: E402

@@ -248,6 +248,7 @@ def test_where_ghost_and_ghost_reference_part(tiny_model, frames, P):
     assert not all(((3, j) in runs["ghost-reference"][3][1][0]) for j in range(P))
 
 
+@pytest.mark.slow     # three whole runs (30 s); the policies' snapshots round-trip in the default suite
 def test_a_job_file_runs_a_reference_policy_and_resumes_it(tmp_path):
     """Selectable in a job file like any policy: SIGKILLed after its second snapshot, the run resumes from it
     and its outputs equal an uninterrupted run's, byte for byte (ghost-reference: the larger state; both

@@ -76,6 +76,7 @@ def _submit(job_file: Path, root: Path) -> str:
     return result.output.split("as Slurm job ")[1].split(";")[0]
 
 
+@pytest.mark.slow     # two 120-frame runs and a requeue: 70-85 s; CI runs it with the slow ones
 def test_preempted_mid_stream_requeues_and_matches_the_local_backend(cluster, scene, tmp_path):
     data = _job("pre", scene)
     job_file = write_job(tmp_path / "pre.toml", data)
