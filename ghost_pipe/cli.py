@@ -280,10 +280,6 @@ def _job_errors(func):
 
     @functools.wraps(func)
     def wrapper(*args, **kwargs):
-        from ghost_pipe.jobs.lock import JobLockedError
-        from ghost_pipe.jobs.runner import JobCancelled, JobCheckpointed, JobFailed
-        from ghost_pipe.jobs.spec import JobSpecError
-        from ghost_pipe.stages.context import StageError
         import signal
 
         # SIGTERM (kill, a scheduler's stop) ends a run like Ctrl-C: state "interrupted", resumable.
@@ -293,25 +289,35 @@ def _job_errors(func):
             previous = None
         try:
             return func(*args, **kwargs)
-        except JobSpecError as exc:
-            raise ConfigError(str(exc)) from None
-        except (JobLockedError, JobFailed, JobCancelled, StageError) as exc:
-            raise click.ClickException(str(exc)) from None
-        except OSError as exc:
-            from ghost_pipe.jobs.runner import DISK_ERRNOS, disk_error_message
-            if exc.errno not in DISK_ERRNOS:
-                raise
-            raise click.ClickException(disk_error_message(exc, Path.cwd())) from None
-        except JobCheckpointed as exc:
-            click.echo(str(exc), err=True)
-            raise SystemExit(EXIT_CHECKPOINTED) from None
         except KeyboardInterrupt as exc:
             click.echo(interrupted, err=True)
             raise SystemExit(EXIT_TERMINATED if isinstance(exc, Terminated) else EXIT_INTERRUPTED) from None
+        except Exception as exc:
+            _raise_for_user(exc)
+            raise
         finally:
             if previous is not None:
                 signal.signal(signal.SIGTERM, previous)
     return wrapper
+
+
+def _raise_for_user(exc: Exception) -> None:
+    """The jobs layer's expected errors as one-line click errors and exit codes; returns for anything else.
+    Its error classes are imported only here, once one was raised: importing them loads torch, which a
+    command that runs stages does only after starting its fork server (_start_stage_server)."""
+    from ghost_pipe.jobs.lock import JobLockedError
+    from ghost_pipe.jobs.runner import DISK_ERRNOS, JobCancelled, JobCheckpointed, JobFailed, disk_error_message
+    from ghost_pipe.jobs.spec import JobSpecError
+    from ghost_pipe.stages.context import StageError
+    if isinstance(exc, JobSpecError):
+        raise ConfigError(str(exc)) from None
+    if isinstance(exc, (JobLockedError, JobFailed, JobCancelled, StageError)):
+        raise click.ClickException(str(exc)) from None
+    if isinstance(exc, OSError) and exc.errno in DISK_ERRNOS:
+        raise click.ClickException(disk_error_message(exc, Path.cwd())) from None
+    if isinstance(exc, JobCheckpointed):
+        click.echo(str(exc), err=True)
+        raise SystemExit(EXIT_CHECKPOINTED) from None
 
 
 def _start_stage_server() -> None:

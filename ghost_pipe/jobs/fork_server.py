@@ -4,7 +4,9 @@ Each stage runs in a process of its own, forked from a server that imported torc
 (PRELOAD), so a stage starts in milliseconds. The server's own start costs those imports (about 3 s on two
 idle cores, 10 s on busy ones); left to the first stage, it comes after the command has imported torch
 itself, one after the other. `start_early()`, first thing in a command that runs stages here, lets the two
-imports overlap on a machine with two cores or more (tests/benchmarks/bench_cli_start.py).
+imports overlap on a machine with two cores or more. Measured (tests/benchmarks/bench_cli_start.py, a run of
+nine photographs with the tiny model, median of 4, AMD EPYC, 2 cores beside a niced training run): the first
+stage process 5.58 -> 3.68 s after the command's start, the whole command 10.58 -> 8.78 s.
 
 Nothing here imports more than the standard library: it must be cheap to call before anything else loads.
 """
