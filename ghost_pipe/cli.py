@@ -12,6 +12,7 @@ from pathlib import Path
 import click
 
 from ghost_pipe.jobs.backends.registry import BACKEND_NAMES, DEFAULT_BACKEND, RESUME_BACKENDS
+from ghost_pipe.stages.export_formats import FORMAT_NAMES, MAX_FACES, MAX_POINTS, formats_help
 
 # OpenMP workers that spin while waiting make torch and Open3D up to ~50x slower on a machine whose cores are
 # busy with anything else (measured on 2 shared cores); sleeping workers cost little when the machine is idle.
@@ -691,12 +692,10 @@ def cancel_cmd(job: str, root: str | None) -> None:
 
 @main.command("export")
 @click.argument("job")
-@click.option("--format", "fmt", type=click.Choice(["ply", "colmap", "nerfstudio", "tum", "glb"]), required=True,
-              help="ply: cloud, mesh and camera centres; colmap: binary + text sparse model + images; "
-                   "nerfstudio: transforms.json + images + sparse_pc.ply; tum: trajectory.txt; glb: decimated mesh.")
-@click.option("--max-points", type=click.IntRange(min=1), default=200_000, show_default=True,
+@click.option("--format", "fmt", type=click.Choice(FORMAT_NAMES), required=True, help=formats_help())
+@click.option("--max-points", type=click.IntRange(min=1), default=MAX_POINTS, show_default=True,
               help="colmap: points3D is the fused cloud voxel-downsampled to at most this many points.")
-@click.option("--max-faces", type=click.IntRange(min=1), default=300_000, show_default=True,
+@click.option("--max-faces", type=click.IntRange(min=1), default=MAX_FACES, show_default=True,
               help="glb: the mesh decimated to at most this many triangles.")
 @click.option("--out", "out_dir", type=click.Path(file_okay=False, path_type=str), default=None,
               help="Output folder [default: <run>/export/<format>].")
