@@ -4,6 +4,7 @@ state holds at the same steps."""
 
 from __future__ import annotations
 
+import json
 from html.parser import HTMLParser
 from pathlib import Path
 
@@ -14,6 +15,7 @@ import pytest
 import torch
 
 from ghost_pipe.datasets.synthetic import write_scene
+from ghost_pipe.io.run_folder import METRICS_JSON
 from ghost_pipe.jobs.queue import run_job
 from ghost_pipe.jobs.spec import load_job
 from ghost_pipe.report import FIGURE_NAMES, INDEX, REPORT_DIR
@@ -106,9 +108,65 @@ def test_index_references_only_files_that_exist(which, request):
     assert all(f'id="{a}"' in text for a in anchors)
 
 
+class _Tables(HTMLParser):
+    """A page's tables, each under the <h3> before it: {heading: {row header: cell text}}."""
+
+    def __init__(self) -> None:
+        super().__init__()
+        self.tables: dict[str, dict[str, str]] = {}
+        self._open: str | None = None
+        self._text = ""
+        self._heading = self._row = ""
+
+    def handle_starttag(self, tag, attrs):
+        if tag in ("h3", "th", "td"):
+            self._open, self._text = tag, ""
+
+    def handle_data(self, data):
+        if self._open:
+            self._text += data
+
+    def handle_endtag(self, tag):
+        if tag != self._open:
+            return
+        text, self._open = self._text.strip(), None
+        if tag == "h3":
+            self._heading = text
+            self.tables[text] = {}
+        elif tag == "th":
+            self._row = text
+        else:
+            self.tables[self._heading][self._row] = text
+
+
+def _metrics_section(page: str) -> dict[str, dict[str, str]]:
+    """The tables of the page's Metrics section alone (what lies between its heading and Parameters')."""
+    assert page.count('<h2 id="metrics">') == 1 and page.count('<h2 id="parameters">') == 1
+    section = page.split('<h2 id="metrics">')[1].split('<h2 id="parameters">')[0]
+    parser = _Tables()
+    parser.feed(section)
+    return parser.tables
+
+
+def test_metrics_section_shows_metrics_json(ghost_run):
+    """Every reconstruction and depth figure of metrics.json is in its table of the Metrics section, with its
+    value (read back as a number: the page rounds to 6 significant digits and groups thousands)."""
+    metrics = json.loads((ghost_run / METRICS_JSON).read_text())
+    tables = _metrics_section((ghost_run / REPORT_DIR / INDEX).read_text(encoding="utf-8"))
+    assert "acc" in metrics["reconstruction"] and "abs_rel" in metrics["depth"]
+    for group in ("reconstruction", "depth"):
+        shown = tables[group]
+        assert set(shown) == set(metrics[group]), group
+        for key, value in metrics[group].items():
+            if isinstance(value, (int, float)) and not isinstance(value, bool):
+                assert float(shown[key].replace(",", "")) == pytest.approx(value, rel=1e-5, abs=1e-12), (group, key)
+            else:
+                assert shown[key] == str(value), (group, key)
+
+
 def test_page_content_follows_the_run(ghost_run, plain_run):
     ghost = (ghost_run / REPORT_DIR / INDEX).read_text(encoding="utf-8")
-    assert "acc" in ghost and "abs_rel" in ghost and "GT (black, dashed) Sim(3)-aligned" in ghost
+    assert "GT (black, dashed) Sim(3)-aligned" in ghost
     assert "Signals as the ghost policy stored" in ghost and f"{BUDGET:,}" in ghost
     assert "fixed random weights" in ghost
     plain = (plain_run / REPORT_DIR / INDEX).read_text(encoding="utf-8")
