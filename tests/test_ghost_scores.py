@@ -50,8 +50,15 @@ def test_pooled_confidence():
     c[:14] = 2.0                        # c01 = 1 - 1/2 = 0.5 on the top patch
     c[14:, :7] = 5.0                    # bottom patch: half 0.8, half 0 -> 0.4
     torch.testing.assert_close(pooled_confidence(c, 2, 1), torch.tensor([0.5, 0.4]))
-    x = torch.tensor([0.3])
-    torch.testing.assert_close(1 - 1 / (1 + torch.exp(x)), torch.sigmoid(x))   # c01 is sigmoid of the logit
+
+
+def test_pooled_confidence_is_the_patch_mean_of_the_logits_sigmoid():
+    """GHOST's c01 is sigmoid(x) of the head's confidence logit x, the head having made c = 1 + exp(x): over
+    logits from certainly-wrong to certainly-right, each patch's value is the mean of sig(x) computed here."""
+    x = torch.linspace(-8.0, 8.0, 28 * 14).reshape(28, 14)     # two 14 x 14 patches, one above the other
+    c = 1 + torch.exp(x)                                        # the DPT head's confidence activation
+    expected = [sum(sig(float(v)) for v in x[rows].flatten()) / (14 * 14) for rows in (slice(0, 14), slice(14, 28))]
+    torch.testing.assert_close(pooled_confidence(c, 2, 1), torch.tensor(expected), rtol=1e-5, atol=1e-6)
 
 
 def test_ghost_score_formula_by_hand():
