@@ -109,9 +109,15 @@ def test_the_browser_shows_the_cloud_and_one_frustum_per_frame(run_dir, tmp_path
     assert drawn.mean() > 0.02, f"only {drawn.mean():.2%} of the 3D view differs from the background"
 
 
-def test_view_errors_are_one_line(tmp_path, run_dir):
+def test_view_of_an_unknown_job_is_a_usage_error(tmp_path):
+    """A job the root does not hold: exit code 2 and one line naming the job and where it was looked for."""
     result = cli("view", "nosuchjob", "--root", str(tmp_path))
-    assert result.exit_code != 0 and "Traceback" not in result.output
+    assert result.exit_code == 2, result.output
+    assert result.output.splitlines() == [
+        f"Error: no job 'nosuchjob' under {tmp_path} (no {tmp_path / 'nosuchjob' / 'job.toml'})"]
+
+
+def test_view_errors_are_one_line(tmp_path, run_dir):
     port = free_port()
     with socket.socket() as busy:
         busy.bind(("127.0.0.1", port))
