@@ -7,14 +7,12 @@ import pytest
 
 from ghost_pipe.datasets.synthetic import SyntheticScene
 from ghost_pipe.stages.metrics import (
-    aggregate_depth_metrics,
     align_long3d,
     align_reconstruction,
     central_crop,
     chamfer_long3d,
     depth_metrics,
     gt_point_maps,
-    mean_over_sequences,
     reconstruction_metrics,
 )
 
@@ -96,11 +94,6 @@ def test_bad_inputs_are_refused():
         reconstruction_metrics(np.zeros((4, 2)), np.zeros((4, 3)))
     with pytest.raises(ValueError, match="empty"):
         reconstruction_metrics(np.zeros((0, 3)), np.zeros((4, 3)))
-
-
-def test_table_value_is_the_unweighted_mean_over_sequences():
-    table = mean_over_sequences([{"acc": 0.1, "nc": 0.5}, {"acc": 0.3, "nc": 0.9}])
-    assert table == pytest.approx({"acc": 0.2, "nc": 0.7})
 
 
 # ---------------------------------------------------------------- section 1: Long3D Chamfer
@@ -216,14 +209,6 @@ def test_depth_metrics_resize_predictions_and_can_skip_alignment():
     assert metrics["abs_rel"] == pytest.approx(0.1, abs=1e-6)
     assert metrics["delta_1_25"] == 1.0 and metrics["valid_pixels"] == 80
     assert depth_metrics(pred, gt)["abs_rel"] == pytest.approx(0.0, abs=1e-6)
-
-
-def test_depth_metrics_aggregate_by_valid_pixels():
-    total = aggregate_depth_metrics([
-        {"abs_rel": 0.1, "delta_1_25": 1.0, "valid_pixels": 300},
-        {"abs_rel": 0.5, "delta_1_25": 0.0, "valid_pixels": 100},
-    ])
-    assert total == pytest.approx({"abs_rel": 0.2, "delta_1_25": 0.75, "valid_pixels": 400})
 
 
 def test_icp_matches_open3ds_registration_icp():

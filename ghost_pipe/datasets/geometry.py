@@ -41,13 +41,6 @@ def depth_to_camera_points(depth: np.ndarray, intrinsic: np.ndarray) -> np.ndarr
     return np.stack(np.broadcast_arrays(x, y, z), axis=-1)
 
 
-def depth_to_world_points(depth: np.ndarray, intrinsic: np.ndarray, cam_from_world: np.ndarray) -> np.ndarray:
-    """World points (N x 3) of the valid pixels (depth > 0 and finite) of one frame."""
-    valid = np.isfinite(depth) & (depth > 0)
-    camera_points = depth_to_camera_points(np.where(valid, depth, 0.0), intrinsic)[valid]
-    return transform_points(invert_pose(cam_from_world), camera_points)
-
-
 def quaternion_to_rotation(qx: float, qy: float, qz: float, qw: float) -> np.ndarray:
     """Rotation matrix of a Hamilton unit quaternion (TUM order x, y, z, w); normalises first."""
     q = np.array([qw, qx, qy, qz], dtype=np.float64)

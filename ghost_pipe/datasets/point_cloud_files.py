@@ -103,15 +103,6 @@ def ply_records(
     return body.tobytes()
 
 
-def write_ply(
-    path: Path, points: np.ndarray, normals: np.ndarray | None = None, colors: np.ndarray | None = None
-) -> None:
-    """Write a point cloud as binary little-endian PLY (float32 positions and normals, uint8 colours)."""
-    with path.open("wb") as handle:
-        record = write_ply_header(handle, len(points), normals=normals is not None, colors=colors is not None)
-        handle.write(ply_records(record, points, normals, colors))
-
-
 def read_ply(path: Path) -> dict[str, np.ndarray]:
     """The vertex element of a PLY file: 'points' (N x 3 float64), and 'normals' / 'colors' if present."""
     if not path.is_file():

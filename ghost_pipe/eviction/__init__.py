@@ -11,8 +11,6 @@ from ghost_pipe.eviction.policy import EvictionPolicy
 from ghost_pipe.eviction.recent import RecentCache
 from ghost_pipe.eviction.registry import REGISTRY, make_policy, policy_names
 
-POLICIES = policy_names()     # the registry's names, in its order
-
 
 def new_state(model, policy: str = "full", budget: int | None = None, allocation=None,
               camera_cache: str | int = "full", image_size: tuple[int, int] | None = None, **params):
@@ -29,5 +27,5 @@ def new_state(model, policy: str = "full", budget: int | None = None, allocation
     return state
 
 
-__all__ = ["BudgetError", "EvictionPolicy", "FullCache", "GhostCache", "GhostWeights", "KeySimCache", "POLICIES",
+__all__ = ["BudgetError", "EvictionPolicy", "FullCache", "GhostCache", "GhostWeights", "KeySimCache",
            "REGISTRY", "RecentCache", "bound_camera_cache", "layer_budgets", "make_policy", "new_state", "policy_names"]

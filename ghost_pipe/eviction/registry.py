@@ -28,10 +28,6 @@ class PolicyEntry:
     build: Builder | None          # None: the full cache (no budget, no parameters)
     summary: str                   # one line: the rule (the README table's)
 
-    @property
-    def needs_budget(self) -> bool:
-        return self.build is not None
-
 
 def _no_params(name: str, params: dict) -> None:
     if params:

@@ -9,16 +9,15 @@ from ghost_pipe.stages.metrics.alignment import (
 )
 from ghost_pipe.stages.metrics.pose import relative_rotation_errors, rotation_angle_deg
 from ghost_pipe.stages.metrics.trajectory import align_trajectory, trajectory_errors
-from ghost_pipe.stages.metrics.depth import aggregate_depth_metrics, depth_metrics, l1_scale
+from ghost_pipe.stages.metrics.depth import depth_metrics, l1_scale
 from ghost_pipe.stages.metrics.reconstruction import (
     chamfer_long3d,
     estimate_normals,
-    mean_over_sequences,
     reconstruction_metrics,
 )
 
 __all__ = [
-    "AlignedClouds", "aggregate_depth_metrics", "align_long3d", "align_reconstruction", "central_crop",
-    "chamfer_long3d", "depth_metrics", "relative_rotation_errors", "rotation_angle_deg", "estimate_normals", "gt_point_maps", "l1_scale", "mean_over_sequences",
+    "AlignedClouds", "align_long3d", "align_reconstruction", "central_crop",
+    "chamfer_long3d", "depth_metrics", "relative_rotation_errors", "rotation_angle_deg", "estimate_normals", "gt_point_maps", "l1_scale",
     "reconstruction_metrics", "align_trajectory", "trajectory_errors",
 ]

@@ -3,7 +3,7 @@
 Per sequence: predictions are resized to the GT size (bicubic); valid pixels are 0 < d_gt < 70 m; ONE
 scale for the whole sequence (all frames pooled) is fitted by an L1 criterion with 10 Weiszfeld
 (IRLS) steps from s0 = mean(gt) / mean(pred); no shift, no per-frame alignment, no clipping.
-Sequences are combined by a mean weighted by their valid-pixel counts.
+Sequences are combined by a mean weighted by their valid-pixel counts (the bench's mean rows).
 """
 
 from __future__ import annotations
@@ -68,14 +68,3 @@ def l1_scale(pred: np.ndarray, gt: np.ndarray) -> float:
         weights = 1.0 / (np.abs(scale * pred - gt) + IRLS_EPSILON)
         scale = np.sum(weights * pred * gt) / np.sum(weights * pred * pred)
     return float(max(scale, MIN_SCALE))
-
-
-def aggregate_depth_metrics(per_sequence: Sequence[dict[str, float]]) -> dict[str, float]:
-    """Mean of abs_rel and delta_1_25 over sequences, weighted by each one's valid-pixel count."""
-    weights = np.array([metrics["valid_pixels"] for metrics in per_sequence], dtype=np.float64)
-    if not weights.sum() > 0:
-        raise ValueError("no valid pixels in any sequence")
-    return {
-        key: float(np.sum(weights * [metrics[key] for metrics in per_sequence]) / weights.sum())
-        for key in ("abs_rel", "delta_1_25")
-    } | {"valid_pixels": int(weights.sum())}

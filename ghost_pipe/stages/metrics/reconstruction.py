@@ -11,8 +11,6 @@ sub-sample and a 5 cm voxel grid.
 
 from __future__ import annotations
 
-from collections.abc import Sequence
-
 import numpy as np
 import open3d as o3d
 from scipy.spatial import cKDTree
@@ -94,14 +92,6 @@ def chamfer_long3d(
     to_gt = np.clip(np.asarray(pred_cloud.compute_point_cloud_distance(gt_cloud)), 0.0, max_distance)
     to_pred = np.clip(np.asarray(gt_cloud.compute_point_cloud_distance(pred_cloud)), 0.0, max_distance)
     return float(np.mean(to_gt) + np.mean(to_pred))
-
-
-def mean_over_sequences(per_sequence: Sequence[dict[str, float]]) -> dict[str, float]:
-    """Table value: the unweighted mean of each per-sequence number (section 1, aggregation)."""
-    if not per_sequence:
-        raise ValueError("no sequences to average")
-    keys = per_sequence[0].keys()
-    return {key: float(np.mean([metrics[key] for metrics in per_sequence])) for key in keys}
 
 
 def _as_points(points: np.ndarray, name: str) -> np.ndarray:
