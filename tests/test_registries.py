@@ -1,4 +1,5 @@
-"""The policy and stage registries are the only lists: the job spec, the README and make_policy follow them."""
+"""The policy, stage and export-format registries are the only lists: the job spec, the README, the CLI and
+make_policy follow them."""
 
 from __future__ import annotations
 
@@ -11,6 +12,7 @@ from ghost_pipe.eviction import EvictionPolicy, FullCache, make_policy
 from ghost_pipe.eviction.budgets import BudgetError
 from ghost_pipe.eviction.registry import REGISTRY
 from ghost_pipe.jobs.spec import JobSpecError, defaults, parse
+from ghost_pipe.stages.export_formats import EXPORT_FORMATS, FORMAT_NAMES, formats_help
 from ghost_pipe.stages.registry import SECTIONS, STAGE_NAMES, STAGES
 
 README = Path(__file__).resolve().parents[1] / "README.md"
@@ -72,3 +74,21 @@ def test_recent_takes_the_cosine_temperature_as_ghost_does():
     recent = make_policy("recent", 40_000, 24, "cosine", tau=0.3)
     ghost = make_policy("ghost", 40_000, 24, "cosine", tau=0.3)
     assert recent.budgets == ghost.budgets != make_policy("recent", 40_000, 24, "cosine").budgets
+
+
+def test_readme_export_formats_are_the_registry():
+    m = re.search(r"ghost-pipe export JOB --format ([a-z|]+)", README.read_text())
+    assert m and tuple(m.group(1).split("|")) == FORMAT_NAMES
+
+
+def test_cli_export_choices_and_help_are_the_registry():
+    from ghost_pipe.cli import main
+    option = next(p for p in main.commands["export"].params if p.name == "fmt")
+    assert tuple(option.type.choices) == FORMAT_NAMES and option.help == formats_help()
+    assert all(f"{name}: {fmt.description}" in option.help for name, fmt in EXPORT_FORMATS.items())
+
+
+def test_export_inputs_name_the_stage_that_writes_them():
+    for fmt in EXPORT_FORMATS.values():
+        for needed in fmt.needs:
+            assert needed.path in STAGES[needed.stage].outputs, (fmt.name, needed)
