@@ -16,6 +16,7 @@ from __future__ import annotations
 import shutil
 from dataclasses import dataclass
 from pathlib import Path
+from typing import TYPE_CHECKING
 
 import numpy as np
 
@@ -26,6 +27,9 @@ from ghost_pipe.io.ply import write_point_cloud
 from ghost_pipe.io.run_folder import FUSED_PLY, MESH_PLY
 from ghost_pipe.stages.context import StageError
 
+if TYPE_CHECKING:
+    import pyarrow as pa
+
 
 @dataclass(frozen=True)
 class ExportSource:
@@ -33,7 +37,7 @@ class ExportSource:
     the model's resolution and at the source frames' (the same pose), and the formats' size limits."""
 
     run_dir: Path
-    table: object                    # the stream table's rows of these frames (pyarrow.Table)
+    table: pa.Table                  # the stream table's rows of these frames
     frame_indices: list[int]
     images: list[str]                # each frame's image, relative to the run folder
     refined: bool                    # the cameras are the refine stage's, not the table's columns
