@@ -705,18 +705,20 @@ def cancel_cmd(job: str, root: str | None) -> None:
               help="glb: the mesh decimated to at most this many triangles.")
 @click.option("--out", "out_dir", type=click.Path(file_okay=False, path_type=str), default=None,
               help="Output folder [default: <run>/export/<format>].")
-@click.option("--strict", is_flag=True, help="Refuse the export if any frame's camera is unusable, instead of "
-                                             "leaving those frames out.")
+@click.option("--skip-bad-frames", is_flag=True,
+              help="Leave out the frames whose camera is unusable (listed in skipped_frames.txt) instead of "
+                   "refusing the export.")
 @_root_option
 @_job_errors
 def export_cmd(job: str, fmt: str, max_points: int, max_faces: int, out_dir: str | None, root: str | None,
-               strict: bool) -> None:
-    """Export a finished JOB for other tools. Frames whose camera is unusable (non-finite, or a field of
-    view no lens has) are left out and listed in skipped_frames.txt; --strict refuses instead."""
+               skip_bad_frames: bool) -> None:
+    """Export a finished JOB (a job name under the root, or a run folder) for other tools, into
+    <run>/export/<format>/ or --out. Frames whose camera is unusable (non-finite, or a field of
+    view no lens has) refuse the export, each named with its reason; --skip-bad-frames leaves them out."""
     from ghost_pipe.jobs.queue import run_dir_of
     from ghost_pipe.stages.export import SKIPPED_FILE, describe_frames, run_export
     out, skipped, written = run_export(run_dir_of(_root(root), job), fmt, out_dir, max_points=max_points,
-                                       max_faces=max_faces, strict=strict)
+                                       max_faces=max_faces, skip_bad_frames=skip_bad_frames)
     click.echo(f"exported {job} as {fmt} to {out}")
     if skipped:
         first = min(skipped)

@@ -183,7 +183,13 @@ def test_exports_leave_out_frames_with_unusable_cameras_and_refuse_missing_input
         table = table.set_column(i, field, pa.array(values, type=field.type))
     pq.write_table(table.replace_schema_metadata(meta), part)
 
-    result = cli("export", bad.name, "--format", "colmap", "--root", str(copy_root))
+    # Refused by default, each frame named with its reason; nothing written.
+    refused = cli("export", bad.name, "--format", "colmap", "--root", str(copy_root))
+    assert refused.exit_code == 1 and "3 of 12 frames have an unusable camera (3: non-finite fx; 5: horizontal " \
+        "field of view 0.0" in refused.output and "7: non-finite pose)" in refused.output, refused.output
+    assert "--skip-bad-frames exports the other 9" in refused.output
+    assert not (bad / "export" / "colmap").exists()
+    result = cli("export", bad.name, "--format", "colmap", "--skip-bad-frames", "--root", str(copy_root))
     assert result.exit_code == 0, result.output
     assert "3 of 12 frames left out" in result.output and "3, 5, 7" in result.output
     out = bad / "export" / "colmap"
@@ -196,12 +202,9 @@ def test_exports_leave_out_frames_with_unusable_cameras_and_refuse_missing_input
     assert reasons["3"] == "non-finite fx" and reasons["7"] == "non-finite pose"
     assert reasons["5"].startswith("horizontal field of view 0.0")
     # TUM carries poses only: the absurd focal lengths do not matter there, the lost pose does.
-    assert cli("export", bad.name, "--format", "tum", "--root", str(copy_root)).exit_code == 0
+    assert cli("export", bad.name, "--format", "tum", "--skip-bad-frames", "--root", str(copy_root)).exit_code == 0
     lines = (bad / "export" / "tum" / "trajectory.txt").read_text().splitlines()
     assert len(lines) == 1 + FRAMES - 1
-    strict = cli("export", bad.name, "--format", "nerfstudio", "--strict", "--root", str(copy_root))
-    assert strict.exit_code == 1 and "3 of 12 frames have an unusable camera (3, 5, 7" in strict.output
-    assert not (bad / "export" / "nerfstudio" / "transforms.json").exists()
     (bad / "mesh.ply").unlink()
     result = cli("export", bad.name, "--format", "glb", "--root", str(copy_root))
     assert result.exit_code == 1 and "run the mesh stage" in result.output

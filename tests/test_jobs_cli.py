@@ -158,21 +158,21 @@ def test_worker_runs_the_queue_and_survives_a_failing_job(tmp_path):
     table = cli("status", "--root", str(root)).output
     assert "good" in table and "failed" in table and "4/4" in table
 
-    # Export the finished job. The tiny model's random weights predict a non-finite camera for frame 0:
-    # formats that carry intrinsics leave it out, saying so; --strict refuses (tests/test_export_readers.py
-    # leaves out frames of exact cameras and reads the rest back).
+    # Export the finished job. The tiny model's random weights predict a non-finite camera for frame 0: the
+    # formats that carry intrinsics refuse, naming it and why; --skip-bad-frames leaves it out, saying so
+    # (tests/test_export_readers.py leaves out frames of exact cameras and reads the rest back).
     run_dir = root / "good"
     events = [json.loads(line) for line in (run_dir / "events.jsonl").read_text().splitlines()]
     warned = [e for e in events if e["event"] == "nonfinite_cameras"]
     assert len(warned) == 1 and warned[0]["frames"] >= 1 and warned[0]["first_frames"][0] == 0
     for fmt in ("colmap", "nerfstudio"):
-        done = cli("export", "good", "--format", fmt, "--root", str(root))
+        refused = cli("export", "good", "--format", fmt, "--root", str(root))
+        assert refused.exit_code == 1 and "have an unusable camera (0: non-finite" in refused.output
+        assert not (run_dir / "export" / fmt).exists()
+        done = cli("export", "good", "--format", fmt, "--skip-bad-frames", "--root", str(root))
         assert done.exit_code == 0, done.output
         assert f"{warned[0]['frames']} of 4 frames left out" in done.output and "(frame 0: non-finite" in done.output
         assert (run_dir / "export" / fmt / "skipped_frames.txt").read_text().splitlines()[1].startswith("0 ")
-        refused = cli("export", "good", "--format", fmt, "--strict", "--out", str(tmp_path / fmt), "--root", str(root))
-        assert refused.exit_code == 1 and "have an unusable camera (0" in refused.output
-        assert not (tmp_path / fmt / "transforms.json").exists()
     tum = cli("export", "good", "--format", "tum", "--root", str(root))
     assert tum.exit_code == 0 and len((run_dir / "export/tum/trajectory.txt").read_text().splitlines()) == 5
     assert cli("export", "good", "--format", "ply", "--root", str(root)).exit_code == 0

@@ -5,10 +5,10 @@ what they share: the run's frames and cameras read once, and the frames no tool 
 
 A frame whose camera no tool can use (a non-finite pose; for the formats that carry intrinsics, a non-finite
 focal length or principal point, or a field of view outside MIN_FOV_DEG..MAX_FOV_DEG: the model's
-prediction collapsing) is left out of every file of the export, named with its reason in
-`skipped_frames.txt` and in the returned summary; `strict` refuses the export instead, and an export with no
-usable frame at all is refused. A format whose input a stage has not produced yet (no fused cloud, no mesh)
-is refused with the stage to run."""
+prediction collapsing) refuses the export, with every such frame and its reason (the value) in the message;
+`skip_bad_frames` leaves those frames out of every file of the export instead, naming them with their
+reasons in `skipped_frames.txt` and in the returned summary. An export with no usable frame at all is refused
+either way. A format whose input a stage has not produced yet (no fused cloud, no mesh) is refused with the stage to run."""
 
 from __future__ import annotations
 
@@ -27,6 +27,7 @@ from ghost_pipe.stages.stream_outputs import image_paths, read_stream_table
 # frame (3.4 deg); the demo model's collapsing predictions reach fx = 1e4-2e5 px at 126 px wide (0.07-0.7 deg).
 MIN_FOV_DEG, MAX_FOV_DEG = 2.0, 175.0
 SKIPPED_FILE = "skipped_frames.txt"
+REFUSAL_LISTS = 20        # frames a refusal names with their reasons; the rest by number only
 
 
 def unusable_frames(frames: list[int], world_from_cam: np.ndarray, K: np.ndarray | None = None,
@@ -79,7 +80,7 @@ def _write_skipped(out: Path, fmt: str, skipped: dict[int, str]) -> None:
 
 def run_export(run_dir: str | Path, fmt: str, out_dir: str | Path | None = None,
                max_points: int = MAX_POINTS, max_faces: int = MAX_FACES,
-               strict: bool = False) -> tuple[Path, dict[int, str], int]:
+               skip_bad_frames: bool = False) -> tuple[Path, dict[int, str], int]:
     """Write `fmt` for the run; returns (its folder, the frames left out with why, the frames written)."""
     run_dir = Path(run_dir)
     export_format = EXPORT_FORMATS.get(fmt)
@@ -91,8 +92,6 @@ def run_export(run_dir: str | Path, fmt: str, out_dir: str | Path | None = None,
         if not (run_dir / needed.path).is_file():
             raise StageError(f"{run_dir}: no {needed.path} to export as {fmt}: run the {needed.stage} stage first "
                              f"(ghost-pipe run JOB_FILE, or resume the job)")
-    out = Path(out_dir) if out_dir else run_dir / EXPORT_DIR / fmt
-    out.mkdir(parents=True, exist_ok=True)
     table = read_stream_table(run_dir)
     frames = image_paths(run_dir)
     idx = table.column("frame_index").to_pylist()
@@ -116,18 +115,23 @@ def run_export(run_dir: str | Path, fmt: str, out_dir: str | Path | None = None,
         intrinsics = export_format.cameras == "intrinsics"
         skipped = unusable_frames(idx, world_from_cam, K if intrinsics else None, sizes if intrinsics else None)
     if skipped:
-        first = min(skipped)
-        what = (f"{len(skipped)} of {len(idx)} frames have an unusable camera ({describe_frames(list(skipped))}; "
-                f"frame {first}: {skipped[first]})")
-        if strict or len(skipped) == len(idx):
-            raise StageError(f"{run_dir}: {what}; refusing to export {fmt}"
-                             + ("" if len(skipped) == len(idx) else " (strict: without it, they are left out)"))
+        listed = "; ".join(f"{frame}: {reason}" for frame, reason in sorted(skipped.items())[:REFUSAL_LISTS])
+        more = len(skipped) - REFUSAL_LISTS
+        what = (f"{len(skipped)} of {len(idx)} frames have an unusable camera ({listed}"
+                + (f"; and {more} more: {describe_frames(sorted(skipped)[REFUSAL_LISTS:])}" if more > 0 else "") + ")")
+        if len(skipped) == len(idx):
+            raise StageError(f"{run_dir}: {what}; no frame left to export as {fmt}")
+        if not skip_bad_frames:
+            raise StageError(f"{run_dir}: {what}; refusing to export {fmt}: --skip-bad-frames exports the other "
+                             f"{len(idx) - len(skipped)} and lists these in {SKIPPED_FILE}")
         keep = np.array([i not in skipped for i in idx])
         table = table.filter(keep)
         idx = [i for i in idx if i not in skipped]
         cam_from_world, world_from_cam, K, K_src = cam_from_world[keep], world_from_cam[keep], K[keep], K_src[keep]
         sizes = [z for z, k in zip(sizes, keep) if k]
         src_sizes = [z for z, k in zip(src_sizes, keep) if k]
+    out = Path(out_dir) if out_dir else run_dir / EXPORT_DIR / fmt
+    out.mkdir(parents=True, exist_ok=True)
     export_format.write(ExportSource(
         run_dir=run_dir, table=table, frame_indices=idx, images=[frames[i] for i in idx], refined=refined,
         cam_from_world=cam_from_world, world_from_cam=world_from_cam, K=K, sizes=sizes, K_src=K_src,
