@@ -413,7 +413,13 @@ def _print_summary(run_dir, summaries: dict) -> None:
     e = summaries.get("evaluate") or {}
     parts = [f"{s.get('frames', '?')} frames"]
     if s.get("model_fps"):
-        parts.append(f"model {s['model_fps']} frames/s")
+        # An oracle run streamed the input's ground truth: no model ran, so its rate is the oracle's.
+        import tomllib
+        try:
+            predictor = tomllib.loads((Path(run_dir) / "job.toml").read_text())["model"]["predictor"]
+        except (OSError, ValueError, KeyError):
+            predictor = "model"
+        parts.append(f"{'oracle' if predictor == 'oracle' else 'model'} {s['model_fps']} frames/s")
     if f.get("points"):
         parts.append(f"fused.ply {f['points']:,} points")
     if m.get("faces"):

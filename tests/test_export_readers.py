@@ -104,6 +104,9 @@ def test_ply_reads_in_plyfile_and_open3d_alike(run):
 def test_tum_trajectory_gives_the_true_camera_centres(run):
     run_dir, scene, root = run
     out = export(run_dir, root, "tum")
+    # The oracle streams the ground truth: metres, said in the stream table and in the trajectory's header.
+    assert pq.read_schema(run_dir / "stream" / "parts" / "part-00000.parquet").metadata[b"scale_units"] == b"metres"
+    assert (out / "trajectory.txt").read_text().splitlines()[0].endswith("(OpenCV axes), metres")
     rows = np.array([[float(v) for v in line.split()] for line in (out / "trajectory.txt").read_text().splitlines()
                      if not line.startswith("#")])
     assert rows.shape == (FRAMES, 8)

@@ -175,6 +175,7 @@ def test_worker_runs_the_queue_and_survives_a_failing_job(tmp_path):
         assert (run_dir / "export" / fmt / "skipped_frames.txt").read_text().splitlines()[1].startswith("0 ")
     tum = cli("export", "good", "--format", "tum", "--root", str(root))
     assert tum.exit_code == 0 and len((run_dir / "export/tum/trajectory.txt").read_text().splitlines()) == 5
+    assert (run_dir / "export/tum/trajectory.txt").read_text().splitlines()[0].endswith("normalised units")
     assert cli("export", "good", "--format", "ply", "--root", str(root)).exit_code == 0
     assert len(o3d.io.read_point_cloud(str(run_dir / "export/ply/cameras.ply")).points) == 4
     _fails(cli("export", "broken", "--format", "ply", "--root", str(root)), 1, "has not finished")

@@ -28,6 +28,7 @@ POSE_CONVENTION = ("cam_from_world (world -> camera): X_cam = R X_world + t; qua
 INTRINSICS_UNITS = ("pixels at model resolution (width_px x height_px); pixel (u, v) = (column, row) has its "
                     "centre at integer coordinates")
 SCALE_UNITS = "normalized"
+ORACLE_SCALE_UNITS = "metres"        # an oracle run (the input's ground truth, before any [oracle] drift)
 
 FRAMES_SCHEMA = pa.schema([
     pa.field("frame_index", pa.int64(), nullable=False),          # 0.. over the decoded (processed) frames

@@ -140,7 +140,8 @@ def export_nerfstudio(source: ExportSource, out: Path) -> None:
 
 
 def export_tum(source: ExportSource, out: Path) -> None:
-    write_tum(out / "trajectory.txt", _timestamps(source.table), source.world_from_cam)
+    units = (source.table.schema.metadata or {}).get(b"scale_units", b"").decode()
+    write_tum(out / "trajectory.txt", _timestamps(source.table), source.world_from_cam, units)
 
 
 def export_glb(source: ExportSource, out: Path) -> None:
@@ -154,15 +155,16 @@ def _timestamps(table) -> np.ndarray:
     return np.asarray([s if s is not None else float(i) for s, i in zip(stamps, idx)], dtype=np.float64)
 
 
-def write_tum(path: Path, timestamps: np.ndarray, world_from_cam: np.ndarray) -> None:
-    """TUM RGB-D trajectory format: `timestamp tx ty tz qx qy qz qw`, the camera's pose in the world."""
+def write_tum(path: Path, timestamps: np.ndarray, world_from_cam: np.ndarray, units: str = "normalised") -> None:
+    """TUM RGB-D trajectory format: `timestamp tx ty tz qx qy qz qw`, the camera's pose in the world, in
+    `units` (the stream table's scale_units: the model's normalised units, or metres for the oracle)."""
     import torch
 
     from ghost_pipe.io.atomic import write_text_atomic
     from ghost_pipe.model.pose_encoding import rotation_to_quat
     quats = rotation_to_quat(torch.from_numpy(world_from_cam[:, :3, :3].copy())).numpy()   # x, y, z, w
     lines = ["# ghost-pipe trajectory (TUM format): timestamp tx ty tz qx qy qz qw; camera-to-world, "
-             "world = first frame's camera (OpenCV axes), normalised units"]
+             f"world = first frame's camera (OpenCV axes), {'metres' if units == 'metres' else 'normalised units'}"]
     for t, pose, q in zip(timestamps, world_from_cam, quats):
         lines.append(" ".join(repr(float(v)) for v in (t, *pose[:3, 3], *q)))
     write_text_atomic(path, "\n".join(lines) + "\n", durable=False)

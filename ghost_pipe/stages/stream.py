@@ -50,7 +50,7 @@ from ghost_pipe.model.device import resolve_device
 from ghost_pipe.io import step_times
 from ghost_pipe.io.npy_rows import NpyRowWriter
 from ghost_pipe.io.process_memory import resident_bytes
-from ghost_pipe.io.parquet_schemas import (RETENTION_SCHEMA, SIGNALS_SCHEMA, STREAM_SCHEMA, make_table,
+from ghost_pipe.io.parquet_schemas import (ORACLE_SCALE_UNITS, RETENTION_SCHEMA, SIGNALS_SCHEMA, STREAM_SCHEMA, make_table,
                                            write_table_atomic)
 from ghost_pipe.io.snapshot import latest_valid_snapshot, prune_snapshots, write_snapshot
 from ghost_pipe.model.pose_encoding import rotation_to_quat
@@ -570,6 +570,8 @@ class _StreamRun:
                 "allocation": p.allocation or "default", "camera_frames": p.camera_frames,
                 "device": device, "array_dtype": p.array_dtype, "cpu_threads": torch.get_num_threads(),
                 "compute_dtype": self.model.compute_dtype,
+                # The oracle streams the input's ground truth: its geometry is in metres, not the model's units.
+                **({"predictor": "oracle", "scale_units": ORACLE_SCALE_UNITS} if m.predictor == "oracle" else {}),
                 **table_meta}
         done = start_chunk * p.chunk_size
         carried = self.partial.count if self.partial else 0     # frames an earlier session did in this chunk
