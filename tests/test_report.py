@@ -109,7 +109,7 @@ def test_index_references_only_files_that_exist(which, request):
 
 
 class _Tables(HTMLParser):
-    """A page's tables, each under the <h3> before it: {heading: {row header: cell text}}."""
+    """A page's tables, each under the <h3> before it: {heading: {row header: its first cell's text}}."""
 
     def __init__(self) -> None:
         super().__init__()
@@ -135,8 +135,8 @@ class _Tables(HTMLParser):
             self.tables[text] = {}
         elif tag == "th":
             self._row = text
-        else:
-            self.tables[self._heading][self._row] = text
+        else:               # a row's first cell is its value (the metrics' unit, direction and meaning follow)
+            self.tables[self._heading].setdefault(self._row, text)
 
 
 def _metrics_section(page: str) -> dict[str, dict[str, str]]:
@@ -162,6 +162,13 @@ def test_metrics_section_shows_metrics_json(ghost_run):
                 assert float(shown[key].replace(",", "")) == pytest.approx(value, rel=1e-5, abs=1e-12), (group, key)
             else:
                 assert shown[key] == str(value), (group, key)
+    # Each figure with its unit and which direction is better (stages/metrics/catalog.py).
+    section = (ghost_run / REPORT_DIR / INDEX).read_text(encoding="utf-8").split('<h2 id="metrics">')[1]
+    assert "<th>acc</th>" in section
+    row = section.split("<th>acc</th>")[1].split("</tr>")[0]
+    assert "<td>m</td><td>lower</td><td>Accuracy: mean distance from each predicted point" in row
+    row = section.split("<th>nc</th>")[1].split("</tr>")[0]
+    assert "<td></td><td>higher</td><td>Normal consistency" in row
 
 
 def test_page_content_follows_the_run(ghost_run, plain_run):

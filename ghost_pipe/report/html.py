@@ -11,6 +11,7 @@ from typing import Any
 
 from ghost_pipe.model.builtin import describe_weights
 from ghost_pipe.report.data import RunData
+from ghost_pipe.stages.metrics.catalog import describe as describe_metric
 
 CSS = """
 body { font: 14px/1.45 system-ui, -apple-system, "Segoe UI", sans-serif; margin: 0 auto; max-width: 1100px;
@@ -107,15 +108,27 @@ def _metrics(run: RunData) -> str:
         parts.append('<p class="warn">Fixed random weights: these numbers exercise the machinery; they are not a '
                      'reconstruction quality.</p>')
     scalars = [(k, v) for k, v in m.items() if not isinstance(v, dict)]
-    for key in ("reconstruction", "depth"):
-        if isinstance(m.get(key), dict):
-            parts.append(f"<h3>{escape(key)}</h3>" + _table(list(m[key].items())))
-    for key, value in m.items():
-        if isinstance(value, dict) and key not in ("reconstruction", "depth"):
-            parts.append(f"<h3>{escape(key)}</h3>" + _table(list(value.items())))
+    groups = [k for k in ("reconstruction", "depth") if isinstance(m.get(k), dict)]
+    groups += [k for k, v in m.items() if isinstance(v, dict) and k not in ("reconstruction", "depth")]
+    for key in groups:
+        parts.append(f"<h3>{escape(key)}</h3>" + _metric_table(key, m[key]))
     if scalars:
         parts.append("<h3>run</h3>" + _table(scalars))
     return "\n".join(parts)
+
+
+def _metric_table(group: str, values: dict[str, Any]) -> str:
+    """One metrics.json group as rows of key, value, unit, which direction is better and what it means
+    (stages/metrics/catalog.py; a key it does not describe shows its value alone)."""
+    out = ["<table>", "<tr><th>metric</th><th>value</th><th>unit</th><th>better</th><th>meaning</th></tr>"]
+    for key, value in values.items():
+        info = describe_metric(group, key)
+        cls = ' class="num"' if isinstance(value, (int, float)) and not isinstance(value, bool) else ""
+        unit, better, meaning = (info.unit, info.better, f"{info.name}: {info.meaning}") if info else ("", "", "")
+        out.append(f"<tr><th>{escape(str(key))}</th><td{cls}>{_fmt(value)}</td><td>{escape(unit)}</td>"
+                   f"<td>{escape(better)}</td><td>{escape(meaning)}</td></tr>")
+    out.append("</table>")
+    return "\n".join(out)
 
 
 def _parameters(run: RunData) -> str:
