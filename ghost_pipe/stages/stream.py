@@ -603,7 +603,7 @@ class _StreamRun:
         if bad:
             # Said where it first appears; fuse drops such points, and exports that carry cameras refuse them.
             ctx.warn(f"{len(bad)} of {n} frames have a non-finite predicted camera (first: frame {bad[0]}); "
-                     "exports with cameras will refuse this run (wrong checkpoint, or untrained weights?)")
+                     "exports with cameras refuse them unless --skip-bad-frames (wrong checkpoint, or untrained weights?)")
             ctx.emit("nonfinite_cameras", frames=len(bad), first_frames=bad[:10])
         return {"frames": n, "chunks": self.n_chunks, "resumed_from_chunk": start_chunk if start_chunk else None,
                 "nonfinite_camera_frames": len(bad),
