@@ -131,6 +131,7 @@ def test_preempted_mid_stream_requeues_and_matches_the_local_backend(cluster, sc
     assert f"Slurm job {job_id}" in result.output and "_0_log.err" in result.output
 
 
+@pytest.mark.slow     # a Slurm job killed and resubmitted to done (about 33 s); CI runs it with the slow ones
 def test_a_vanished_allocation_shows_as_interrupted_and_resume_submits_it_again(cluster, scene, tmp_path):
     root = tmp_path / "slurm"
     # 40 frames: the kill lands once the stream has started; where in the job it lands does not matter.

@@ -65,6 +65,7 @@ def viser_messages(payload: bytes) -> list[dict]:
     return msgspec.msgpack.decode(data)["messages"]
 
 
+@pytest.mark.slow     # a headless Chromium on the served scene (about 20 s); CI runs it with the slow ones
 def test_the_browser_shows_the_cloud_and_one_frustum_per_frame(run_dir, tmp_path):
     scene = build_scene(run_dir, port=free_port(), max_points=50_000)
     received: list[dict] = []
