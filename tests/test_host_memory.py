@@ -59,10 +59,12 @@ def test_kept_memory_reuses_freed_blocks_and_changes_no_output():
     default, kept = probe("0"), probe("1")
     assert default["kept"] is False and kept["kept"] is True
     assert kept["outputs"] == default["outputs"]                     # the same bytes computed
-    pages = 10 * (1 << 26) // 4096                                   # ten 64 MiB blocks in 4 KiB pages
-    assert kept["block_faults"] <= pages // 100                      # reused from the heap
-    # Mapped afresh each time: a fault per page.
-    assert default["block_faults"] >= 10 * max(kept["block_faults"], 10)
+    block = (1 << 26) // 4096                                        # one 64 MiB block in 4 KiB pages
+    # Kept: every block after the first comes back from the heap. The first needs fresh pages unless the
+    # steps left a free run of 64 MiB there, which depends on how their blocks fell (0 to 10.6 k faults seen).
+    assert kept["block_faults"] <= block + block // 10
+    # Default: above glibc's 32 MiB ceiling each block is mapped afresh, a fault per page every time.
+    assert default["block_faults"] >= 9 * block
     # Three tiny-model steps at 518x392 after the first. How many faults the default makes here depends on the
     # machine (which blocks the convolutions' kernels allocate, and whether they exceed glibc's adaptive
     # 32 MiB ceiling): 96.5 k against 4.5 k kept on an AVX2-only AMD EPYC, but 7.9 k against 6.5 k on CI's
