@@ -15,7 +15,6 @@ from __future__ import annotations
 import argparse
 import json
 import os
-import platform
 import statistics
 import subprocess
 import sys
@@ -24,6 +23,10 @@ import time
 from pathlib import Path
 
 REPO = Path(__file__).resolve().parents[2]
+sys.path.insert(0, str(REPO))
+
+from ghost_pipe.io.step_times import cpu_model  # noqa: E402
+
 JOB = """[job]
 name = "b"
 [input]
@@ -41,16 +44,6 @@ chunk_size = 2
 [mesh]
 weight_threshold = 1.0
 """
-
-
-def cpu_model() -> str:
-    try:
-        for line in Path("/proc/cpuinfo").read_text().splitlines():
-            if line.startswith("model name"):
-                return line.split(":", 1)[1].strip()
-    except OSError:
-        pass
-    return platform.processor() or "unknown"
 
 
 def one_run(checkout: Path, work: Path) -> tuple[float, float]:
