@@ -352,12 +352,6 @@ def _spec_options(func):
     return _with_options(func, options)
 
 
-def _spec_from(job_file: str, kwargs: dict):
-    """The job file with the decode shortcuts (--start, --end, ...) and then the `--set` overrides applied."""
-    from ghost_pipe.jobs.spec import load_job
-    return load_job(job_file, _overrides(kwargs))
-
-
 def _overrides(kwargs: dict) -> tuple[str, ...]:
     """The decode shortcuts (--start, --end, ...) and --checkpoint as overrides, then the --set ones."""
     import json
