@@ -3,9 +3,9 @@
 A target on the command line is a job file (`*.toml`), or an input: a video, an image folder, a dataset
 sequence, a folder of videos (one job each) or a glob pattern the shell left unexpanded (one job per match).
 An input's job is the defaults, or `--job TEMPLATE.toml`, with `--set` overrides on top, named after the
-input (`jobs/inputs.job_name`), and written resolved to its run folder as every job is. Without a checkpoint
-anywhere (template, `--checkpoint`, `--set model.checkpoint=...`) and without a chosen preset, it runs the
-built-in demo model with its settings (jobs/model_settings.py): a run needs no download, and says so.
+input (`unique_names`), and written resolved to its run folder as every job is. With no checkpoint, preset
+or predictor chosen anywhere (template, `--checkpoint`, `--set model.KEY=...`), it runs the built-in demo
+model with its settings (jobs/model_settings.py): a run needs no download, and says so.
 """
 
 from __future__ import annotations
