@@ -585,13 +585,6 @@ def worker_cmd(root: str | None, watch: bool, poll_s: float, max_jobs: int | Non
     click.echo(f"worker: {counts['done']} done, {counts['failed']} failed, {counts['cancelled']} cancelled")
 
 
-def _duration(seconds) -> str:
-    if seconds is None:
-        return "-"
-    seconds = int(seconds)
-    return f"{seconds // 3600}:{seconds % 3600 // 60:02d}:{seconds % 60:02d}"
-
-
 @main.command("status")
 @click.argument("job", required=False)
 @_root_option
@@ -602,6 +595,7 @@ def status_cmd(job: str | None, root: str | None, as_json: bool) -> None:
     import json
 
     from ghost_pipe.jobs.queue import job_status, list_jobs, run_dir_of
+    from ghost_pipe.jobs.results import hms
     root_path = _root(root)
     rows = [job_status(run_dir_of(root_path, job))] if job else list_jobs(root_path)
     if as_json:
@@ -616,10 +610,10 @@ def status_cmd(job: str | None, root: str | None, as_json: bool) -> None:
         frames = f"{r['frames_done'] or 0}/{r['frames_total']}" if r.get("frames_total") else "-"
         rate = f"{r['rate_fps']:.2f}" if r.get("rate_fps") else "-"
         kv = f"{r['kv_mib']:,.1f}" if r.get("kv_mib") is not None else "-"
-        snapshot = f"{_duration(r['snapshot_age_s'])} ago" if r.get("snapshot_age_s") is not None else "-"
+        snapshot = f"{hms(r['snapshot_age_s'])} ago" if r.get("snapshot_age_s") is not None else "-"
         error = (r.get("error") or "").splitlines()[0][:80] if r.get("error") else ""
         click.echo(f"{r['job']:<24} {r['state']:<12} {r.get('backend') or 'local':<7} {r.get('stage') or '-':<9} "
-                   f"{frames:>13} {rate:>8} {_duration(r.get('eta_s')):>9} {kv:>9} {snapshot:>12} "
+                   f"{frames:>13} {rate:>8} {hms(r.get('eta_s')):>9} {kv:>9} {snapshot:>12} "
                    f"{r.get('retries') or 0:>7}  {error}")
     for r in rows:
         if r.get("slurm_job_id"):

@@ -39,6 +39,14 @@ COLUMNS: tuple[tuple[str, str, str], ...] = (
 NAMES = tuple(name for name, _, _ in COLUMNS)
 
 
+def hms(seconds: float | None) -> str:
+    """Seconds as h:mm:ss ("-" for None): the time columns of `ghost-pipe status` and `results`."""
+    if seconds is None:
+        return "-"
+    seconds = int(seconds)
+    return f"{seconds // 3600}:{seconds % 3600 // 60:02d}:{seconds % 60:02d}"
+
+
 def _json(path: Path) -> dict[str, Any]:
     try:
         return json.loads(path.read_text())
@@ -111,8 +119,7 @@ def to_text(rows: list[dict[str, Any]]) -> str:
         if value is None:
             return "-"
         if name == "wall_s":
-            seconds = int(value)
-            return f"{seconds // 3600}:{seconds % 3600 // 60:02d}:{seconds % 60:02d}"
+            return hms(value)
         if isinstance(value, float):
             return f"{value:,.1f}" if name == "kv_peak_mib" else f"{value:.4g}"
         return str(value)
