@@ -62,13 +62,18 @@ def _fmt(value: Any) -> str:
     return escape(str(value))
 
 
+def _value_cell(value: Any) -> str:
+    """A table cell for a value: numbers right-aligned (class num)."""
+    cls = ' class="num"' if isinstance(value, (int, float)) and not isinstance(value, bool) else ""
+    return f"<td{cls}>{_fmt(value)}</td>"
+
+
 def _table(rows: list[tuple[str, Any]], header: tuple[str, str] | None = None) -> str:
     out = ["<table>"]
     if header:
         out.append(f"<tr><th>{escape(header[0])}</th><th>{escape(header[1])}</th></tr>")
     for key, value in rows:
-        cls = ' class="num"' if isinstance(value, (int, float)) and not isinstance(value, bool) else ""
-        out.append(f"<tr><th>{escape(str(key))}</th><td{cls}>{_fmt(value)}</td></tr>")
+        out.append(f"<tr><th>{escape(str(key))}</th>{_value_cell(value)}</tr>")
     out.append("</table>")
     return "\n".join(out)
 
@@ -123,9 +128,8 @@ def _metric_table(group: str, values: dict[str, Any]) -> str:
     out = ["<table>", "<tr><th>metric</th><th>value</th><th>unit</th><th>better</th><th>meaning</th></tr>"]
     for key, value in values.items():
         info = describe_metric(group, key)
-        cls = ' class="num"' if isinstance(value, (int, float)) and not isinstance(value, bool) else ""
         unit, better, meaning = (info.unit, info.better, f"{info.name}: {info.meaning}") if info else ("", "", "")
-        out.append(f"<tr><th>{escape(str(key))}</th><td{cls}>{_fmt(value)}</td><td>{escape(unit)}</td>"
+        out.append(f"<tr><th>{escape(str(key))}</th>{_value_cell(value)}<td>{escape(unit)}</td>"
                    f"<td>{escape(better)}</td><td>{escape(meaning)}</td></tr>")
     out.append("</table>")
     return "\n".join(out)
