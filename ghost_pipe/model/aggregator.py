@@ -85,20 +85,26 @@ class Aggregator(nn.Module):
         rope = RotaryTables(pos, self.head_dim, self.rope_freq, dtype=torch.float32, max_pos=max(gh, gw) + 1)
         return tokens, patch_tokens, rope, pos
 
-    def forward_clip(self, images: torch.Tensor, keep_layers: set[int] | None = None) -> dict[int, torch.Tensor]:
+    def forward_clip(self, images: torch.Tensor, keep_layers: set[int] | None = None,
+                     context_frames: int = 0) -> dict[int, torch.Tensor]:
         """Whole clip at once, differentiable: global attention frame-causal by an explicit mask (VGGT's
-        non-cached forward), equal to streaming the frames one by one. images [S, 3, H, W] -> {layer: [S, P, 2d]}."""
+        non-cached forward), equal to streaming the frames one by one. images [S, 3, H, W] -> {layer: [S, P, 2d]}.
+        context_frames N > 0: each frame's global attention sees frame 0 and the newest N frames only (the
+        `recent` policy's bounded cache, as the model is used on long videos; Block.windowed)."""
         S = images.shape[0]
         tokens, _, rope, pos = self._embed(images, [0] + [1] * (S - 1))
         P, d = tokens.shape[1], tokens.shape[2]
         rope_clip = RotaryTables(pos.repeat(S, 1), self.head_dim, self.rope_freq, dtype=torch.float32)
         frame_of = torch.arange(S, device=images.device).repeat_interleave(P)
-        mask = frame_of[None, :] <= frame_of[:, None]                          # key frame <= query frame
+        mask = None if context_frames else frame_of[None, :] <= frame_of[:, None]   # key frame <= query frame
         outputs: dict[int, torch.Tensor] = {}
         for i in range(self.depth):
             tokens = self.frame_blocks[i](tokens, rope=rope)
             frame_out = tokens
-            tokens = self.global_blocks[i](tokens.reshape(1, S * P, d), rope=rope_clip, attn_mask=mask).reshape(S, P, d)
+            if context_frames:
+                tokens = self.global_blocks[i].windowed(tokens, rope, context_frames)
+            else:
+                tokens = self.global_blocks[i](tokens.reshape(1, S * P, d), rope=rope_clip, attn_mask=mask).reshape(S, P, d)
             if keep_layers is None or i in keep_layers:
                 outputs[i] = torch.cat([frame_out, tokens], dim=-1)
         return outputs

@@ -145,13 +145,16 @@ class StreamVGGT(nn.Module):
             policy.end_frame(state, out)
         return out
 
-    def forward_clip(self, images: torch.Tensor) -> dict[str, torch.Tensor]:
+    def forward_clip(self, images: torch.Tensor, context_frames: int = 0) -> dict[str, torch.Tensor]:
         """Differentiable whole-clip pass for training, numerically the streaming path (the camera head runs
         frame by frame with the same per-iteration cache as `step`). images [S, 3, H, W] in [0, 1] ->
-        depth [S, H, W], depth_conf [S, H, W], points [S, H, W, 3], points_conf [S, H, W], pose_enc [S, 9]."""
+        depth [S, H, W], depth_conf [S, H, W], points [S, H, W, 3], points_conf [S, H, W], pose_enc [S, 9].
+        context_frames N > 0: the stream under the `recent` policy at (N + 1) frames' tokens a layer (frame 0
+        and the newest N frames); 0: the full cache."""
         cfg = self.cfg
         S, _, H, W = images.shape
-        tokens = self.aggregator.forward_clip(images, keep_layers=set(cfg.head_layers) | {cfg.depth - 1})
+        tokens = self.aggregator.forward_clip(images, keep_layers=set(cfg.head_layers) | {cfg.depth - 1},
+                                              context_frames=context_frames)
         caches = [ClipKVCache() for _ in range(cfg.camera_trunk_depth)]
         cam = tokens[cfg.depth - 1][:, :1]                                       # [S, 1, 2d]
         pose_enc = torch.cat([self.camera_head.step(cam[t:t + 1], caches, frame_index=t) for t in range(S)])

@@ -50,6 +50,12 @@ class TrainConfig:
     # Start from these weights (a model.safetensors of an earlier run of the same preset) instead of the
     # initialisation: a second phase with another clip recipe (longer clips, faster camera motion).
     init_weights: str = ""
+    # Global attention's context in training and held-out clips: 0 = every earlier frame (the full cache);
+    # N = frame 0 and the newest N frames, what the `recent` policy at N + 1 frames a layer keeps. The demo
+    # streams 240 frames under GHOST at 12 frames a layer: clips longer than that window teach the camera
+    # head to place a frame whose earlier neighbours have left the cache (phases 1-4 trained on full context
+    # and lost on the long streamed path).
+    context_frames: int = 0
 
     def __post_init__(self) -> None:
         try:
@@ -74,6 +80,7 @@ class TrainConfig:
             (self.ramp_steps >= 0, f"ramp_steps {self.ramp_steps} < 0"),
             (self.layer_scale > 0, f"layer_scale {self.layer_scale} must be positive"),
             (self.pool_size >= 0, f"pool_size {self.pool_size} < 0"),
+            (self.context_frames >= 0, f"--context-frames {self.context_frames} < 0"),
         ]
         for ok, message in checks:
             if not ok:

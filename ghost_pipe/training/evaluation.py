@@ -50,7 +50,7 @@ def evaluate_held_out(model: StreamVGGT, cfg: TrainConfig, num_clips: int, mean_
         spec = held_out_clip_spec(cfg, index)
         clip = render_training_clip(spec, cfg, device)
         with autocast(device):
-            out = model.forward_clip(clip.images)
+            out = model.forward_clip(clip.images, cfg.context_frames)
         pose_enc = out["pose_enc"].float()
         extrinsic, _ = pose_encoding_to_extri_intri(pose_enc, cfg.height, cfg.width)
         gt_rotation = clip.cam_from_first[:, :3, :3]

@@ -113,13 +113,15 @@ def make_optimizer(model: StreamVGGT, cfg: TrainConfig) -> torch.optim.AdamW:
 
 
 def train_step(model: StreamVGGT, optimizer: torch.optim.Optimizer, clips: list[TrainingClip],
-               weights: LossWeights, grad_clip: float, device: torch.device) -> dict[str, float]:
-    """One optimizer step over `clips` (gradients accumulated clip by clip); the mean loss parts and grad norm."""
+               weights: LossWeights, grad_clip: float, device: torch.device,
+               context_frames: int = 0) -> dict[str, float]:
+    """One optimizer step over `clips` (gradients accumulated clip by clip); the mean loss parts and grad norm.
+    context_frames: global attention's window (TrainConfig.context_frames)."""
     optimizer.zero_grad(set_to_none=True)
     total: dict[str, float] = {}
     for clip in clips:
         with autocast(device):
-            pred = model.forward_clip(clip.images)
+            pred = model.forward_clip(clip.images, context_frames)
         loss, parts = clip_loss(pred, clip, weights)
         (loss / len(clips)).backward()
         for key, value in parts.items():
@@ -143,7 +145,7 @@ def measure_step_seconds(model: StreamVGGT, cfg: TrainConfig, device: torch.devi
             clips = [source.calibration(k * cfg.batch + i) if source is not None else
                      render_training_clip(calibration_clip_spec(cfg, k * cfg.batch + i), cfg, device)
                      for i in range(cfg.batch)]
-            train_step(probe, optimizer, clips, weights, cfg.grad_clip, device)
+            train_step(probe, optimizer, clips, weights, cfg.grad_clip, device, cfg.context_frames)
             if device.type == "cuda":
                 torch.cuda.synchronize(device)
             times.append(time.perf_counter() - start)
@@ -252,7 +254,8 @@ def train(
                 break
             clips = [source.train(step, item) for item in range(cfg.batch)]
             lr = scheduler.get_last_lr()[0]
-            parts = train_step(model, optimizer, clips, loss_weights(cfg, step), cfg.grad_clip, dev)
+            parts = train_step(model, optimizer, clips, loss_weights(cfg, step), cfg.grad_clip, dev,
+                               cfg.context_frames)
             if not math.isfinite(parts["loss"]):
                 raise TrainingError(f"loss is {parts['loss']} at step {step + 1}: training diverged "
                                     f"(try a lower --lr than {cfg.lr:g})")

@@ -50,3 +50,35 @@ class Attention(nn.Module):
             k, v = kv_cache.keys, kv_cache.values
         out = F.scaled_dot_product_attention(q, k, v, attn_mask=attn_mask)   # scale 1/sqrt(head_dim)
         return self.proj(out.transpose(1, 2).reshape(B, N, C))
+
+    def windowed(self, x: torch.Tensor, rope: RotaryTables, window: int) -> torch.Tensor:
+        """Whole-clip global attention under a bounded cache, differentiable (training): x [S, P, C], one
+        frame a row; frame t attends to frame 0 and to the newest `window` frames, itself included, as the
+        `recent` policy's cache holds them at a budget of (window + 1) frames' tokens a layer. Frames that
+        fit in the window see every earlier frame (one causal block); each later frame gathers its
+        window + 1 frames, so memory grows with S * window, not with S^2 as a dense mask would."""
+        S, P, C = x.shape
+        qkv = self.qkv(x).reshape(S, P, 3, self.num_heads, self.head_dim).permute(2, 0, 3, 1, 4)
+        q, k, v = qkv.unbind(0)                     # each [S, heads, P, head_dim]
+        q, k = rope.apply(self.q_norm(q)), rope.apply(self.k_norm(k))
+        early = min(S, window + 1)                  # frames 0 .. window see the whole clip so far
+        frame_of = torch.arange(early, device=x.device).repeat_interleave(P)
+        causal = frame_of[None, :] <= frame_of[:, None]
+
+        def as_one(t: torch.Tensor) -> torch.Tensor:    # [F, heads, P, D] -> [1, heads, F * P, D]
+            return t.transpose(0, 1).reshape(1, self.num_heads, -1, self.head_dim)
+
+        head = F.scaled_dot_product_attention(as_one(q[:early]), as_one(k[:early]), as_one(v[:early]),
+                                              attn_mask=causal)
+        parts = [head.reshape(self.num_heads, early, P, self.head_dim).transpose(0, 1)]
+        if S > early:
+            t = torch.arange(early, S, device=x.device)[:, None]
+            newest = t - window + 1 + torch.arange(window, device=x.device)      # [L, window], all >= 1
+            frames = torch.cat([torch.zeros_like(t), newest], 1)                  # frame 0, then the window
+
+            def gathered(m: torch.Tensor) -> torch.Tensor:  # [S, heads, P, D] -> [L, heads, (window+1) P, D]
+                return m[frames].transpose(1, 2).reshape(len(t), self.num_heads, -1, self.head_dim)
+
+            parts.append(F.scaled_dot_product_attention(q[early:], gathered(k), gathered(v)))
+        out = torch.cat(parts)                      # [S, heads, P, D]
+        return self.proj(out.transpose(1, 2).reshape(S, P, C))

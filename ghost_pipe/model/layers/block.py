@@ -40,3 +40,8 @@ class Block(nn.Module):
         x = x + self.ls1(self.attn(self.norm1(x), rope=rope, kv_cache=kv_cache, frame_index=frame_index,
                                    attn_mask=attn_mask))
         return x + self.ls2(self.mlp(self.norm2(x)))
+
+    def windowed(self, x: torch.Tensor, rope: RotaryTables, window: int) -> torch.Tensor:
+        """The block over a whole clip [S, P, C] with `Attention.windowed` (a bounded cache's context)."""
+        x = x + self.ls1(self.attn.windowed(self.norm1(x), rope, window))
+        return x + self.ls2(self.mlp(self.norm2(x)))
