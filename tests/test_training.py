@@ -259,3 +259,34 @@ def test_cli_trains_and_reports_against_baselines(tmp_path):
     assert result.exit_code == 0, result.output
     assert "trained 2/2 steps" in result.output and "mean depth map" in result.output
     assert (tmp_path / "run" / "model.safetensors").is_file() and (tmp_path / "run" / "model_card.md").is_file()
+
+
+def test_streamed_held_out_without_eviction_is_the_whole_clip_pass():
+    """evaluate_streamed under the full cache scores what forward_clip predicts for the same held-out clip
+    (a second computation: the differentiable pass and evaluation.py's metric definitions); with a bound cache
+    it scores something else."""
+    from ghost_pipe.model import load_streamvggt
+    from ghost_pipe.model.pose_encoding import pose_encoding_to_extri_intri
+    from ghost_pipe.stages.metrics.pose import relative_rotation_errors
+    from ghost_pipe.training.data import held_out_clip_spec, render_training_clip
+    from ghost_pipe.training.evaluation import median_scaled_depth_errors
+    from ghost_pipe.training.streamed_evaluation import FIRST_CLIP, evaluate_streamed
+
+    model = load_streamvggt(None, preset="tiny", seed=1)
+    full = evaluate_streamed(model, 1, 10, 56, 70, policy="full")
+    cfg = TrainConfig(preset="tiny", frames=10, height=56, width=70, stride_range=(1, 1))
+    clip = render_training_clip(held_out_clip_spec(cfg, FIRST_CLIP), cfg, "cpu")
+    with torch.no_grad():
+        out = model.forward_clip(clip.images)
+    extrinsic, intrinsic = pose_encoding_to_extri_intri(out["pose_enc"], 56, 70)
+    # Random weights: a field of view may collapse (fx = inf); those frames leave the rotation means.
+    finite = torch.isfinite(extrinsic).flatten(1).all(1) & torch.isfinite(intrinsic).flatten(1).all(1)
+    assert finite.sum() >= 5
+    expected = {**median_scaled_depth_errors(out["depth"], clip.depth, clip.valid),
+                **{f"rotation_deg_{k}": v for k, v in relative_rotation_errors(
+                    extrinsic[finite][:, :3, :3], clip.cam_from_first[finite][:, :3, :3]).items()}}
+    assert full["model"]["nonfinite"] == int((~finite).sum())
+    for key, value in expected.items():
+        assert abs(full["model"][key] - value) <= 1e-3 * max(1.0, abs(value)), key
+    bounded = evaluate_streamed(model, 1, 10, 56, 70, policy="recent", frames_per_layer=3)
+    assert abs(bounded["model"]["rotation_deg_all_pairs"] - full["model"]["rotation_deg_all_pairs"]) > 1e-3
