@@ -105,6 +105,7 @@ def test_a_video_with_a_display_matrix_comes_out_upright(tmp_path, rotation, hfl
     assert (video.width, video.height) == (64, 96)
     if not (hflip or vflip):
         assert video.rotation_deg == (-rotation) % 360           # clockwise, as ffprobe's "rotation of -90"
+    assert video.mirrored == (hflip != vflip)
     frames = list(video)
     assert len(frames) == 3 and all(looks_upright(f.rgb) for f in frames)
     assert not looks_upright(coded) or (rotation, hflip, vflip) == (0, False, False)
@@ -130,6 +131,35 @@ def test_a_portrait_phone_video_is_decoded_upright_by_the_pipeline(tmp_path):
     assert np.abs(png[:, :10] - 255).mean() < 5 and np.abs(png[:, -10:] - 255).mean() < 5   # padded sides
     assert np.abs(png[:12, 40:72] - (255, 0, 0)).mean() < 30      # the marker drawn at the top is at the top
     assert np.abs(png[-12:, 40:72] - 128).mean() < 30
+
+
+@pytest.mark.parametrize("rotation, hflip", [(-90, False), (90, False), (90, True)])
+def test_a_calibration_of_the_stored_frames_is_refused_with_the_upright_camera(tmp_path, rotation, hflip):
+    """A phone calibrated in its sensor's landscape, filming portrait: the cameras.txt is for 96x64, the
+    frames decode 64x96. The error gives the upright frames' camera, which is checked here by where the pixel
+    at the calibration's principal point lands in the upright frame; with a flip in the matrix it says what
+    to do without numbers."""
+    u0, v0, fx, fy = 70, 20, 100.0, 110.0
+    coded = np.full((64, 96, 3), 40, np.uint8)
+    coded[v0, u0] = 255                                           # the stored frame's principal point
+    video = write_video(tmp_path / "IMG_0007.mp4", [coded] * 3, rotation=rotation, hflip=hflip,
+                        options={"qp": "0"}, pix_fmt="yuv444p")
+    cameras = tmp_path / "cameras.txt"
+    cameras.write_text(f"1 PINHOLE 96 64 {fx} {fy} {u0 + 0.5} {v0 + 0.5}\n")       # COLMAP: centres at +0.5
+    root = str(tmp_path / "out")
+    done = cli("plan", str(video), "--root", root, *TINY, "--set", f'input.intrinsics_file="{cameras}"')
+    assert done.exit_code == 2 and "Traceback" not in done.output
+    last = done.output.strip().splitlines()[-1]
+    assert "for 96x64 images, the input's frames are 64x96: the same size turned a quarter" in last
+    if hflip:
+        assert "fx and fy swap" in last and "intrinsics = [" not in last
+        return
+    values = [float(v) for v in last.split("intrinsics = [")[1].split("]")[0].split(",")]
+    upright = next(iter(VideoFile(video))).rgb[..., 0].astype(int)
+    v1, u1 = np.unravel_index(np.argmax(upright), upright.shape)
+    assert values == [fy, fx, u1, v1]                             # focal lengths swap, the point turns with it
+    given = "input.intrinsics=[" + ", ".join(map(str, values)) + "]"
+    assert cli("run", str(video), "--root", root, "--until", "decode", *TINY, "--set", given).exit_code == 0
 
 
 # ---------------------------------------------------------------- variable frame rate

@@ -81,10 +81,14 @@ class KnownIntrinsics:
         """Source frame `source_index`'s camera: this one, for every frame."""
         return self
 
-    def check_frame(self, width: int, height: int, where: str = "the input's frames") -> None:
+    def check_frame(self, width: int, height: int, where: str = "the input's frames",
+                    turn_deg: int | None = None) -> None:
         """CalibrationError unless a `width` x `height` source frame fits: its size is the declared one (where
-        one is declared) and the principal point lies inside it."""
+        one is declared) and the principal point lies inside it. `turn_deg`: the clockwise turn a video's
+        display matrix gave its stored frames to make them upright (None: unknown, or a turn with a flip)."""
         if self.width is not None and (self.width, self.height) != (width, height):
+            if (self.width, self.height) == (height, width):
+                raise CalibrationError(f"{self.origin}: {self._turned_message(width, height, where, turn_deg)}")
             raise CalibrationError(
                 f"{self.origin}: the calibration is for {self.width}x{self.height} images, {where} are "
                 f"{width}x{height}: give intrinsics at the source resolution (scale fx and cx by "
@@ -95,6 +99,23 @@ class KnownIntrinsics:
                     f"{self.origin}: {name} = {value!r} is outside {where} ({width}x{height}: {axis} 0 to "
                     f"{extent - 0.5:g} px, pixel centres at integers); give the principal point in pixels at the "
                     "source resolution")
+
+    def _turned_message(self, width: int, height: int, where: str, turn_deg: int | None) -> str:
+        """A calibration of the frames as stored (a phone's sensor is landscape) for frames read upright (a
+        portrait video's display matrix, a photo's EXIF orientation): scaling, the usual fix for a size, would
+        be wrong; the camera turns with the picture."""
+        said = (f"the calibration is for {self.width}x{self.height} images, {where} are {width}x{height}: the "
+                "same size turned a quarter; frames are read upright, and the camera must be the upright frames'")
+        if turn_deg == 90:        # stored (u, v) -> upright (H - 1 - v, u), H the stored height
+            turned = (self.fy, self.fx, self.height - 1 - self.cy, self.cx)
+        elif turn_deg == 270:     # stored (u, v) -> upright (v, W - 1 - u)
+            turned = (self.fy, self.fx, self.cy, self.width - 1 - self.cx)
+        else:
+            return (f"{said} (the images' EXIF orientation or the video's display matrix applied): fx and fy swap, "
+                    "the principal point turns with the picture")
+        values = ", ".join(f"{v:.10g}" for v in turned)
+        return (f"{said} (the video's display matrix turns it {turn_deg} degrees clockwise): "
+                f"intrinsics = [{values}] at {width}x{height}")
 
 
 @dataclass(frozen=True)
@@ -130,10 +151,10 @@ class PerFrameIntrinsics:
                 f"folder's order; {len(self.cameras)} rows, frames {min(self.cameras)} to {max(self.cameras)})")
 
     def check_frame(self, width: int, height: int, where: str = "the input's frames",
-                    source_indices=None) -> None:
+                    source_indices=None, turn_deg: int | None = None) -> None:
         """Each row's camera (those of `source_indices` where given) against a `width` x `height` frame."""
         for i in sorted(self.cameras) if source_indices is None else source_indices:
-            self.camera_for(i).check_frame(width, height, f"frame {i} of {where}")
+            self.camera_for(i).check_frame(width, height, f"frame {i} of {where}", turn_deg)
 
     def record(self) -> dict:
         """What identifies the cameras (the decode stage's key): the rows' values, as a digest."""

@@ -5,7 +5,7 @@ video; the video as a phone writes it.
   degrees, 270 for the other hand). Every frame is turned upright the way FFmpeg's own `ffmpeg` does
   (fftools' autorotate: the quarter turns and the mirror flips of the matrix), so a portrait video comes out
   portrait; `rotation_deg` is the matrix's clockwise turn as FFmpeg reads it (a mirror reads as 180 with a
-  flip). A matrix that is not a quarter turn is warned and left.
+  flip; `mirrored` says whether it flips). A matrix that is not a quarter turn is warned and left.
 - Variable frame rate: each frame's `timestamp` is its presentation timestamp, PTS x time_base in seconds
   from the stream's start, exact (a rational, rounded once), never index / fps.
 - A codec the build cannot decode is refused at open with its name and what to do (README: which codecs
@@ -63,6 +63,8 @@ class VideoFile(FrameSource):
                 raise DatasetError(self.path, f"no frame could be decoded (codec {self.codec})")
             turn = orientation(first)
             self.rotation_deg = turn[0] if turn else 0
+            # A flip in the matrix (determinant < 0): a known camera cannot be turned by rotation_deg alone.
+            self.mirrored = bool(turn) and int(turn[1][0]) * int(turn[1][4]) - int(turn[1][1]) * int(turn[1][3]) < 0
             if turn and turn[0] not in (0, 90, 180, 270):
                 self.warnings.append(f"{self.path}: its display matrix turns the picture by {turn[0]} degrees, "
                                      "not a quarter turn; the frames are used as stored, unrotated")

@@ -199,9 +199,10 @@ class Runner:
                 if isinstance(known, PerFrameIntrinsics):     # a row for every frame the selection will decode
                     known.check_covers(info["source_indices"])
                     known.check_frame(info["source_width"], info["source_height"], "the input's frames",
-                                      info["source_indices"])
+                                      info["source_indices"], info["source_turn_deg"])
                 else:
-                    known.check_frame(info["source_width"], info["source_height"], "the input's frames")
+                    known.check_frame(info["source_width"], info["source_height"], "the input's frames",
+                                      info["source_turn_deg"])
             except CalibrationError as exc:
                 raise intrinsics_error(self.spec, exc) from None
         checkpoint = self._checkpoint_path()

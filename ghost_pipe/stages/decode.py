@@ -245,7 +245,18 @@ def probe(path: str | Path, kind: str, p: DecodeParams) -> dict:
     height, width = model_size(frame.width, frame.height, p)
     selected = selected_indices(source, p)      # a video's: its container's count, or its timestamps
     return {"kind": kind, "height": height, "width": width, "frames_estimate": len(selected),
-            "source_width": frame.width, "source_height": frame.height, "source_indices": selected}
+            "source_width": frame.width, "source_height": frame.height, "source_indices": selected,
+            "source_turn_deg": upright_turn(source)}
+
+
+def upright_turn(source: FrameSource) -> int | None:
+    """The clockwise degrees a video's display matrix turned its stored frames to make them upright (0: none),
+    None where that is not known or not a plain turn (images, a matrix with a flip): for known intrinsics
+    given for the frames as stored."""
+    from ghost_pipe.datasets.video import VideoFile
+    if not isinstance(source, VideoFile) or source.mirrored:
+        return None
+    return source.rotation_deg
 
 
 def source_to_model(frame: Frame, p: DecodeParams, height: int, width: int) -> tuple[float, float, float, float]:
@@ -340,7 +351,8 @@ def run_decode(ctx: StageContext, input_path: str | Path, kind: str, p: DecodePa
                                      f"({known.origin}) are for one source size; give frames of one size")
                 try:
                     camera = known.camera_for(frame.source_index)
-                    camera.check_frame(frame.width, frame.height, f"frame {frame.source_index} of {input_path}")
+                    camera.check_frame(frame.width, frame.height, f"frame {frame.source_index} of {input_path}",
+                                       upright_turn(source))
                 except CalibrationError as exc:
                     raise StageError(str(exc)) from None
                 fits = (frame.width, frame.height)
