@@ -175,6 +175,8 @@ def test_variable_frame_rate_timestamps_reach_frames_parquet_and_the_tum_export(
     assert done.exit_code == 0, done.output
     frames = pq.read_table(root / "vfr" / "frames" / "frames.parquet")
     assert frames.column("timestamp_s").to_pylist() == expected         # never index / fps
+    parts = pq.read_table(root / "vfr" / "stream" / "parts").sort_by("frame_index")
+    assert parts.column("timestamp_s").to_pylist() == expected          # the stream's rows too
     exported = cli("export", "vfr", "--format", "tum", "--root", str(root))
     assert exported.exit_code == 0, exported.output
     lines = [line for line in (root / "vfr" / "export" / "tum" / "trajectory.txt").read_text().splitlines()

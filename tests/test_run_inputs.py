@@ -5,6 +5,7 @@ from __future__ import annotations
 
 import csv
 import io
+import json
 import tomllib
 from pathlib import Path
 
@@ -103,9 +104,13 @@ def test_a_folder_of_three_videos_submitted_in_one_command_runs_with_one_worker(
     done = cli("submit", str(videos), "--root", str(root), *TINY)
     assert done.exit_code == 0, done.output
     assert [line.split()[1] for line in done.output.splitlines() if line.startswith("queued")] == list(frames)
+    queued = json.loads(cli("status", "--json", "--root", str(root)).output)
+    assert [(r["job"], r["state"]) for r in queued] == [(n, "queued") for n in frames]
     work = cli("worker", "--root", str(root))
     assert work.exit_code == 0, work.output
     assert "3 done, 0 failed" in work.output
+    finished = {r["job"]: r for r in json.loads(cli("status", "--json", "--root", str(root)).output)}
+    assert {n: (r["state"], r["frames_done"]) for n, r in finished.items()} == {n: ("done", f) for n, f in frames.items()}
     for name in frames:
         job = tomllib.loads((root / name / "job.toml").read_text())
         assert job["input"]["path"] == str((videos / f"{name}.avi").resolve())
@@ -125,6 +130,26 @@ def test_a_folder_of_three_videos_submitted_in_one_command_runs_with_one_worker(
     assert b"description" in table.schema.field("kv_peak_mib").metadata
     text = cli("results", "beta", "--root", str(root))
     assert text.exit_code == 0 and "beta" in text.output and "alpha" not in text.output
+
+
+def test_a_dataset_sequence_as_the_input_has_its_metrics_in_the_results(tmp_path):
+    """A 7-Scenes-layout sequence named on the command line (its kind found from its layout) with the oracle
+    predictor: the results row carries what metrics.json holds, where the input has ground truth."""
+    from ghost_pipe.datasets.synthetic import write_scene
+    write_scene(tmp_path / "scene", 8, seed=3, width=168, height=126, gt_stride=4)
+    root = tmp_path / "out"
+    done = cli("run", str(tmp_path / "scene" / "seq-01"), "--root", str(root), "--set", 'model.predictor="oracle"',
+               "--set", "decode.width=126", "--set", "stream.chunk_size=4", "--set", 'mesh.method="none"',
+               "--set", "fuse.conf_percentile=0.0", "--set", "evaluate.max_frames=4")
+    assert done.exit_code == 0, done.output
+    metrics = json.loads((root / "seq-01" / "metrics.json").read_text())
+    (row,) = csv.DictReader(io.StringIO(cli("results", "--root", str(root), "--format", "csv").output))
+    assert (row["job"], row["state"], row["frames"]) == ("seq-01", "done", "8")
+    expected = {"acc_m": metrics["reconstruction"]["acc"], "comp_m": metrics["reconstruction"]["comp"],
+                "nc": metrics["reconstruction"]["nc"], "abs_rel": metrics["depth"]["abs_rel"],
+                "ate_m": metrics["trajectory"]["ate_rmse"]}
+    assert {k: float(row[k]) for k in expected} == expected
+    assert row["metrics_json"] == str(root / "seq-01" / "metrics.json") and row["mesh_ply"] == ""
 
 
 def test_run_an_input_directly_then_again_resumes_the_same_folder(tmp_path):
