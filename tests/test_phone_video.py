@@ -122,6 +122,7 @@ def test_a_portrait_phone_video_is_decoded_upright_by_the_pipeline(tmp_path):
     done = cli("run", str(video), "--root", str(root), "--until", "decode", *TINY, "--set", "decode.width=112",
                "--set", 'decode.mode="pad"')
     assert done.exit_code == 0, done.output
+    assert "(4 frames decoded)" in done.output.splitlines()[-1]    # no stream ran: decode's count, not "?"
     frames = pq.read_table(root / "IMG_0042" / "frames" / "frames.parquet")
     assert set(frames.column("orig_width_px").to_pylist()) == {112}
     assert set(frames.column("orig_height_px").to_pylist()) == {168}
@@ -228,7 +229,8 @@ def test_start_s_end_s_fps_pick_the_frames_at_those_times(tmp_path):
     assert frames.column("source_frame_index").to_pylist() == want
     assert frames.column("timestamp_s").to_pylist() == [times[i] for i in want]
     assert frames.column("frame_index").to_pylist() == list(range(len(want)))
-    assert "decoded" not in done.output                           # no false "declares N but decoded M"
+    # No false "declares N frames (M selected) but only K decoded": the time selection's count is the count.
+    assert "declares" not in done.output and f"({len(want)} frames decoded)" in done.output
 
 
 @pytest.mark.parametrize("settings, message", [

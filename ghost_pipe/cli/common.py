@@ -252,7 +252,10 @@ def print_summary(run_dir, summaries: dict) -> None:
     f = summaries.get("fuse") or {}
     m = summaries.get("mesh") or {}
     e = summaries.get("evaluate") or {}
-    parts = [f"{s.get('frames', '?')} frames"]
+    decoded = (summaries.get("decode") or {}).get("frames")
+    # --until decode: no stream ran, so the frames decoded (never "? frames" for a run that did its work).
+    parts = [f"{s['frames']} frames" if "frames" in s else
+             f"{decoded} frames decoded" if decoded is not None else "? frames"]
     if s.get("model_fps"):
         # An oracle run streamed the input's ground truth: no model ran, so its rate is the oracle's.
         import tomllib
