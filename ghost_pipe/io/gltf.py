@@ -7,6 +7,14 @@ pipeline's world is the first camera's OpenCV frame (+X right, +Y down, +Z forwa
 turned half a turn about X, (x, y, z) -> (x, -y, -z): a rotation (determinant +1), so the triangles keep
 their winding and their outward normals. The file: a 12-byte header, a JSON chunk, a BIN chunk with
 positions, normals and colours (float32) and the indices (uint32), each 4-byte aligned (spec section 4.4).
+
+The mesh names a material: without one the spec's default applies (metallicFactor 1, section 3.9.6), a
+bare metal that shows black in a viewer without an environment map (three.js's GLTFLoader with lights only).
+Its colours are the images' own, light already in them, so the material is unlit (KHR_materials_unlit:
+three.js, model-viewer, Blender, Babylon), with a rough non-metal as the fallback a viewer without the
+extension draws; single-sided, so a room seen from outside shows its inside, as the cameras saw it.
+Vertex colours are stored linear, as COLOR_0 is defined (spec 3.7.2.1, a linear multiplier); the pipeline's
+are the images' sRGB values, which a viewer would otherwise show washed out (sRGB 0.5 displayed as 0.74).
 """
 
 from __future__ import annotations
@@ -25,6 +33,13 @@ _FLOAT, _UNSIGNED_INT = 5126, 5125
 _TRIANGLES = 4
 
 
+def srgb_to_linear(values: np.ndarray) -> np.ndarray:
+    """sRGB-encoded values in [0, 1] to linear light (IEC 61966-2-1's decoding, which viewers invert on
+    display)."""
+    c = np.clip(np.asarray(values, dtype=np.float64), 0.0, 1.0)
+    return np.where(c <= 0.04045, c / 12.92, ((c + 0.055) / 1.055) ** 2.4)
+
+
 def _pad(blob: bytes, fill: bytes) -> bytes:
     return blob + fill * (-len(blob) % 4)
 
@@ -32,7 +47,8 @@ def _pad(blob: bytes, fill: bytes) -> bytes:
 def glb_bytes(vertices: np.ndarray, triangles: np.ndarray, normals: np.ndarray | None = None,
               colors: np.ndarray | None = None, *, opencv_axes: bool = True, generator: str = "ghost-pipe") -> bytes:
     """The .glb file of one mesh. vertices [V, 3], triangles [F, 3] (vertex indices), normals [V, 3] and
-    colors [V, 3] in [0, 1] optional; opencv_axes: convert from the pipeline's OpenCV axes to glTF's."""
+    colors [V, 3] in [0, 1] optional, sRGB-encoded as images are (stored linear); opencv_axes: convert from
+    the pipeline's OpenCV axes to glTF's."""
     v = np.asarray(vertices, dtype=np.float64).reshape(-1, 3)
     f = np.asarray(triangles, dtype=np.int64).reshape(-1, 3)
     if len(v) == 0 or len(f) == 0:
@@ -44,7 +60,7 @@ def glb_bytes(vertices: np.ndarray, triangles: np.ndarray, normals: np.ndarray |
     if normals is not None and len(normals) == len(v):
         attributes["NORMAL"] = (np.asarray(normals, dtype=np.float64) @ turn.T).astype(np.float32)
     if colors is not None and len(colors) == len(v):
-        attributes["COLOR_0"] = np.clip(np.asarray(colors, dtype=np.float32), 0.0, 1.0)
+        attributes["COLOR_0"] = srgb_to_linear(colors).astype(np.float32)
     indices = f.astype(np.uint32).reshape(-1)
 
     blob, views, accessors, names = b"", [], [], {}
@@ -66,7 +82,11 @@ def glb_bytes(vertices: np.ndarray, triangles: np.ndarray, normals: np.ndarray |
     doc = {
         "asset": {"version": "2.0", "generator": generator},
         "scene": 0, "scenes": [{"nodes": [0]}], "nodes": [{"mesh": 0}],
-        "meshes": [{"primitives": [{"attributes": names, "indices": len(accessors) - 1, "mode": _TRIANGLES}]}],
+        "meshes": [{"primitives": [{"attributes": names, "indices": len(accessors) - 1, "mode": _TRIANGLES,
+                                    "material": 0}]}],
+        "materials": [{"pbrMetallicRoughness": {"metallicFactor": 0.0, "roughnessFactor": 1.0},
+                       "extensions": {"KHR_materials_unlit": {}}}],
+        "extensionsUsed": ["KHR_materials_unlit"],
         "buffers": [{"byteLength": len(blob)}], "bufferViews": views, "accessors": accessors,
     }
     text = _pad(json.dumps(doc, separators=(",", ":")).encode("utf-8"), b" ")
