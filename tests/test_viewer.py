@@ -337,3 +337,44 @@ def test_view_on_a_busy_port_is_one_line_naming_it(oracle_dir):
     assert result.exit_code == 1, result.output
     assert result.output.splitlines() == [
         f"Error: port {port} on 127.0.0.1 is in use ({os.strerror(errno.EADDRINUSE)}): pick another with --port"]
+
+
+def test_the_viewer_leaves_out_the_frames_the_exports_leave_out_and_says_so(oracle_dir, tmp_path):
+    """Frames whose camera no tool can use (frame 3's fx infinite, as the demo model's collapsing field of
+    view; frame 5's finite but 1e5 px, 0.07 deg across the image) are neither shown nor silently dropped:
+    the viewer names them in its log and panel, and they are exactly the frames `export --skip-bad-frames`
+    leaves out of the COLMAP and nerfstudio exports."""
+    import pyarrow as pa
+    import pyarrow.parquet as pq
+    run = tmp_path / "root" / oracle_dir.name
+    shutil.copytree(oracle_dir, run)
+    shutil.rmtree(run / "export", ignore_errors=True)
+    # The stream writes each frame's intrinsics twice: the chunk's intrinsic array (the viewer's, the
+    # stages') and the table's fx_px column (the exports'); both poisoned alike.
+    arrays = run / "stream" / "chunk-00000" / "intrinsic.npy"
+    K = np.load(arrays)
+    K[3, 0, 0], K[5, 0, 0] = np.inf, 1e5
+    np.save(arrays, K)
+    part = run / "stream" / "parts" / "part-00000.parquet"
+    table = pq.read_table(part)
+    fx = table.column("fx_px").to_pylist()
+    fx[3], fx[5] = float("inf"), 1e5
+    i = table.schema.get_field_index("fx_px")
+    table = table.set_column(i, table.schema.field(i), pa.array(fx, type=table.schema.field(i).type))
+    pq.write_table(table.replace_schema_metadata(pq.read_schema(part).metadata), part)
+
+    lines: list[str] = []
+    scene = build_scene(run, port=free_port(), max_frustums=ORACLE_FRAMES, log=lines.append)
+    try:
+        assert sorted(scene.left_out) == [3, 5] and scene.left_out[3] == "non-finite fx"
+        assert scene.left_out[5].startswith("horizontal field of view 0.07")
+        assert scene.frames == [f for f in range(ORACLE_FRAMES) if f not in (3, 5)]
+        assert lines[-1] == (f"warning: 2 of {ORACLE_FRAMES} frames not shown, their cameras unusable (3, 5; "
+                             "frame 3: non-finite fx), as the exports leave them out")
+    finally:
+        scene.server.stop()
+    for fmt in ("colmap", "nerfstudio"):
+        result = cli("export", run.name, "--format", fmt, "--skip-bad-frames", "--root", str(run.parent))
+        assert result.exit_code == 0, result.output
+        listed = (run / "export" / fmt / "skipped_frames.txt").read_text().splitlines()[1:]
+        assert [int(line.split()[0]) for line in listed] == sorted(scene.left_out)

@@ -6,7 +6,8 @@ The scene, in the run's world (frame 0's camera, OpenCV axes: +y down, so "up" i
 - one camera frustum per frame (at most `max_frustums`, evenly spaced), placed by the predicted
   camera-to-world pose (refined where refine corrected it), its field of view from the job's known intrinsics
   where it has them, else the predicted (stages/intrinsics.py, through refine_outputs.iter_frames), coloured
-  by time (viridis: early dark blue, late yellow).
+  by time (viridis: early dark blue, late yellow); the frames whose camera is unusable (the exports' rule:
+  stages/export.py unusable_frames) are not shown, and the log line and the panel say which;
 The panel: a frame slider whose value is the frame number (frame_index, as in frames.parquet: it runs over
 the shown frames, its step their stride, and a number between two shown frames snaps to the nearer), showing
 that frame's image and its predicted depth (colourised over its 2-98 % range, with a colour bar labelled with
@@ -35,6 +36,7 @@ from ghost_pipe.report.data import ReportError, load_run
 from ghost_pipe.report.retention import share_matrix
 from ghost_pipe.stages.context import StageError
 from ghost_pipe.stages.decode import load_rgb
+from ghost_pipe.stages.export import describe_frames, unusable_frames
 from ghost_pipe.stages.refine_outputs import iter_frames
 from ghost_pipe.stages.stream_outputs import open_chunk
 
@@ -56,6 +58,7 @@ class ViewerScene:
 
     server: object
     frames: list[int]                         # the frame index of each frustum
+    left_out: dict[int, str] = field(default_factory=dict)   # frames not shown: why their camera is unusable
     frustums: list = field(default_factory=list)
     cloud_points: int = 0
     mesh_faces: int = 0
@@ -211,13 +214,25 @@ def build_scene(run_dir: str | Path, host: str = "127.0.0.1", port: int = 8080, 
     _check_port_free(host, port)     # viser would quietly move to the next free port: say so instead
     if log:
         log(f"loading {run_dir} ...")
-    poses = [(f.frame_index, np.asarray(f.arrays["cam_from_world"], np.float64), np.asarray(f.arrays["intrinsic"]))
-             for f in iter_frames(run_dir, arrays=("cam_from_world", "intrinsic"))]
-    finite = [p for p in poses if np.isfinite(p[1]).all() and np.isfinite(p[2]).all()]
-    if not finite:
-        raise ViewerError(f"{run_dir}: no frame with a finite camera to show")
-    pick = np.unique(np.linspace(0, len(finite) - 1, min(max_frustums, len(finite))).round().astype(int))
-    shown = [finite[i] for i in pick]
+    poses, sizes = [], []
+    for f in iter_frames(run_dir, arrays=("cam_from_world", "intrinsic"), columns=("width_px", "height_px")):
+        poses.append((f.frame_index, np.asarray(f.arrays["cam_from_world"], np.float64),
+                      np.asarray(f.arrays["intrinsic"], np.float64)))
+        sizes.append((int(f.row["width_px"]), int(f.row["height_px"])))
+    # The frames an export with intrinsics (colmap, nerfstudio) would leave out, by the same rule, so the
+    # viewer and the exports hold the same frames; said, not dropped silently.
+    left_out = (unusable_frames([p[0] for p in poses], np.stack([p[1] for p in poses]),
+                                np.stack([p[2] for p in poses]), sizes) if poses else {})
+    usable = [p for p in poses if p[0] not in left_out]
+    if not usable:
+        raise ViewerError(f"{run_dir}: no frame with a usable camera to show"
+                          + (f" ({len(left_out)} unusable: {describe_frames(sorted(left_out))})" if left_out else ""))
+    if left_out and log:
+        first = sorted(left_out)[0]
+        log(f"warning: {len(left_out)} of {len(poses)} frames not shown, their cameras unusable "
+            f"({describe_frames(sorted(left_out))}; frame {first}: {left_out[first]}), as the exports leave them out")
+    pick = np.unique(np.linspace(0, len(usable) - 1, min(max_frustums, len(usable))).round().astype(int))
+    shown = [usable[i] for i in pick]
     depth_scale = float(np.nanmedian(run.column("depth_median"))) if run.column("depth_median") is not None else 1.0
     frustum_scale = 0.08 * (depth_scale if np.isfinite(depth_scale) and depth_scale > 0 else 1.0)
     # The slow part (the cloud read and subsampled, the mesh decimated) before the server exists: a browser
@@ -229,7 +244,7 @@ def build_scene(run_dir: str | Path, host: str = "127.0.0.1", port: int = 8080, 
     # off the terminal, so that the one URL a user (or a script waiting for it) sees is the caller's, after.
     with contextlib.redirect_stdout(io.StringIO()):
         server = viser.ViserServer(host=host, port=port, verbose=False)
-    scene = ViewerScene(server=server, frames=[p[0] for p in shown])
+    scene = ViewerScene(server=server, frames=[p[0] for p in shown], left_out=left_out)
     with server.atomic():            # connected browsers get the scene in one piece
         _add_scene(server, run, scene, shown, cloud, mesh, depth_scale, frustum_scale)
     return scene
@@ -292,7 +307,9 @@ def _panel(server, run, scene: ViewerScene, mesh_handle, cloud_handle, frustum_s
     gui.add_markdown(f"**{run.job.get('job', {}).get('name', run.run_dir.name)}**: {run.num_frames:,} frames, "
                      + ("the oracle (ground truth)" if run.oracle else f"policy `{run.policy}`")
                      + f"; {scene.cloud_points:,} points shown"
-                     + (f", mesh {scene.mesh_faces:,} faces" if scene.mesh_faces else ""))
+                     + (f", mesh {scene.mesh_faces:,} faces" if scene.mesh_faces else "")
+                     + (f"; {len(scene.left_out):,} frames not shown, their cameras unusable "
+                        f"({describe_frames(sorted(scene.left_out))})" if scene.left_out else ""))
     if mesh_handle is not None:
         show_mesh = gui.add_checkbox("mesh", False)
         show_cloud = gui.add_checkbox("cloud", True)
