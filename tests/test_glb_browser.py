@@ -119,7 +119,8 @@ def site(three_js, tmp_path_factory):
     """A local web server on a folder holding the page and a link to three.js: (folder, base URL). Module
     scripts do not load from file:// pages, so the page is served as a user's viewer would be."""
     root = tmp_path_factory.mktemp("glb_site")
-    (root / "index.html").write_text(PAGE % {"size": json.dumps(list(SIZE)), "background": json.dumps(list(BACKGROUND))})
+    (root / "index.html").write_text(PAGE % {"size": json.dumps(list(SIZE)),
+                                             "background": json.dumps(list(BACKGROUND))})
     (root / "three").symlink_to(three_js, target_is_directory=True)
 
     class Quiet(SimpleHTTPRequestHandler):
