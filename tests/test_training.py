@@ -290,3 +290,34 @@ def test_streamed_held_out_without_eviction_is_the_whole_clip_pass():
         assert abs(full["model"][key] - value) <= 1e-3 * max(1.0, abs(value)), key
     bounded = evaluate_streamed(model, 1, 10, 56, 70, policy="recent", frames_per_layer=3)
     assert abs(bounded["model"]["rotation_deg_all_pairs"] - full["model"]["rotation_deg_all_pairs"]) > 1e-3
+
+
+def test_supersampled_clips_are_the_same_views_brought_down_as_decode_brings_frames_down():
+    """supersample = 3: the images of a 3x render, Lanczos-reduced in 8 bits (the demo's frames), over the
+    same ground truth: the same picture (mean colour, pixel by pixel close) with less aliasing (smaller
+    neighbour differences) than the direct render; 1 leaves the direct render."""
+    from ghost_pipe.training.data import held_out_clip_spec, render_training_clip
+
+    direct_cfg = TrainConfig(preset="tiny", frames=2, height=56, width=70)
+    fine_cfg = TrainConfig(preset="tiny", frames=2, height=56, width=70, supersample=3)
+    spec = held_out_clip_spec(direct_cfg, 0)
+    direct = render_training_clip(spec, direct_cfg, "cpu")
+    fine = render_training_clip(spec, fine_cfg, "cpu")
+    assert fine.images.shape == direct.images.shape and torch.equal(fine.depth, direct.depth)
+    assert torch.equal(fine.cam_from_first, direct.cam_from_first)
+    assert 0.0 <= float(fine.images.min()) and float(fine.images.max()) <= 1.0
+    assert torch.equal(fine.images * 255, (fine.images * 255).round())          # 8-bit, as decoded frames
+    assert abs(float(fine.images.mean() - direct.images.mean())) < 0.01
+    assert 0.0 < float((fine.images - direct.images).abs().mean()) < 0.08
+
+    # Less aliasing, measured against a second computation of the pixels' true colour: the mean of each
+    # pixel's 3 x 3 block of the fine render (a box filter, not Lanczos).
+    import math
+
+    import torch.nn.functional as F
+
+    from ghost_pipe.datasets.synthetic import SyntheticScene
+    focal = (70 / 2.0) / math.tan(math.radians(spec.fov_w_deg) / 2.0)
+    scene = SyntheticScene(spec.scene_seed, width=210, height=168, focal=3 * focal, device="cpu")
+    area = F.avg_pool2d(scene.render_clip(spec.start, 2, stride=spec.stride).rgb.permute(0, 3, 1, 2), 3)
+    assert (fine.images - area).abs().mean() < 0.85 * (direct.images - area).abs().mean()   # 0.77 here

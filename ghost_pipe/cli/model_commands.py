@@ -40,6 +40,9 @@ from ghost_pipe.cli.group import main
 @click.option("--context-frames", type=click.IntRange(min=0), default=0, show_default=True,
               help="Each frame attends to the first frame and the newest N frames, as a bounded cache holds "
                    "them on a long video (the recent policy at N+1 frames a layer); 0: every earlier frame.")
+@click.option("--supersample", type=click.IntRange(min=1), default=1, show_default=True,
+              help="Render the clips' images at N times their size and bring them down as decode does "
+                   "(Lanczos, 8-bit), as the demo's frames are; 1: direct renders.")
 @click.option("--eval-every", type=click.IntRange(min=0), default=0, show_default=True,
               help="Held-out metrics every N steps into events.jsonl (the learning curve); 0: only at the end.")
 @click.option("--resume", is_flag=True, help="Continue the run in --out from its latest valid checkpoint, with its recipe.")
@@ -54,7 +57,7 @@ from ghost_pipe.cli.group import main
 def train_demo_model_cmd(ctx: click.Context, out_dir: str, preset: str, steps: int | None, minutes: float | None,
                          frames: int, height: int, width: int, batch: int, lr: float, seed: int, pool_size: int,
                          pool_dir: str | None, layer_scale: float, ramp_steps: int, init_weights: str,
-                         stride_max: int, camera_weight: float, context_frames: int, eval_every: int, resume: bool, export_only: bool,
+                         stride_max: int, camera_weight: float, context_frames: int, supersample: int, eval_every: int, resume: bool, export_only: bool,
                          checkpoint_minutes: float, eval_clips: int, device: str | None) -> None:
     """Train a small model (the demo preset by default) on synthetic clips, rendered on the fly or from a
     pre-rendered pool, from scratch or from --init-weights; write its weights and a model card with held-out
@@ -74,7 +77,7 @@ def train_demo_model_cmd(ctx: click.Context, out_dir: str, preset: str, steps: i
     recipe = {"preset": preset, "steps": steps, "frames": frames, "height": height, "width": width, "batch": batch,
               "lr": lr, "seed": seed, "pool_size": pool_size, "layer_scale": layer_scale, "ramp_steps": ramp_steps,
               "init_weights": init_weights or "", "stride_range": (1, stride_max), "camera_weight": camera_weight,
-              "context_frames": context_frames}
+              "context_frames": context_frames, "supersample": supersample}
     param_of = {"stride_range": "stride_max"}          # recipe keys whose option has another name
     explicit = {k: v for k, v in recipe.items()
                 if ctx.get_parameter_source(param_of.get(k, k)) is not ParameterSource.DEFAULT}

@@ -56,6 +56,11 @@ class TrainConfig:
     # head to place a frame whose earlier neighbours have left the cache (phases 1-4 trained on full context
     # and lost on the long streamed path).
     context_frames: int = 0
+    # Images rendered at this many times the clip's size and brought down as decode brings a video's frames
+    # down (Lanczos, 8-bit), the ground truth rendered at the clip's size: the demo's frames are 378 x 294
+    # renders decoded to 126 x 98, which a model trained only on direct (aliased) renders has never seen.
+    # 1: direct renders.
+    supersample: int = 1
 
     def __post_init__(self) -> None:
         try:
@@ -81,6 +86,7 @@ class TrainConfig:
             (self.layer_scale > 0, f"layer_scale {self.layer_scale} must be positive"),
             (self.pool_size >= 0, f"pool_size {self.pool_size} < 0"),
             (self.context_frames >= 0, f"--context-frames {self.context_frames} < 0"),
+            (self.supersample >= 1, f"--supersample {self.supersample} must be at least 1"),
         ]
         for ok, message in checks:
             if not ok:

@@ -98,8 +98,9 @@ def render_training_clip(spec: ClipSpec, cfg: TrainConfig, device: str | torch.d
     rotation, translation = first_from_world[:3, :3], first_from_world[:3, 3]
     points = (as_float64(view.points.clone()) @ rotation.T + translation).to(device, torch.float32)  # [S, H, W, 3]
     depth = view.depth.clone()
+    images = view.rgb.clone() if cfg.supersample == 1 else _supersampled(spec, cfg, focal, device)
     return TrainingClip(
-        images=view.rgb.clone().permute(0, 3, 1, 2).contiguous(),
+        images=images.permute(0, 3, 1, 2).contiguous(),
         depth=depth,
         points=points,
         valid=torch.isfinite(depth) & (depth > 0),
@@ -107,3 +108,17 @@ def render_training_clip(spec: ClipSpec, cfg: TrainConfig, device: str | torch.d
         intrinsic=view.intrinsic.clone(),
         spec=spec,
     )
+
+
+def _supersampled(spec: ClipSpec, cfg: TrainConfig, focal: float, device: str | torch.device) -> torch.Tensor:
+    """The clip's images [S, H, W, 3] rendered at `cfg.supersample` times the size and brought down as decode
+    brings frames down (datasets/crop_resize.py: 8-bit, Lanczos), the same scene and path (a block of k x k
+    fine pixels centres on its coarse pixel to within (k - 1) / 2k of a pixel: nothing the losses resolve)."""
+    import cv2
+
+    k = cfg.supersample
+    scene = SyntheticScene(spec.scene_seed, width=k * cfg.width, height=k * cfg.height, focal=k * focal, device=device)
+    fine = scene.render_clip(spec.start, cfg.frames, stride=spec.stride).rgb
+    frames = (fine.clamp(0, 1) * 255).round().to(torch.uint8).cpu().numpy()
+    small = [cv2.resize(f, (cfg.width, cfg.height), interpolation=cv2.INTER_LANCZOS4) for f in frames]
+    return torch.from_numpy(np.stack(small)).to(device, torch.float32) / 255.0

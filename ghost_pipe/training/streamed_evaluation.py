@@ -32,12 +32,14 @@ FIRST_CLIP = 1000
 
 @torch.no_grad()
 def evaluate_streamed(model: StreamVGGT, num_clips: int, frames: int, height: int, width: int, policy: str = "ghost",
-                      frames_per_layer: int = 12, device: str | torch.device = "cpu") -> dict:
+                      frames_per_layer: int = 12, device: str | torch.device = "cpu", supersample: int = 1) -> dict:
     """Means over `num_clips` held-out clips of `frames` consecutive frames at height x width, streamed under
     `policy` at `frames_per_layer` frames' tokens a layer ("full": no eviction), and the identity's rotation
-    errors on the same frames; per-clip rows under "per_clip"."""
+    errors on the same frames; per-clip rows under "per_clip". supersample: TrainConfig.supersample (3: the
+    demo's frames, 3x renders brought down)."""
     # The clip recipe (size, frames, stride 1); the preset is the model's own config (checks the patch size).
-    cfg = TrainConfig(preset=model.cfg, frames=frames, height=height, width=width, stride_range=(1, 1))
+    cfg = TrainConfig(preset=model.cfg, frames=frames, height=height, width=width, stride_range=(1, 1),
+                      supersample=supersample)
     per_frame = model.cfg.tokens_per_frame(height, width)
     budget = None if policy == "full" else frames_per_layer * per_frame * model.cfg.depth
     rows = []

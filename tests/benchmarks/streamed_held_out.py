@@ -35,20 +35,22 @@ def main() -> None:
     parser.add_argument("--frames", type=int, default=240)
     parser.add_argument("--policy", default="ghost")
     parser.add_argument("--frames-per-layer", type=int, default=BUDGET_FRAMES_PER_LAYER)
+    parser.add_argument("--supersample", type=int, default=1, help="3: images as the demo's (3x renders brought down)")
     parser.add_argument("--json", type=Path, default=None)
     args = parser.parse_args()
     torch.set_num_threads(1)
     width = CPU_WIDTH
     height = round(width * 3 / 4 / 14) * 14           # the demo's 126 x 98 (jobs/model_settings.py)
     print(f"{cpu_model()}; {args.clips} held-out clips of {args.frames} frames at {width}x{height}, "
-          f"{args.policy} at {args.frames_per_layer} frames a layer")
+          f"{args.policy} at {args.frames_per_layer} frames a layer, images rendered at {args.supersample}x")
     print("| weights | AbsRel | all pairs deg (identity) | consecutive deg (identity) | non-finite | s |")
     print("|---|---:|---:|---:|---:|---:|")
     results = {}
     for path in args.weights:
         start = time.perf_counter()
         model = load_streamvggt(path, preset="demo")
-        r = evaluate_streamed(model, args.clips, args.frames, height, width, args.policy, args.frames_per_layer)
+        r = evaluate_streamed(model, args.clips, args.frames, height, width, args.policy, args.frames_per_layer,
+                              supersample=args.supersample)
         m, i = r["model"], r["identity"]
         print(f"| {path} | {m['abs_rel']:.4f} | {m['rotation_deg_all_pairs']:.2f} ({i['rotation_deg_all_pairs']:.2f}) "
               f"| {m['rotation_deg_consecutive']:.2f} ({i['rotation_deg_consecutive']:.2f}) | {m['nonfinite']:.1f} "
