@@ -4,8 +4,8 @@
     .venv/bin/python tests/benchmarks/gpu_train_burst.py --out OUT --init OUT_BEFORE/model.safetensors
     .venv/bin/python tests/benchmarks/gpu_train_burst.py --out OUT --device cpu --quick   # its logic on a CPU
 
-One burst: the recipe the CPU runs pointed at (clips of 24 frames, strides up to 32, the camera loss weighted
-up, batches of 4, a pool rendered on the device), from the shipped weights or from `--init` (an earlier
+One burst: the recipe the CPU runs pointed at (clips of 48 frames under an 11-frame context, strides up to
+6, the camera loss weighted up, batches of 4, a pool rendered on the device), from the shipped weights or from `--init` (an earlier
 burst's model.safetensors, 23 MB: small enough to carry to the next lent machine, where the optimizer's
 state, three times that, would not be), for `--minutes` (default 7.5, inside a 9-minute command limit with
 the pool and the export). If OUT/run already holds checkpoints (the same machine, a second command), the run
@@ -28,13 +28,15 @@ REPO = Path(__file__).resolve().parents[2]
 GHOST_PIPE = str(Path(sys.executable).parent / "ghost-pipe")
 SHIPPED = REPO / "ghost_pipe" / "weights" / "demo.safetensors"
 
-# The recipe: what the CPU sessions learned (README, "The built-in demo model"), at a GPU's batch. The
-# schedule is long and fixed, so that bursts on one machine resume one cosine rather than restart it.
-RECIPE = ["--frames", "24", "--stride-max", "32", "--camera-weight", "2.5", "--batch", "4", "--lr", "2e-4",
-          "--layer-scale", "1.0", "--pool-size", "4096", "--steps", "20000", "--eval-every", "100",
+# The recipe: what the CPU sessions learned (README, "The built-in demo model"; run 5: 48-frame clips whose
+# frames see frame 0 and the newest 11, the demo's bounded cache), at a GPU's batch. The schedule is long and
+# fixed, so that bursts on one machine resume one cosine rather than restart it.
+RECIPE = ["--frames", "48", "--context-frames", "11", "--stride-max", "6", "--camera-weight", "1.5", "--batch", "4",
+          "--lr", "1e-4", "--pool-size", "1024", "--steps", "20000", "--eval-every", "100",
           "--checkpoint-minutes", "1", "--seed", "7"]
-QUICK = ["--frames", "3", "--height", "28", "--width", "35", "--stride-max", "4", "--pool-size", "4",
-         "--steps", "3", "--eval-every", "2", "--eval-clips", "1", "--checkpoint-minutes", "0", "--seed", "7"]
+QUICK = ["--frames", "4", "--context-frames", "2", "--height", "28", "--width", "35", "--stride-max", "4",
+         "--pool-size", "4", "--steps", "3", "--eval-every", "2", "--eval-clips", "1", "--checkpoint-minutes", "0",
+         "--seed", "7"]
 
 
 def read_events(events: Path, kind: str) -> list[dict]:
