@@ -57,7 +57,8 @@ from ghost_pipe.cli.group import main
 def train_demo_model_cmd(ctx: click.Context, out_dir: str, preset: str, steps: int | None, minutes: float | None,
                          frames: int, height: int, width: int, batch: int, lr: float, seed: int, pool_size: int,
                          pool_dir: str | None, layer_scale: float, ramp_steps: int, init_weights: str,
-                         stride_max: int, camera_weight: float, context_frames: int, supersample: int, eval_every: int, resume: bool, export_only: bool,
+                         stride_max: int, camera_weight: float, context_frames: int, supersample: int,
+                         eval_every: int, resume: bool, export_only: bool,
                          checkpoint_minutes: float, eval_clips: int, device: str | None) -> None:
     """Train a small model (the demo preset by default) on synthetic clips, rendered on the fly or from a
     pre-rendered pool, from scratch or from --init-weights; write its weights and a model card with held-out

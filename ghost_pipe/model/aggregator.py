@@ -104,7 +104,8 @@ class Aggregator(nn.Module):
             if context_frames:
                 tokens = self.global_blocks[i].windowed(tokens, rope, context_frames)
             else:
-                tokens = self.global_blocks[i](tokens.reshape(1, S * P, d), rope=rope_clip, attn_mask=mask).reshape(S, P, d)
+                tokens = self.global_blocks[i](tokens.reshape(1, S * P, d), rope=rope_clip,
+                                               attn_mask=mask).reshape(S, P, d)
             if keep_layers is None or i in keep_layers:
                 outputs[i] = torch.cat([frame_out, tokens], dim=-1)
         return outputs

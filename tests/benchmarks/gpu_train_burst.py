@@ -5,9 +5,9 @@
     .venv/bin/python tests/benchmarks/gpu_train_burst.py --out OUT --device cpu --quick   # its logic on a CPU
 
 One burst: the recipe the CPU runs pointed at (clips of 48 frames under an 11-frame context, strides up to
-6, the camera loss weighted up, batches of 4, a pool rendered on the device), from the shipped weights or from `--init` (an earlier
-burst's model.safetensors, 23 MB: small enough to carry to the next lent machine, where the optimizer's
-state, three times that, would not be), for `--minutes` (default 7.5, inside a 9-minute command limit with
+6, the camera loss weighted up, batches of 4, a pool rendered on the device), from the shipped weights or
+from `--init` (an earlier burst's model.safetensors, 23 MB: small enough to carry to the next lent machine,
+where the optimizer's state, three times that, would not be), for `--minutes` (default 7.5, inside a 9-minute command limit with
 the pool and the export). If OUT/run already holds checkpoints (the same machine, a second command), the run
 resumes instead. It writes OUT/run/ (checkpoints, events.jsonl with the held-out curve every 100 steps,
 model.safetensors, the card) and OUT/burst.json (steps, minutes, the last held-out figures). Back on the CPU,
