@@ -102,7 +102,7 @@ class Aggregator(nn.Module):
             tokens = self.frame_blocks[i](tokens, rope=rope)
             frame_out = tokens
             if context_frames:
-                tokens = self.global_blocks[i].windowed(tokens, rope, context_frames)
+                tokens = self.global_blocks[i](tokens, rope=rope, window=context_frames)
             else:
                 tokens = self.global_blocks[i](tokens.reshape(1, S * P, d), rope=rope_clip,
                                                attn_mask=mask).reshape(S, P, d)

@@ -59,9 +59,9 @@ def evaluate_held_out(model: StreamVGGT, cfg: TrainConfig, num_clips: int, mean_
         rows.append({
             "spec": spec.to_dict(),
             "model": {**median_scaled_depth_errors(out["depth"].float(), clip.depth, clip.valid),
-                      **_rotation_keys(relative_rotation_errors(extrinsic[:, :3, :3], gt_rotation))},
+                      **rotation_keys(relative_rotation_errors(extrinsic[:, :3, :3], gt_rotation))},
             "baseline": {**median_scaled_depth_errors(baseline_depth, clip.depth, clip.valid),
-                         **_rotation_keys(relative_rotation_errors(identity, gt_rotation))},
+                         **rotation_keys(relative_rotation_errors(identity, gt_rotation))},
             # A constant depth (any constant: the median scaling makes them equal), the weakest baseline.
             "constant": median_scaled_depth_errors(torch.ones_like(clip.depth), clip.depth, clip.valid),
         })
@@ -71,7 +71,8 @@ def evaluate_held_out(model: StreamVGGT, cfg: TrainConfig, num_clips: int, mean_
     return {"clips": num_clips, **summary, "per_clip": rows}
 
 
-def _rotation_keys(errors: dict[str, float]) -> dict[str, float]:
+def rotation_keys(errors: dict[str, float]) -> dict[str, float]:
+    """relative_rotation_errors' figures under the held-out keys (rotation_deg_all_pairs, ..._consecutive)."""
     return {f"rotation_deg_{k}": v for k, v in errors.items()}
 
 

@@ -23,7 +23,7 @@ from ghost_pipe.model import StreamVGGT
 from ghost_pipe.stages.metrics.pose import relative_rotation_errors
 from ghost_pipe.training.config import TrainConfig
 from ghost_pipe.training.data import held_out_clip_spec, render_training_clip
-from ghost_pipe.training.evaluation import median_scaled_depth_errors
+from ghost_pipe.training.evaluation import median_scaled_depth_errors, rotation_keys
 
 # Held-out clip indices of this measure start here, apart from evaluation.py's (0 .. eval_clips - 1), so the
 # two never share a scene.
@@ -56,9 +56,9 @@ def evaluate_streamed(model: StreamVGGT, num_clips: int, frames: int, height: in
         rows.append({
             "spec": clip.spec.to_dict(),
             "model": {**median_scaled_depth_errors(depth, clip.depth, clip.valid),
-                      **{f"rotation_deg_{k}": v for k, v in relative_rotation_errors(rotation[finite], gt).items()},
+                      **rotation_keys(relative_rotation_errors(rotation[finite], gt)),
                       "nonfinite": int((~finite).sum())},
-            "identity": {f"rotation_deg_{k}": v for k, v in relative_rotation_errors(identity, gt).items()},
+            "identity": rotation_keys(relative_rotation_errors(identity, gt)),
         })
     summary = {name: {key: sum(r[name][key] for r in rows) / len(rows) for key in rows[0][name]}
                for name in ("model", "identity")}

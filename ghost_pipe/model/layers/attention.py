@@ -36,11 +36,7 @@ class Attention(nn.Module):
     ) -> torch.Tensor:
         """attn_mask (bool, True = may attend) is for whole-clip training; streaming needs none."""
         B, N, C = x.shape
-        qkv = self.qkv(x).reshape(B, N, 3, self.num_heads, self.head_dim).permute(2, 0, 3, 1, 4)
-        q, k, v = qkv.unbind(0)                     # each [B, heads, N, head_dim]
-        q, k = self.q_norm(q), self.k_norm(k)
-        if rope is not None:
-            q, k = rope.apply(q), rope.apply(k)
+        q, k, v = self._project(x, rope)
         if kv_cache is not None:
             if torch.is_autocast_enabled(x.device.type):
                 # The reference caches bf16 under autocast; SDPA would cast to it anyway (MODEL.md s.10).
@@ -51,6 +47,16 @@ class Attention(nn.Module):
         out = F.scaled_dot_product_attention(q, k, v, attn_mask=attn_mask)   # scale 1/sqrt(head_dim)
         return self.proj(out.transpose(1, 2).reshape(B, N, C))
 
+    def _project(self, x: torch.Tensor, rope: RotaryTables | None) -> tuple[torch.Tensor, ...]:
+        """x [B, N, C] -> q, k, v, each [B, heads, N, head_dim], q and k normed and rotated."""
+        B, N, _ = x.shape
+        qkv = self.qkv(x).reshape(B, N, 3, self.num_heads, self.head_dim).permute(2, 0, 3, 1, 4)
+        q, k, v = qkv.unbind(0)
+        q, k = self.q_norm(q), self.k_norm(k)
+        if rope is not None:
+            q, k = rope.apply(q), rope.apply(k)
+        return q, k, v
+
     def windowed(self, x: torch.Tensor, rope: RotaryTables, window: int) -> torch.Tensor:
         """Whole-clip global attention under a bounded cache, differentiable (training): x [S, P, C], one
         frame a row; frame t attends to frame 0 and to the newest `window` frames, itself included, as the
@@ -58,9 +64,7 @@ class Attention(nn.Module):
         fit in the window see every earlier frame (one causal block); each later frame gathers its
         window + 1 frames, so memory grows with S * window, not with S^2 as a dense mask would."""
         S, P, C = x.shape
-        qkv = self.qkv(x).reshape(S, P, 3, self.num_heads, self.head_dim).permute(2, 0, 3, 1, 4)
-        q, k, v = qkv.unbind(0)                     # each [S, heads, P, head_dim]
-        q, k = rope.apply(self.q_norm(q)), rope.apply(self.k_norm(k))
+        q, k, v = self._project(x, rope)            # each [S, heads, P, head_dim]
         early = min(S, window + 1)                  # frames 0 .. window see the whole clip so far
         frame_of = torch.arange(early, device=x.device).repeat_interleave(P)
         causal = frame_of[None, :] <= frame_of[:, None]

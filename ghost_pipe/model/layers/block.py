@@ -36,12 +36,12 @@ class Block(nn.Module):
         kv_cache: LayerKVCache | None = None,
         frame_index: int = 0,
         attn_mask: torch.Tensor | None = None,
+        window: int = 0,
     ) -> torch.Tensor:
-        x = x + self.ls1(self.attn(self.norm1(x), rope=rope, kv_cache=kv_cache, frame_index=frame_index,
-                                   attn_mask=attn_mask))
-        return x + self.ls2(self.mlp(self.norm2(x)))
-
-    def windowed(self, x: torch.Tensor, rope: RotaryTables, window: int) -> torch.Tensor:
-        """The block over a whole clip [S, P, C] with `Attention.windowed` (a bounded cache's context)."""
-        x = x + self.ls1(self.attn.windowed(self.norm1(x), rope, window))
+        """window > 0: x is a whole clip [S, P, C], one frame a row, under `Attention.windowed` (a bounded
+        cache's context, training)."""
+        h = self.norm1(x)
+        h = (self.attn.windowed(h, rope, window) if window else
+             self.attn(h, rope=rope, kv_cache=kv_cache, frame_index=frame_index, attn_mask=attn_mask))
+        x = x + self.ls1(h)
         return x + self.ls2(self.mlp(self.norm2(x)))
