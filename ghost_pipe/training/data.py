@@ -15,6 +15,7 @@ from __future__ import annotations
 import math
 from dataclasses import asdict, dataclass
 
+import cv2
 import numpy as np
 import torch
 
@@ -114,8 +115,6 @@ def _supersampled(spec: ClipSpec, cfg: TrainConfig, focal: float, device: str | 
     """The clip's images [S, H, W, 3] rendered at `cfg.supersample` times the size and brought down as decode
     brings frames down (datasets/crop_resize.py: 8-bit, Lanczos), the same scene and path (a block of k x k
     fine pixels centres on its coarse pixel to within (k - 1) / 2k of a pixel: nothing the losses resolve)."""
-    import cv2
-
     k = cfg.supersample
     scene = SyntheticScene(spec.scene_seed, width=k * cfg.width, height=k * cfg.height, focal=k * focal, device=device)
     fine = scene.render_clip(spec.start, cfg.frames, stride=spec.stride).rgb
