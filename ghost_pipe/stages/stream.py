@@ -639,9 +639,14 @@ class _StreamRun:
         bad = nonfinite_camera_frames(ctx.run_dir, intrinsics=known_camera(ctx.run_dir) is None)
         if bad:
             # Said where it first appears; fuse drops such points, and exports that carry cameras refuse them.
+            from ghost_pipe.model.builtin import builtin_weights
+            # The likely cause, for the weights that ran: the built-in demo model's field of view is known to
+            # collapse on some frames of a long stream (README, "The built-in demo model").
+            cause = ("the built-in demo model's field of view collapses on some frames" if not m.checkpoint
+                     and builtin_weights(m.preset) is not None else "wrong checkpoint, or untrained weights?")
             ctx.warn(f"{len(bad)} of {n} frames have a non-finite predicted camera (first: frame {bad[0]}); "
-                     "exports with cameras refuse them unless --skip-bad-frames (wrong checkpoint, or untrained weights?)")
-            ctx.emit("nonfinite_cameras", frames=len(bad), first_frames=bad[:10])
+                     f"exports with cameras refuse them unless --skip-bad-frames ({cause})")
+            ctx.emit("nonfinite_cameras", frames=len(bad), first_frames=bad[:10], cause=cause)
         return {"frames": n, "chunks": self.n_chunks, "resumed_from_chunk": start_chunk if start_chunk else None,
                 "nonfinite_camera_frames": len(bad),
                 "frames_this_session": session_frames,
