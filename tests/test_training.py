@@ -320,4 +320,7 @@ def test_supersampled_clips_are_the_same_views_brought_down_as_decode_brings_fra
     focal = (70 / 2.0) / math.tan(math.radians(spec.fov_w_deg) / 2.0)
     scene = SyntheticScene(spec.scene_seed, width=210, height=168, focal=3 * focal, device="cpu")
     area = F.avg_pool2d(scene.render_clip(spec.start, 2, stride=spec.stride).rgb.permute(0, 3, 1, 2), 3)
+    # A pool of direct renders is not one of supersampled clips (pool.py refuses a pool whose key differs).
+    from ghost_pipe.training.pool import pool_key
+    assert pool_key(fine_cfg, 4) != pool_key(direct_cfg, 4) and "supersample" not in pool_key(direct_cfg, 4)
     assert (fine.images - area).abs().mean() < 0.85 * (direct.images - area).abs().mean()   # 0.77 here

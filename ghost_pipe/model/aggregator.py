@@ -90,7 +90,7 @@ class Aggregator(nn.Module):
         """Whole clip at once, differentiable: global attention frame-causal by an explicit mask (VGGT's
         non-cached forward), equal to streaming the frames one by one. images [S, 3, H, W] -> {layer: [S, P, 2d]}.
         context_frames N > 0: each frame's global attention sees frame 0 and the newest N frames only (the
-        `recent` policy's bounded cache, as the model is used on long videos; Block.windowed)."""
+        `recent` policy's bounded cache, as the model is used on long videos; Attention.windowed)."""
         S = images.shape[0]
         tokens, _, rope, pos = self._embed(images, [0] + [1] * (S - 1))
         P, d = tokens.shape[1], tokens.shape[2]

@@ -57,9 +57,9 @@ class TrainConfig:
     # and lost on the long streamed path).
     context_frames: int = 0
     # Images rendered at this many times the clip's size and brought down as decode brings a video's frames
-    # down (Lanczos, 8-bit), the ground truth rendered at the clip's size: the demo's frames are 378 x 294
-    # renders decoded to 126 x 98, which a model trained only on direct (aliased) renders has never seen.
-    # 1: direct renders.
+    # down (Lanczos, 8-bit), the ground truth rendered at the clip's size, as the demo's 378 x 294 renders
+    # reach the model at 126 x 98. 1: direct renders. Measured on the shipped weights: the same streamed
+    # held-out figures either way (tests/benchmarks/README.md), so the direct renders stay the default.
     supersample: int = 1
 
     def __post_init__(self) -> None:

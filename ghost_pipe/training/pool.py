@@ -44,7 +44,9 @@ class PoolError(RuntimeError):
 def pool_key(cfg: TrainConfig, size: int) -> dict:
     return {"format": "ghost-pipe-clip-pool/1", "generator_version": GENERATOR_VERSION, "seed": cfg.seed,
             "size": size, "frames": cfg.frames, "height": cfg.height, "width": cfg.width,
-            "stride_range": list(cfg.stride_range), "fov_range_deg": list(cfg.fov_range_deg)}
+            "stride_range": list(cfg.stride_range), "fov_range_deg": list(cfg.fov_range_deg),
+            # Supersampled images are other pixels; direct renders keep the key earlier pools were made with.
+            **({"supersample": cfg.supersample} if cfg.supersample != 1 else {})}
 
 
 def _shard_name(index: int) -> str:
