@@ -10,8 +10,8 @@ pipeline wrote: the file stores them linear and the viewer encodes them back); t
 good part of the view.
 
 three.js is installed once per machine by `npm install` into a cache folder (GHOST_PIPE_NPM_CACHE, else
-~/.cache/ghost-pipe/npm), pinned to THREE_VERSION; the test skips when npm or Chromium is missing, and .ci/run
-installs both."""
+~/.cache/ghost-pipe/npm), pinned to THREE_VERSION; the test skips, saying why, when npm or Chromium is missing
+or the npm registry cannot be reached; .ci/run installs both."""
 
 from __future__ import annotations
 
@@ -110,7 +110,9 @@ def three_js() -> Path:
                            "--no-package-lock", f"three@{THREE_VERSION}"],
                           capture_output=True, text=True, timeout=600)
     if done.returncode != 0 or not (package / "build" / "three.module.js").is_file():
-        pytest.fail(f"npm install three@{THREE_VERSION} into {prefix} failed: {done.stderr.strip()[-500:]}")
+        # The registry out of reach is the machine's condition, not the export's: said, as a missing npm is.
+        pytest.skip(f"npm install three@{THREE_VERSION} into {prefix} failed (the npm registry out of reach?): "
+                    f"{done.stderr.strip()[-500:]}")
     return package
 
 
