@@ -48,9 +48,10 @@ def evaluate_streamed(model: StreamVGGT, num_clips: int, frames: int, height: in
         state = policy_state(model, policy, budget, "uniform" if budget else None, image_size=(height, width))
         outs = [model.step(image, state) for image in clip.images]
         depth = torch.stack([o.depth for o in outs]).float()
-        rotation = torch.stack([o.extrinsic[:3, :3] for o in outs]).float()
-        finite = torch.isfinite(torch.stack([o.extrinsic for o in outs])).flatten(1).all(1) & \
+        extrinsic = torch.stack([o.extrinsic for o in outs]).float()
+        finite = torch.isfinite(extrinsic).flatten(1).all(1) & \
             torch.isfinite(torch.stack([o.intrinsic for o in outs])).flatten(1).all(1)
+        rotation = extrinsic[:, :3, :3]
         gt = clip.cam_from_first[:, :3, :3][finite]
         identity = torch.eye(3, device=gt.device).expand_as(gt)
         rows.append({
