@@ -179,6 +179,35 @@ def test_a_few_steps_on_a_fixed_batch_lower_the_loss(clip):
     assert after < 0.8 * before, (before, after)
 
 
+def test_a_chunked_step_weights_its_chunks_as_the_clip_and_truncates_only_the_gradient():
+    """chunk_frames: the loss parts of a step in chunks are the one-pass step's (the camera terms are frame
+    means, so the chunks' frame-weighted sum is exact; the pixel terms are means over valid pixels, equal
+    here where every pixel is valid), and so is every chunk's ground-truth unit (frame 0's); the gradient
+    differs (the carried cache is detached) but not wholly."""
+    cfg = dataclasses.replace(TINY, frames=5, context_frames=2, chunk_frames=2)
+    clip = render_training_clip(train_clip_spec(cfg, 0, 0), cfg, "cpu")
+    assert clip.valid.all()
+    grads, parts = [], []
+    for chunk in (0, 2):
+        torch.manual_seed(cfg.seed)
+        model = build_training_model(cfg).train()
+        parts.append(train_step(model, torch.optim.SGD(model.parameters(), lr=0.0), [clip], loss_weights(cfg),
+                                1e9, torch.device("cpu"), context_frames=2, chunk_frames=chunk))
+        grads.append(torch.cat([p.grad.flatten() for p in model.parameters() if p.grad is not None]))
+    for key in ("loss", "depth", "points", "camera", "camera_translation", "camera_rotation", "camera_fov"):
+        assert parts[1][key] == pytest.approx(parts[0][key], rel=1e-5, abs=1e-7), key
+    cosine = float(torch.nn.functional.cosine_similarity(grads[0], grads[1], dim=0))
+    assert 0.5 < cosine < 1 - 1e-6, cosine
+
+
+def test_chunk_frames_needs_a_bounded_context():
+    with pytest.raises(ValueError, match="needs --context-frames"):
+        dataclasses.replace(TINY, chunk_frames=4)
+    result = CliRunner().invoke(main, ["train-demo-model", "--out", "unused", "--preset", "tiny", "--steps", "1",
+                                       "--chunk-frames", "4"])
+    assert result.exit_code == 2 and "needs --context-frames" in result.output
+
+
 @pytest.fixture(scope="module")
 def tiny_run(tmp_path_factory):
     out = tmp_path_factory.mktemp("tiny_run")

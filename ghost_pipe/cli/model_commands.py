@@ -43,6 +43,10 @@ from ghost_pipe.cli.group import main
 @click.option("--supersample", type=click.IntRange(min=1), default=1, show_default=True,
               help="Render the clips' images at N times their size and bring them down as decode does "
                    "(Lanczos, 8-bit), as the demo's frames are; 1: direct renders.")
+@click.option("--chunk-frames", type=click.IntRange(min=0), default=0, show_default=True,
+              help="With --context-frames: run each clip through the model N frames at a time, the carried "
+                   "cache detached between chunks (truncated gradients; memory bounded by the chunk, so clips "
+                   "as long as a streamed video fit); 0: the clip in one pass.")
 @click.option("--eval-every", type=click.IntRange(min=0), default=0, show_default=True,
               help="Held-out metrics every N steps into events.jsonl (the learning curve); 0: only at the end.")
 @click.option("--resume", is_flag=True, help="Continue the run in --out from its latest valid checkpoint, with its recipe.")
@@ -58,7 +62,7 @@ def train_demo_model_cmd(ctx: click.Context, out_dir: str, preset: str, steps: i
                          frames: int, height: int, width: int, batch: int, lr: float, seed: int, pool_size: int,
                          pool_dir: str | None, layer_scale: float, ramp_steps: int, init_weights: str,
                          stride_max: int, camera_weight: float, context_frames: int, supersample: int,
-                         eval_every: int, resume: bool, export_only: bool,
+                         chunk_frames: int, eval_every: int, resume: bool, export_only: bool,
                          checkpoint_minutes: float, eval_clips: int, device: str | None) -> None:
     """Train a small model (the demo preset by default) on synthetic clips, rendered on the fly or from a
     pre-rendered pool, from scratch or from --init-weights; write its weights and a model card with held-out
@@ -78,7 +82,7 @@ def train_demo_model_cmd(ctx: click.Context, out_dir: str, preset: str, steps: i
     recipe = {"preset": preset, "steps": steps, "frames": frames, "height": height, "width": width, "batch": batch,
               "lr": lr, "seed": seed, "pool_size": pool_size, "layer_scale": layer_scale, "ramp_steps": ramp_steps,
               "init_weights": init_weights or "", "stride_range": (1, stride_max), "camera_weight": camera_weight,
-              "context_frames": context_frames, "supersample": supersample}
+              "context_frames": context_frames, "supersample": supersample, "chunk_frames": chunk_frames}
     param_of = {"stride_range": "stride_max"}          # recipe keys whose option has another name
     explicit = {k: v for k, v in recipe.items()
                 if ctx.get_parameter_source(param_of.get(k, k)) is not ParameterSource.DEFAULT}

@@ -7,7 +7,7 @@ from collections.abc import Callable
 import torch
 from torch import nn
 
-from ghost_pipe.model.kv_cache import LayerKVCache
+from ghost_pipe.model.kv_cache import LayerKVCache, WindowCarry
 from ghost_pipe.model.layers.block import Block
 from ghost_pipe.model.layers.rope import RotaryTables, patch_positions
 
@@ -86,13 +86,17 @@ class Aggregator(nn.Module):
         return tokens, patch_tokens, rope, pos
 
     def forward_clip(self, images: torch.Tensor, keep_layers: set[int] | None = None,
-                     context_frames: int = 0) -> dict[int, torch.Tensor]:
+                     context_frames: int = 0, carry: list[WindowCarry] | None = None) -> dict[int, torch.Tensor]:
         """Whole clip at once, differentiable: global attention frame-causal by an explicit mask (VGGT's
         non-cached forward), equal to streaming the frames one by one. images [S, 3, H, W] -> {layer: [S, P, 2d]}.
         context_frames N > 0: each frame's global attention sees frame 0 and the newest N frames only (the
-        `recent` policy's bounded cache, as the model is used on long videos; Attention.windowed)."""
+        `recent` policy's bounded cache, as the model is used on long videos; Attention.windowed).
+        carry (with N > 0): images are the next chunk of a longer clip; one WindowCarry a layer."""
         S = images.shape[0]
-        tokens, _, rope, pos = self._embed(images, [0] + [1] * (S - 1))
+        if carry is not None and not context_frames:
+            raise ValueError("a chunked clip needs a bounded context (context_frames > 0)")
+        first = carry is None or carry[0].next_frame == 0
+        tokens, _, rope, pos = self._embed(images, [0 if first else 1] + [1] * (S - 1))
         P, d = tokens.shape[1], tokens.shape[2]
         rope_clip = RotaryTables(pos.repeat(S, 1), self.head_dim, self.rope_freq, dtype=torch.float32)
         frame_of = torch.arange(S, device=images.device).repeat_interleave(P)
@@ -102,7 +106,8 @@ class Aggregator(nn.Module):
             tokens = self.frame_blocks[i](tokens, rope=rope)
             frame_out = tokens
             if context_frames:
-                tokens = self.global_blocks[i](tokens, rope=rope, window=context_frames)
+                tokens = self.global_blocks[i](tokens, rope=rope, window=context_frames,
+                                               carry=None if carry is None else carry[i])
             else:
                 tokens = self.global_blocks[i](tokens.reshape(1, S * P, d), rope=rope_clip,
                                                attn_mask=mask).reshape(S, P, d)

@@ -295,3 +295,43 @@ class ClipKVCache:
     def append(self, k: torch.Tensor, v: torch.Tensor, frame_index: int) -> None:
         self.keys = k if self.keys is None else torch.cat([self.keys, k], dim=2)
         self.values = v if self.values is None else torch.cat([self.values, v], dim=2)
+
+
+class WindowCarry:
+    """What one global layer hands from a chunk of a streamed training clip to the next (truncated
+    gradients through a detached cache): the keys and values of frame 0 and of the newest frames the next
+    chunk's window still reaches, detached, with their frame numbers. `Attention.windowed` reads it before a
+    chunk and refills it after."""
+
+    def __init__(self) -> None:
+        self.keys: torch.Tensor | None = None      # [F, heads, P, head_dim]
+        self.values: torch.Tensor | None = None
+        self.frames: torch.Tensor | None = None    # [F] frame numbers within the clip
+        self.next_frame = 0                       # the frame number the next chunk starts at
+
+    def keep(self, keys: torch.Tensor, values: torch.Tensor, frames: torch.Tensor, window: int) -> None:
+        """Retain, detached, frame 0 and the frames later chunks can still see: a frame t attends to frames
+        t - window + 1 .. t, so after frame `last` the next chunk needs frames last - window + 2 onwards."""
+        last = int(frames[-1])
+        kept = (frames == 0) | (frames >= last - window + 2)
+        self.keys, self.values = keys[kept].detach(), values[kept].detach()
+        self.frames, self.next_frame = frames[kept], last + 1
+
+
+class ChunkCarry:
+    """The state a streamed training clip carries between its chunks: one WindowCarry a global layer and the
+    camera head's trunk caches (which streaming never evicts), detached after each chunk's backward so the
+    gradients stop at the chunk boundary."""
+
+    def __init__(self, depth: int, trunk_depth: int) -> None:
+        self.windows = [WindowCarry() for _ in range(depth)]
+        self.trunk = [ClipKVCache() for _ in range(trunk_depth)]
+
+    @property
+    def next_frame(self) -> int:
+        return self.windows[0].next_frame
+
+    def detach(self) -> None:
+        for cache in self.trunk:
+            if cache.keys is not None:
+                cache.keys, cache.values = cache.keys.detach(), cache.values.detach()

@@ -14,7 +14,7 @@ from ghost_pipe.model.conv_encoder import ConvEncoder
 from ghost_pipe.model.dinov2 import DinoV2
 from ghost_pipe.model.heads.camera_head import CameraHead
 from ghost_pipe.model.heads.dpt_head import DPTHead
-from ghost_pipe.model.kv_cache import ClipKVCache, KVCache, LayerKVCache
+from ghost_pipe.model.kv_cache import ChunkCarry, ClipKVCache, KVCache, LayerKVCache
 from ghost_pipe.model.pose_encoding import pose_encoding_to_extri_intri
 from ghost_pipe.model.state import StreamState
 
@@ -145,17 +145,25 @@ class StreamVGGT(nn.Module):
             policy.end_frame(state, out)
         return out
 
-    def forward_clip(self, images: torch.Tensor, context_frames: int = 0) -> dict[str, torch.Tensor]:
+    def new_chunk_carry(self) -> ChunkCarry:
+        """An empty carry for `forward_clip` over a clip given chunk by chunk (truncated gradients)."""
+        return ChunkCarry(self.cfg.depth, self.cfg.camera_trunk_depth)
+
+    def forward_clip(self, images: torch.Tensor, context_frames: int = 0,
+                     carry: ChunkCarry | None = None) -> dict[str, torch.Tensor]:
         """Differentiable whole-clip pass for training, numerically the streaming path (the camera head runs
         frame by frame with the same per-iteration cache as `step`). images [S, 3, H, W] in [0, 1] ->
         depth [S, H, W], depth_conf [S, H, W], points [S, H, W, 3], points_conf [S, H, W], pose_enc [S, 9].
         context_frames N > 0: the stream under the `recent` policy at (N + 1) frames' tokens a layer (frame 0
-        and the newest N frames); 0: the full cache."""
+        and the newest N frames); 0: the full cache. carry (with N > 0; `new_chunk_carry`): images are the
+        next chunk of a longer clip, the chunks' outputs together those of the clip in one pass; call
+        `carry.detach()` after each chunk's backward to stop the gradients there."""
         cfg = self.cfg
         S, _, H, W = images.shape
         tokens = self.aggregator.forward_clip(images, keep_layers=set(cfg.head_layers) | {cfg.depth - 1},
-                                              context_frames=context_frames)
-        caches = [ClipKVCache() for _ in range(cfg.camera_trunk_depth)]
+                                              context_frames=context_frames,
+                                              carry=None if carry is None else carry.windows)
+        caches = [ClipKVCache() for _ in range(cfg.camera_trunk_depth)] if carry is None else carry.trunk
         cam = tokens[cfg.depth - 1][:, :1]                                       # [S, 1, 2d]
         pose_enc = torch.cat([self.camera_head.step(cam[t:t + 1], caches, frame_index=t) for t in range(S)])
         depth, depth_conf = self.depth_head(tokens, H, W, cfg.patch_start_idx)

@@ -61,6 +61,12 @@ class TrainConfig:
     # reach the model at 126 x 98. 1: direct renders. Measured on the shipped weights: the same streamed
     # held-out figures either way (tests/benchmarks/README.md), so the direct renders stay the default.
     supersample: int = 1
+    # Truncated gradients through a detached cache: with context_frames N > 0, a clip goes through the model
+    # this many frames at a time, each chunk's backward run before the next chunk's forward and the carried
+    # keys and values detached, so memory is bounded by the chunk, not the clip, and clips as long as the
+    # demo's stream (240 frames) fit in memory (a 120-frame clip in one pass held 14 GB). The forward
+    # outputs equal the one-pass clip's; only gradients across a chunk boundary are dropped. 0: one pass.
+    chunk_frames: int = 0
 
     def __post_init__(self) -> None:
         try:
@@ -87,6 +93,10 @@ class TrainConfig:
             (self.pool_size >= 0, f"pool_size {self.pool_size} < 0"),
             (self.context_frames >= 0, f"--context-frames {self.context_frames} < 0"),
             (self.supersample >= 1, f"--supersample {self.supersample} must be at least 1"),
+            (self.chunk_frames >= 0, f"--chunk-frames {self.chunk_frames} < 0"),
+            (not self.chunk_frames or self.context_frames > 0,
+             f"--chunk-frames {self.chunk_frames} needs --context-frames: a chunk carries a bounded window "
+             "of earlier frames (the full cache would carry the whole clip)"),
         ]
         for ok, message in checks:
             if not ok:

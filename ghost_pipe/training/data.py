@@ -13,7 +13,7 @@ Seed ranges keep the sets apart:
 from __future__ import annotations
 
 import math
-from dataclasses import asdict, dataclass
+from dataclasses import asdict, dataclass, replace
 
 import cv2
 import numpy as np
@@ -55,6 +55,12 @@ class TrainingClip:
     cam_from_first: torch.Tensor   # [S, 4, 4] camera i from camera 0 (OpenCV axes); [0] is the identity
     intrinsic: torch.Tensor        # [3, 3] pixels
     spec: ClipSpec
+
+    def frames(self, start: int, stop: int) -> TrainingClip:
+        """Frames start .. stop - 1, their ground truth still in frame 0's camera (a chunk of the clip)."""
+        return replace(self, images=self.images[start:stop], depth=self.depth[start:stop],
+                       points=self.points[start:stop], valid=self.valid[start:stop],
+                       cam_from_first=self.cam_from_first[start:stop])
 
 
 def _draw_spec(rng: np.random.Generator, scene_seed: int, cfg: TrainConfig) -> ClipSpec:

@@ -49,7 +49,7 @@ from ghost_pipe.training.data import (
 from ghost_pipe.training.device import autocast, autocast_dtype, training_device
 from ghost_pipe.training.evaluation import evaluate_held_out
 from ghost_pipe.training.init import init_for_training
-from ghost_pipe.training.losses import FOV_WEIGHT, LossWeights, clip_loss
+from ghost_pipe.training.losses import FOV_WEIGHT, LossWeights, clip_loss, scene_scale
 from ghost_pipe.training.model_card import held_out_summary, write_model_card
 from ghost_pipe.training.pool import ClipSource
 from ghost_pipe.training.schedule import make_scheduler
@@ -114,18 +114,28 @@ def make_optimizer(model: StreamVGGT, cfg: TrainConfig) -> torch.optim.AdamW:
 
 def train_step(model: StreamVGGT, optimizer: torch.optim.Optimizer, clips: list[TrainingClip],
                weights: LossWeights, grad_clip: float, device: torch.device,
-               context_frames: int = 0) -> dict[str, float]:
+               context_frames: int = 0, chunk_frames: int = 0) -> dict[str, float]:
     """One optimizer step over `clips` (gradients accumulated clip by clip); the mean loss parts and grad norm.
-    context_frames: global attention's window (TrainConfig.context_frames)."""
+    context_frames: global attention's window (TrainConfig.context_frames); chunk_frames: truncated
+    gradients (TrainConfig.chunk_frames), each chunk's loss weighted by its share of the clip's frames."""
     optimizer.zero_grad(set_to_none=True)
     total: dict[str, float] = {}
     for clip in clips:
-        with autocast(device):
-            pred = model.forward_clip(clip.images, context_frames)
-        loss, parts = clip_loss(pred, clip, weights)
-        (loss / len(clips)).backward()
-        for key, value in parts.items():
-            total[key] = total.get(key, 0.0) + value / len(clips)
+        S = clip.images.shape[0]
+        step = chunk_frames or S
+        carry = model.new_chunk_carry() if chunk_frames else None
+        scale = scene_scale(clip.points, clip.valid)
+        for start in range(0, S, step):
+            part = clip.frames(start, min(S, start + step))
+            share = part.images.shape[0] / S / len(clips)
+            with autocast(device):
+                pred = model.forward_clip(part.images, context_frames, carry)
+            loss, parts = clip_loss(pred, part, weights, scale)
+            (loss * share).backward()
+            if carry is not None:
+                carry.detach()
+            for key, value in parts.items():
+                total[key] = total.get(key, 0.0) + value * share
     grad_norm = torch.nn.utils.clip_grad_norm_(model.parameters(), grad_clip)
     optimizer.step()
     return {**total, "grad_norm": float(grad_norm)}
@@ -145,7 +155,8 @@ def measure_step_seconds(model: StreamVGGT, cfg: TrainConfig, device: torch.devi
             clips = [source.calibration(k * cfg.batch + i) if source is not None else
                      render_training_clip(calibration_clip_spec(cfg, k * cfg.batch + i), cfg, device)
                      for i in range(cfg.batch)]
-            train_step(probe, optimizer, clips, weights, cfg.grad_clip, device, cfg.context_frames)
+            train_step(probe, optimizer, clips, weights, cfg.grad_clip, device, cfg.context_frames,
+                       cfg.chunk_frames)
             if device.type == "cuda":
                 torch.cuda.synchronize(device)
             times.append(time.perf_counter() - start)
@@ -255,7 +266,7 @@ def train(
             clips = [source.train(step, item) for item in range(cfg.batch)]
             lr = scheduler.get_last_lr()[0]
             parts = train_step(model, optimizer, clips, loss_weights(cfg, step), cfg.grad_clip, dev,
-                               cfg.context_frames)
+                               cfg.context_frames, cfg.chunk_frames)
             if not math.isfinite(parts["loss"]):
                 raise TrainingError(f"loss is {parts['loss']} at step {step + 1}: training diverged "
                                     f"(try a lower --lr than {cfg.lr:g})")

@@ -97,13 +97,16 @@ def camera_loss(pose_enc: torch.Tensor, gt_enc: torch.Tensor) -> dict[str, torch
     }
 
 
-def clip_loss(pred: dict[str, torch.Tensor], clip: TrainingClip,
-              weights: LossWeights = LossWeights()) -> tuple[torch.Tensor, dict[str, float]]:
-    """The total loss of one clip's `forward_clip` output and its parts (as floats, for logging)."""
+def clip_loss(pred: dict[str, torch.Tensor], clip: TrainingClip, weights: LossWeights = LossWeights(),
+              scale: torch.Tensor | None = None) -> tuple[torch.Tensor, dict[str, float]]:
+    """The total loss of one clip's `forward_clip` output and its parts (as floats, for logging). scale:
+    the ground truth's unit when `clip` is a chunk of a longer clip (the whole clip's scene_scale, from its
+    frame 0); None: this clip's own."""
     pred = {k: v.float() for k, v in pred.items()}       # losses in fp32 even when the forward ran in bf16
     S, H, W = clip.depth.shape
     valid = clip.valid
-    scale = scene_scale(clip.points, valid)
+    if scale is None:
+        scale = scene_scale(clip.points, valid)
     depth_gt = (clip.depth / scale).nan_to_num(0.0)      # invalid pixels are masked; keep their values finite
     points_gt = (clip.points / scale).nan_to_num(0.0)
     depth_error = (pred["depth"] - depth_gt).abs()

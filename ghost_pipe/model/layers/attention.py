@@ -4,7 +4,7 @@ import torch
 import torch.nn.functional as F
 from torch import nn
 
-from ghost_pipe.model.kv_cache import LayerKVCache
+from ghost_pipe.model.kv_cache import LayerKVCache, WindowCarry
 from ghost_pipe.model.layers.rope import RotaryTables
 
 
@@ -57,14 +57,19 @@ class Attention(nn.Module):
             q, k = rope.apply(q), rope.apply(k)
         return q, k, v
 
-    def windowed(self, x: torch.Tensor, rope: RotaryTables, window: int) -> torch.Tensor:
+    def windowed(self, x: torch.Tensor, rope: RotaryTables, window: int,
+                 carry: WindowCarry | None = None) -> torch.Tensor:
         """Whole-clip global attention under a bounded cache, differentiable (training): x [S, P, C], one
         frame a row; frame t attends to frame 0 and to the newest `window` frames, itself included, as the
         `recent` policy's cache holds them at a budget of (window + 1) frames' tokens a layer. Frames that
         fit in the window see every earlier frame (one causal block); each later frame gathers its
-        window + 1 frames, so memory grows with S * window, not with S^2 as a dense mask would."""
+        window + 1 frames, so memory grows with S * window, not with S^2 as a dense mask would.
+        carry: x is the next chunk of a longer clip, whose earlier frames' keys and values the carry holds
+        (detached: truncated gradients); it is refilled with this chunk's."""
         S, P, C = x.shape
         q, k, v = self._project(x, rope)            # each [S, heads, P, head_dim]
+        if carry is not None:
+            return self._windowed_chunk(q, k, v, window, carry)
         early = min(S, window + 1)                  # frames 0 .. window see the whole clip so far
         frame_of = torch.arange(early, device=x.device).repeat_interleave(P)
         causal = frame_of[None, :] <= frame_of[:, None]
@@ -86,3 +91,26 @@ class Attention(nn.Module):
             parts.append(F.scaled_dot_product_attention(q[early:], gathered(k), gathered(v)))
         out = torch.cat(parts)                      # [S, heads, P, D]
         return self.proj(out.transpose(1, 2).reshape(S, P, C))
+
+    def _windowed_chunk(self, q: torch.Tensor, k: torch.Tensor, v: torch.Tensor, window: int,
+                        carry: WindowCarry) -> torch.Tensor:
+        """`windowed` for one chunk of a clip: the chunk's queries over the carried frames and its own, one
+        dense masked attention (a chunk is short, so the mask stays small)."""
+        S, _, P, _ = q.shape
+        frames = carry.next_frame + torch.arange(S, device=q.device)
+        if carry.keys is not None:
+            k, v = torch.cat([carry.keys.to(k.dtype), k]), torch.cat([carry.values.to(v.dtype), v])
+            key_frames = torch.cat([carry.frames, frames])
+        else:
+            key_frames = frames
+        f, t = key_frames[None, :], frames[:, None]
+        visible = (f == 0) | ((f <= t) & (f > t - window))                       # [S, F]: the rule above
+        mask = visible.repeat_interleave(P, 0).repeat_interleave(P, 1)
+
+        def as_one(m: torch.Tensor) -> torch.Tensor:    # [F, heads, P, D] -> [1, heads, F * P, D]
+            return m.transpose(0, 1).reshape(1, self.num_heads, -1, self.head_dim)
+
+        out = F.scaled_dot_product_attention(as_one(q), as_one(k), as_one(v), attn_mask=mask)
+        carry.keep(k, v, key_frames, window)
+        out = out.reshape(self.num_heads, S, P, self.head_dim).permute(1, 2, 0, 3)   # [S, P, heads, D]
+        return self.proj(out.reshape(S, P, self.num_heads * self.head_dim))

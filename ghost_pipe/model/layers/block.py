@@ -3,7 +3,7 @@ from __future__ import annotations
 import torch
 from torch import nn
 
-from ghost_pipe.model.kv_cache import LayerKVCache
+from ghost_pipe.model.kv_cache import LayerKVCache, WindowCarry
 from ghost_pipe.model.layers.attention import Attention
 from ghost_pipe.model.layers.mlp import LayerScale, Mlp
 from ghost_pipe.model.layers.rope import RotaryTables
@@ -37,11 +37,12 @@ class Block(nn.Module):
         frame_index: int = 0,
         attn_mask: torch.Tensor | None = None,
         window: int = 0,
+        carry: WindowCarry | None = None,
     ) -> torch.Tensor:
         """window > 0: x is a whole clip [S, P, C], one frame a row, under `Attention.windowed` (a bounded
-        cache's context, training)."""
+        cache's context, training); with `carry`, the next chunk of a longer clip."""
         h = self.norm1(x)
-        h = (self.attn.windowed(h, rope, window) if window else
+        h = (self.attn.windowed(h, rope, window, carry) if window else
              self.attn(h, rope=rope, kv_cache=kv_cache, frame_index=frame_index, attn_mask=attn_mask))
         x = x + self.ls1(h)
         return x + self.ls2(self.mlp(self.norm2(x)))
