@@ -127,10 +127,10 @@ def summarise(run_dir: Path, summaries: dict, wall: float, scene_dir: Path | Non
     if (run_dir / METRICS_JSON).is_file():
         metrics = json.loads((run_dir / METRICS_JSON).read_text())
     step_s = sum(table.column("step_ms").to_pylist()) / 1000.0
-    from ghost_pipe.model.builtin import builtin_weights
+    from ghost_pipe.model.builtin import builtin_weights_run
     # The weights that ran, from the run's job.toml: --checkpoint, or `--set model.checkpoint=...`.
     checkpoint = spec.get("model", {}).get("checkpoint") or None
-    builtin = None if checkpoint else builtin_weights(preset)
+    builtin = builtin_weights_run(preset, checkpoint)
     if oracle:
         model = ("oracle: the input's ground truth (depth and cameras, in metres) through the same stages; "
                  "no model ran")

@@ -24,6 +24,13 @@ def builtin_weights(preset: str) -> Path | None:
     return path if path.is_file() else None
 
 
+def builtin_weights_run(preset: str, checkpoint: str | None) -> Path | None:
+    """The shipped weights a job's `[model]` runs: the preset's built-in file when it names no checkpoint
+    (a checkpoint, or a preset that ships none: None). One answer for the settings, the stream's warnings
+    and the demo's summary."""
+    return None if checkpoint else builtin_weights(preset)
+
+
 def builtin_card(preset: str) -> Path | None:
     """The shipped model card (JSON) beside the weights of `preset`."""
     return WEIGHTS_DIR / "model_card.json" if builtin_weights(preset) is not None else None

@@ -144,10 +144,10 @@ class StreamParams:
 def load_model(m: ModelParams):
     """The model of a job; CheckpointError (wrong keys, unreadable file) becomes a one-line StageError."""
     from ghost_pipe.model import CheckpointError, load_streamvggt
-    from ghost_pipe.model.builtin import builtin_weights
+    from ghost_pipe.model.builtin import builtin_weights_run
     from ghost_pipe.io.hub import HubError, resolve_checkpoint
     try:
-        path = resolve_checkpoint(m.checkpoint) if m.checkpoint else builtin_weights(m.preset)
+        path = resolve_checkpoint(m.checkpoint) if m.checkpoint else builtin_weights_run(m.preset, m.checkpoint)
         dtype = torch.bfloat16 if m.cpu_dtype() == "bf16" else None
         return load_streamvggt(path, preset=m.preset, device=resolve_device(m.device), seed=m.seed, dtype=dtype)
     except (CheckpointError, HubError) as exc:
@@ -639,11 +639,12 @@ class _StreamRun:
         bad = nonfinite_camera_frames(ctx.run_dir, intrinsics=known_camera(ctx.run_dir) is None)
         if bad:
             # Said where it first appears; fuse drops such points, and exports that carry cameras refuse them.
-            from ghost_pipe.model.builtin import builtin_weights
+            from ghost_pipe.model.builtin import builtin_weights_run
             # The likely cause, for the weights that ran: the built-in demo model's field of view is known to
             # collapse on some frames of a long stream (README, "The built-in demo model").
-            cause = ("the built-in demo model's field of view collapses on some frames" if not m.checkpoint
-                     and builtin_weights(m.preset) is not None else "wrong checkpoint, or untrained weights?")
+            cause = ("the built-in demo model's field of view collapses on some frames"
+                     if builtin_weights_run(m.preset, m.checkpoint) is not None
+                     else "wrong checkpoint, or untrained weights?")
             ctx.warn(f"{len(bad)} of {n} frames have a non-finite predicted camera (first: frame {bad[0]}); "
                      f"exports with cameras refuse them unless --skip-bad-frames ({cause})")
             ctx.emit("nonfinite_cameras", frames=len(bad), first_frames=bad[:10], cause=cause)
