@@ -288,6 +288,12 @@ def test_cli_trains_and_reports_against_baselines(tmp_path):
     assert result.exit_code == 0, result.output
     assert "trained 2/2 steps" in result.output and "mean depth map" in result.output
     assert (tmp_path / "run" / "model.safetensors").is_file() and (tmp_path / "run" / "model_card.md").is_file()
+    chunked = CliRunner().invoke(main, ["train-demo-model", "--out", str(tmp_path / "chunked"), "--preset", "tiny",
+                                        "--frames", "5", "--height", "42", "--width", "56", "--steps", "1",
+                                        "--context-frames", "2", "--chunk-frames", "2", "--eval-clips", "1"])
+    assert chunked.exit_code == 0, chunked.output
+    recipe = json.loads((tmp_path / "chunked" / "model_card.json").read_text())["recipe"]
+    assert recipe["chunk_frames"] == 2 and recipe["context_frames"] == 2
 
 
 def test_streamed_held_out_without_eviction_is_the_whole_clip_pass():
