@@ -144,10 +144,10 @@ class StreamParams:
 def load_model(m: ModelParams):
     """The model of a job; CheckpointError (wrong keys, unreadable file) becomes a one-line StageError."""
     from ghost_pipe.model import CheckpointError, load_streamvggt
-    from ghost_pipe.model.builtin import builtin_weights_run
+    from ghost_pipe.model.builtin import builtin_weights
     from ghost_pipe.io.hub import HubError, resolve_checkpoint
     try:
-        path = resolve_checkpoint(m.checkpoint) if m.checkpoint else builtin_weights_run(m.preset, m.checkpoint)
+        path = resolve_checkpoint(m.checkpoint) if m.checkpoint else builtin_weights(m.preset)
         dtype = torch.bfloat16 if m.cpu_dtype() == "bf16" else None
         return load_streamvggt(path, preset=m.preset, device=resolve_device(m.device), seed=m.seed, dtype=dtype)
     except (CheckpointError, HubError) as exc:
