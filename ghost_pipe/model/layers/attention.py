@@ -73,10 +73,7 @@ class Attention(nn.Module):
         early = min(S, window + 1)                  # frames 0 .. window see the whole clip so far
         frame_of = torch.arange(early, device=x.device).repeat_interleave(P)
         causal = frame_of[None, :] <= frame_of[:, None]
-
-        def as_one(t: torch.Tensor) -> torch.Tensor:    # [F, heads, P, D] -> [1, heads, F * P, D]
-            return t.transpose(0, 1).reshape(1, self.num_heads, -1, self.head_dim)
-
+        as_one = self._frames_as_one
         head = F.scaled_dot_product_attention(as_one(q[:early]), as_one(k[:early]), as_one(v[:early]),
                                               attn_mask=causal)
         parts = [head.reshape(self.num_heads, early, P, self.head_dim).transpose(0, 1)]
@@ -92,6 +89,10 @@ class Attention(nn.Module):
         out = torch.cat(parts)                      # [S, heads, P, D]
         return self.proj(out.transpose(1, 2).reshape(S, P, C))
 
+    def _frames_as_one(self, m: torch.Tensor) -> torch.Tensor:
+        """[F, heads, P, D] -> [1, heads, F * P, D]: several frames' tokens as one sequence."""
+        return m.transpose(0, 1).reshape(1, self.num_heads, -1, self.head_dim)
+
     def _windowed_chunk(self, q: torch.Tensor, k: torch.Tensor, v: torch.Tensor, window: int,
                         carry: WindowCarry) -> torch.Tensor:
         """`windowed` for one chunk of a clip: the chunk's queries over the carried frames and its own, one
@@ -106,10 +107,7 @@ class Attention(nn.Module):
         f, t = key_frames[None, :], frames[:, None]
         visible = (f == 0) | ((f <= t) & (f > t - window))                       # [S, F]: the rule above
         mask = visible.repeat_interleave(P, 0).repeat_interleave(P, 1)
-
-        def as_one(m: torch.Tensor) -> torch.Tensor:    # [F, heads, P, D] -> [1, heads, F * P, D]
-            return m.transpose(0, 1).reshape(1, self.num_heads, -1, self.head_dim)
-
+        as_one = self._frames_as_one
         out = F.scaled_dot_product_attention(as_one(q), as_one(k), as_one(v), attn_mask=mask)
         carry.keep(k, v, key_frames, window)
         out = out.reshape(self.num_heads, S, P, self.head_dim).permute(1, 2, 0, 3)   # [S, P, heads, D]
