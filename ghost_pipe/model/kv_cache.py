@@ -327,10 +327,6 @@ class ChunkCarry:
         self.windows = [WindowCarry() for _ in range(depth)]
         self.trunk = [ClipKVCache() for _ in range(trunk_depth)]
 
-    @property
-    def next_frame(self) -> int:
-        return self.windows[0].next_frame
-
     def detach(self) -> None:
         for cache in self.trunk:
             if cache.keys is not None:
