@@ -134,15 +134,16 @@ def test_preempted_mid_stream_requeues_and_matches_the_local_backend(cluster, sc
 @pytest.mark.slow     # a Slurm job killed and resubmitted to done (about 33 s); CI runs it with the slow ones
 def test_a_vanished_allocation_shows_as_interrupted_and_resume_submits_it_again(cluster, scene, tmp_path):
     root = tmp_path / "slurm"
-    # 40 frames: the kill lands once the stream has started; where in the job it lands does not matter.
+    # 40 frames: the kill lands while the job runs; in which stage does not matter. (Waiting for the heartbeat
+    # to name the stream raced: on a fast machine the random model streams 40 frames between two beats.)
     job_file = write_job(tmp_path / "gone.toml", _job("gone", scene, frames=40))
     job_id = _submit(job_file, root)
     run_dir = root / "gone"
 
-    def streaming():
-        holder = json.loads((run_dir / "lock.json").read_text()) if (run_dir / "lock.json").is_file() else {}
-        return holder.get("stage") == "stream"
-    _wait("the stream to start", streaming, cluster, run_dir=run_dir)
+    def running():
+        record = run_dir / "state.json"
+        return record.is_file() and json.loads(record.read_text()).get("state") == "running"
+    _wait("the job to start", running, cluster, run_dir=run_dir)
     # The allocation ends under the job (scancel --full: every process of it signalled and killed).
     cluster.run("scancel", "--full", "--signal=KILL", job_id)
     _wait("Slurm to drop the job", lambda: cluster.job_state(job_id) == "", cluster)
