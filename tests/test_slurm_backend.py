@@ -89,11 +89,12 @@ def test_preempted_mid_stream_requeues_and_matches_the_local_backend(cluster, sc
     sbatch = next((run_dir / "slurm").glob("*_submission.sh")).read_text()
     assert "#SBATCH --signal=USR1@120" in sbatch and "#SBATCH --requeue" in sbatch and "--time=30" in sbatch
 
-    # Mid-stream (the heartbeat says frames are done, not all), Slurm's warning signal to every process of
-    # the job, as before a time limit: `scancel --signal=USR1` is what slurmctld sends at --signal's time.
+    # Mid-stream (a chunk's snapshot is written, the stream is not through), Slurm's warning signal to every
+    # process of the job, as before a time limit: `scancel --signal=USR1` is what slurmctld sends at --signal's
+    # time. The snapshot events, not the 2-second heartbeat: on a fast CPU the tiny model streams frames 20 to
+    # 100 between two beats, and the wait then never ends.
     def streaming():
-        holder = json.loads((run_dir / "lock.json").read_text()) if (run_dir / "lock.json").is_file() else {}
-        return holder.get("stage") == "stream" and 20 <= (holder.get("frames_done") or 0) < 100
+        return any(16 <= e.get("frames_done", -1) < 100 for e in _events(run_dir, "snapshot"))
     _wait("the stream to be under way", streaming, cluster, run_dir=run_dir)
     status = job_status(run_dir)
     assert status["state"] == "running" and status["slurm_state"] == "RUNNING", status
