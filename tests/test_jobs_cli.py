@@ -183,6 +183,23 @@ def test_worker_runs_the_queue_and_survives_a_failing_job(tmp_path):
     _fails(cli("export", "nobody", "--format", "ply", "--root", str(root)), 2, "no job 'nobody'")
 
 
+def test_the_heartbeat_names_each_stage_as_it_runs_however_short(tmp_path):
+    """`lock.json` is rewritten when a stage (or a stage's step) reports its first progress, not only every
+    2 s: at each stage's end it names that stage, though refine and mesh here take a fraction of a beat."""
+    from ghost_pipe.jobs.backends.registry import make_executor
+    from ghost_pipe.jobs.runner import Runner
+    root = tmp_path / "out"
+    job = write_job(tmp_path / "a.toml", job_dict("a", BUILDING))
+    named = {}
+
+    def at_stage_end(event, fields):
+        if event == "stage_done":
+            named[fields["stage"]] = json.loads((root / "a" / "lock.json").read_text()).get("stage")
+    Runner(root / "a", load_job(job), on_event=at_stage_end, executor=make_executor()).run()
+    assert set(named) == {"decode", "stream", "refine", "fuse", "mesh", "evaluate"}
+    assert named == {stage: stage for stage in named}, named
+
+
 def test_cancel_a_running_job_then_resume(tmp_path):
     from ghost_pipe.jobs.backends.registry import make_executor
     from ghost_pipe.jobs.runner import JobCancelled, Runner

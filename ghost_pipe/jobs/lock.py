@@ -56,6 +56,7 @@ class JobLock:
         self._stop = threading.Event()
         self._thread: threading.Thread | None = None
         self._started = 0.0
+        self._writing = threading.Lock()      # the heartbeat thread and beat() share one temp file name
 
     def acquire(self) -> "JobLock":
         fd = os.open(self.run_dir / LOCK_FILE, os.O_RDWR | os.O_CREAT, 0o666)     # the umask decides (io/atomic)
@@ -72,7 +73,7 @@ class JobLock:
         # A holder record left behind means its writer died without releasing: report it, then take over.
         self.previous = read_holder(self.run_dir)
         self._started = time.time()
-        self._beat()
+        self.beat()
         self._stop.clear()
         self._thread = threading.Thread(target=self._run, name="ghost-pipe-heartbeat", daemon=True)
         self._thread.start()
@@ -82,15 +83,18 @@ class JobLock:
         return {"pid": os.getpid(), "host": socket.gethostname(), "started": self._started,
                 "heartbeat": time.time(), **self.info()}
 
-    def _beat(self) -> None:
-        try:
-            write_json_atomic(self.run_dir / HOLDER_FILE, self._record(), durable=False)
-        except OSError:
-            pass   # a missed beat is harmless; the lock itself is the kernel's
+    def beat(self) -> None:
+        """Rewrite `lock.json` now (the runner calls it when a stage or a stage's step begins, so `status`
+        names a step shorter than the heartbeat's interval)."""
+        with self._writing:
+            try:
+                write_json_atomic(self.run_dir / HOLDER_FILE, self._record(), durable=False)
+            except OSError:
+                pass   # a missed beat is harmless; the lock itself is the kernel's
 
     def _run(self) -> None:
         while not self._stop.wait(self.interval):
-            self._beat()
+            self.beat()
 
     def release(self) -> None:
         self._stop.set()

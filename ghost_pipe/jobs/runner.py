@@ -171,6 +171,7 @@ class Runner:
         self._last_snapshot: float | None = None      # when the stream last wrote one (the heartbeat shows its age)
         self._saved_frames: int | None = None         # frames the newest snapshot holds
         self._device: str | None = None
+        self._lock: JobLock | None = None            # held while run() runs
 
     def stream_device(self) -> str:
         """The stream stage's device, resolved where it runs (asked of the executor once: a Ray task)."""
@@ -392,9 +393,17 @@ class Runner:
         elapsed = now - origin[0]
         rate = (done - origin[1]) / elapsed if elapsed > 0.5 and done > origin[1] else None
         eta = (total - done) / rate if rate and total else None
+        new_step = (self.progress.get("stage"), self.progress.get("phase")) != (stage, live.get("phase"))
         self.progress = {"stage": stage, "frames_done": done, "frames_total": total,
                          "rate_fps": round(rate, 3) if rate else None, "eta_s": round(eta, 1) if eta else None,
                          **live, "last_snapshot": self._last_snapshot}
+        if new_step:
+            self._beat_now()
+
+    def _beat_now(self) -> None:
+        """`status` sees a new stage or step now, not at the next heartbeat (a step can be shorter than one)."""
+        if self._lock is not None:
+            self._lock.beat()
 
     def _context(self) -> StageContext:
         return StageContext(self.run_dir, emit=self._emit, stop_requested=lambda: cancel_requested(self.run_dir),
@@ -412,12 +421,14 @@ class Runner:
         # The heartbeat's live numbers: this process's, or those a stage running elsewhere reports.
         lock = JobLock(self.run_dir, info=lambda: {**self.progress, **self.executor.live_progress(self.run_dir)})
         lock.acquire()
+        self._lock = lock
         previous = self._catch_checkpoint_signal()
         try:
             return self._run_locked(lock)
         finally:
             if previous is not None:
                 signal.signal(signal.SIGUSR1, previous)
+            self._lock = None
             lock.release()
 
     def _catch_checkpoint_signal(self):
@@ -468,6 +479,9 @@ class Runner:
                 self._invalidate_from(stage, include_self=reason == FORCED)
                 self._saved_frames = None
                 write_state(self.run_dir, stage=stage)
+                # The heartbeat names the stage from its start (not the last one's figures until it reports).
+                self.progress = {"stage": stage, "last_snapshot": self._last_snapshot}
+                self._beat_now()
                 self._emit("stage_start", stage=stage, reason=reason)
                 self.log(f"{stage}: running ({reason})")
                 shortfall = self._space_shortfall(stage)

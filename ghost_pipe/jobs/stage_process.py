@@ -165,14 +165,17 @@ def _child_main(call, conn, env: dict[str, str], cwd: str, show_progress: bool |
             raise KeyboardInterrupt()          # the parent is stopping this stage
 
     last_progress = [0.0]
+    last_step: list[tuple[str, Any] | None] = [None]
     usr1_at = _signal_frame(call.job, call.stage)
 
     def on_progress(stage: str, done: int, total: int, **live: Any) -> None:
         if done == usr1_at:
             os.kill(os.getpid(), signal.SIGUSR1)
         now = time.monotonic()
-        if now - last_progress[0] >= PROGRESS_EVERY_S or done == total:
-            last_progress[0] = now
+        step = (stage, live.get("phase"))
+        # Throttled, except the first report of a step and the last: a step shorter than the throttle shows.
+        if now - last_progress[0] >= PROGRESS_EVERY_S or done == total or step != last_step[0]:
+            last_progress[0], last_step[0] = now, step
             send(("progress", stage, done, total, live))
 
     last_beat = [0.0]
