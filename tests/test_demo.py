@@ -60,6 +60,13 @@ def test_demo_names_the_weights_a_set_override_gave_it(tmp_path):
     assert line == f"model     demo from {weights}", line
     assert "the built-in" not in result.output
     assert json.loads((out / "demo" / "demo_summary.json").read_text())["trained"] is True
+    # demo.toml, which says how to re-run the demo, carries the override: re-running it finds every stage up
+    # to date (without it, the stream would run again on the built-in weights).
+    job_file = out / "demo.toml"
+    assert tomllib.loads(job_file.read_text())["model"]["checkpoint"] == str(weights)
+    again = CliRunner().invoke(main, ["run", str(job_file), "--root", str(out), "--no-progress"])
+    assert again.exit_code == 0, again.output
+    assert "stream: up to date, skipped" in again.output and "running" not in again.output, again.output
 
 
 def test_demo_with_the_oracle_says_the_oracle_ran_and_no_kv_cache(tmp_path):

@@ -19,7 +19,7 @@ from ghost_pipe.io.run_folder import DEMO_SUMMARY, JOB_FILE, METRICS_JSON
 from ghost_pipe.io.toml_writer import dumps
 from ghost_pipe.jobs.model_settings import BUDGET_FRAMES_PER_LAYER, model_sections
 from ghost_pipe.jobs.queue import run_job
-from ghost_pipe.jobs.spec import load_job
+from ghost_pipe.jobs.spec import apply_overrides, load_job
 
 DEMO_FRAMES = 240
 SCENE_SIZE = (378, 294)         # rendered frames: 3x the 126 x 98 model input, so decode only scales
@@ -65,9 +65,13 @@ def run_demo(out: str | Path, frames: int = DEMO_FRAMES, checkpoint: str | Path 
             write_scene(scene_dir, frames, seed=0, width=SCENE_SIZE[0], height=SCENE_SIZE[1], video=True, gt_stride=4)
     spec_dict = demo_job(out, frames, checkpoint, video, width, scene_dir)
     job_file = out / "demo.toml"
-    job_file.write_text("# Written by `ghost-pipe demo`; re-run with `ghost-pipe run " + str(job_file)
-                        + " --root " + str(out) + "`\n" + dumps(spec_dict))
-    spec = load_job(job_file, overrides)          # --set: recorded in the run folder's job.toml
+    header = "# Written by `ghost-pipe demo`; re-run with `ghost-pipe run " + str(job_file) + " --root " + str(out) + "`\n"
+    job_file.write_text(header + dumps(spec_dict))
+    spec = load_job(job_file, overrides)          # a bad --set is reported as the --set it is
+    if overrides:
+        # The file says what ran: re-running it finds every stage up to date, not the default weights.
+        set_line = "# with " + " ".join(f"--set {o}" for o in overrides) + " folded in\n"
+        job_file.write_text(header + set_line + dumps(apply_overrides(spec_dict, overrides)))
     start = time.perf_counter()
     run_dir, summaries = run_job(out, spec, show_progress=show_progress, log=log)
     wall = time.perf_counter() - start
