@@ -87,6 +87,8 @@ class JobLock:
         """Rewrite `lock.json` now (the runner calls it when a stage or a stage's step begins, so `status`
         names a step shorter than the heartbeat's interval)."""
         with self._writing:
+            if self._fd is None:
+                return         # released: lock.json is gone and stays gone
             try:
                 write_json_atomic(self.run_dir / HOLDER_FILE, self._record(), durable=False)
             except OSError:
@@ -101,11 +103,12 @@ class JobLock:
         if self._thread is not None:
             self._thread.join()
             self._thread = None
-        if self._fd is not None:
-            (self.run_dir / HOLDER_FILE).unlink(missing_ok=True)
-            fcntl.flock(self._fd, fcntl.LOCK_UN)
-            os.close(self._fd)
-            self._fd = None
+        with self._writing:           # no beat() rewrites lock.json after it is removed
+            if self._fd is not None:
+                (self.run_dir / HOLDER_FILE).unlink(missing_ok=True)
+                fcntl.flock(self._fd, fcntl.LOCK_UN)
+                os.close(self._fd)
+                self._fd = None
 
     def __enter__(self) -> "JobLock":
         return self.acquire()
