@@ -184,7 +184,7 @@ def test_worker_runs_the_queue_and_survives_a_failing_job(tmp_path):
 
 
 def test_the_heartbeat_names_each_stage_as_it_runs_however_short(tmp_path):
-    """`lock.json` is rewritten when a stage (or a stage's step) reports its first progress, not only every
+    """`lock.json` is rewritten when a stage begins (and when a stage's step first reports), not only every
     2 s: at each stage's end it names that stage, though refine and mesh here take a fraction of a beat."""
     from ghost_pipe.jobs.backends.registry import make_executor
     from ghost_pipe.jobs.runner import Runner

@@ -63,15 +63,13 @@ def run_demo(out: str | Path, frames: int = DEMO_FRAMES, checkpoint: str | Path 
                 shutil.rmtree(scene_dir)
             say(f"rendering a synthetic room: {frames} frames at {SCENE_SIZE[0]}x{SCENE_SIZE[1]} with ground truth")
             write_scene(scene_dir, frames, seed=0, width=SCENE_SIZE[0], height=SCENE_SIZE[1], video=True, gt_stride=4)
-    spec_dict = demo_job(out, frames, checkpoint, video, width, scene_dir)
+    # The --set values folded in: the file says what ran, so re-running it finds every stage up to date.
+    spec_dict = apply_overrides(demo_job(out, frames, checkpoint, video, width, scene_dir), overrides)
     job_file = out / "demo.toml"
-    header = "# Written by `ghost-pipe demo`; re-run with `ghost-pipe run " + str(job_file) + " --root " + str(out) + "`\n"
-    job_file.write_text(header + dumps(spec_dict))
-    spec = load_job(job_file, overrides)          # a bad --set is reported as the --set it is
-    if overrides:
-        # The file says what ran: re-running it finds every stage up to date, not the default weights.
-        set_line = "# with " + " ".join(f"--set {o}" for o in overrides) + " folded in\n"
-        job_file.write_text(header + set_line + dumps(apply_overrides(spec_dict, overrides)))
+    folded = "# with " + " ".join(f"--set {o}" for o in overrides) + " folded in\n" if overrides else ""
+    job_file.write_text("# Written by `ghost-pipe demo`; re-run with `ghost-pipe run " + str(job_file)
+                        + " --root " + str(out) + "`\n" + folded + dumps(spec_dict))
+    spec = load_job(job_file, overrides)          # again, so that a bad value is named as the --set it is
     start = time.perf_counter()
     run_dir, summaries = run_job(out, spec, show_progress=show_progress, log=log)
     wall = time.perf_counter() - start

@@ -56,7 +56,7 @@ class JobLock:
         self._stop = threading.Event()
         self._thread: threading.Thread | None = None
         self._started = 0.0
-        self._writing = threading.Lock()      # the heartbeat thread and beat() share one temp file name
+        self._writing = threading.Lock()      # beats share one temp file name; release() must not race them
 
     def acquire(self) -> "JobLock":
         fd = os.open(self.run_dir / LOCK_FILE, os.O_RDWR | os.O_CREAT, 0o666)     # the umask decides (io/atomic)
