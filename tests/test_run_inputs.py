@@ -132,12 +132,14 @@ def test_a_folder_of_three_videos_submitted_in_one_command_runs_with_one_worker(
     assert text.exit_code == 0 and "beta" in text.output and "alpha" not in text.output
 
 
-def test_a_dataset_sequence_as_the_input_has_its_metrics_in_the_results(tmp_path):
+def test_a_dataset_sequence_as_the_input_has_its_metrics_in_the_results(tmp_path, monkeypatch):
     """A 7-Scenes-layout sequence named on the command line (its kind found from its layout) with the oracle
-    predictor: the results row carries what metrics.json holds, where the input has ground truth."""
+    predictor: the results row carries what metrics.json holds, where the input has ground truth, and names
+    its files by absolute paths though the root was given relative to the working directory."""
     from ghost_pipe.datasets.synthetic import write_scene
     write_scene(tmp_path / "scene", 8, seed=3, width=168, height=126, gt_stride=4)
-    root = tmp_path / "out"
+    monkeypatch.chdir(tmp_path)
+    root = Path("out")
     done = cli("run", str(tmp_path / "scene" / "seq-01"), "--root", str(root), "--set", 'model.predictor="oracle"',
                "--set", "decode.width=126", "--set", "stream.chunk_size=4", "--set", 'mesh.method="none"',
                "--set", "fuse.conf_percentile=0.0", "--set", "evaluate.max_frames=4")
@@ -149,7 +151,8 @@ def test_a_dataset_sequence_as_the_input_has_its_metrics_in_the_results(tmp_path
                 "nc": metrics["reconstruction"]["nc"], "abs_rel": metrics["depth"]["abs_rel"],
                 "ate_m": metrics["trajectory"]["ate_rmse"]}
     assert {k: float(row[k]) for k in expected} == expected
-    assert row["metrics_json"] == str(root / "seq-01" / "metrics.json") and row["mesh_ply"] == ""
+    assert row["metrics_json"] == str((tmp_path / "out" / "seq-01" / "metrics.json").resolve())
+    assert row["mesh_ply"] == ""
 
 
 def test_run_an_input_directly_then_again_resumes_the_same_folder(tmp_path):

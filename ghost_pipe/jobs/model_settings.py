@@ -17,10 +17,10 @@ def model_sections(checkpoint: str = "", width: int | None = None) -> dict[str, 
     """[decode] width, [model], [stream], [fuse] and [mesh] for `checkpoint` (the official model) or, with
     none, the built-in demo model: TOML-ready tables that a job's own settings are merged over."""
     from ghost_pipe.model import get_config
-    from ghost_pipe.model.builtin import builtin_weights_run
+    from ghost_pipe.model.builtin import describe_weights
 
     preset = "vggt-1b" if checkpoint else "demo"
-    trained = bool(checkpoint) or builtin_weights_run(preset, checkpoint) is not None
+    _, trained = describe_weights(preset, checkpoint)   # a checkpoint, or the preset's shipped weights
     width = width or (CHECKPOINT_WIDTH if checkpoint else CPU_WIDTH)
     cfg = get_config(preset)
     height = round(width * 3 / 4 / 14) * 14          # 4:3 input, as the synthetic scene and most videos

@@ -59,7 +59,8 @@ def job_row(run_dir: Path) -> dict[str, Any]:
         "abs_rel": depth.get("abs_rel"), "ate_m": trajectory.get("ate_rmse"),
     }
     for column, name in (("fused_ply", FUSED_PLY), ("mesh_ply", MESH_PLY), ("metrics_json", METRICS_JSON)):
-        row[column] = str(run_dir / name) if (run_dir / name).is_file() else None
+        # Absolute: a results table is read from elsewhere (a notebook, DuckDB) than the root it was made under.
+        row[column] = str((run_dir / name).resolve()) if (run_dir / name).is_file() else None
     # Every stage's, from its manifest (metrics.json lists only those behind its own figures).
     subs = [Substitution(**s).message() for s in run_substitutions(run_dir, STAGE_NAMES)]
     row["substitutions"] = "; ".join(subs) or None
