@@ -225,7 +225,8 @@ def outlook_section(card: dict) -> dict:
     phases = [card[key] for key in sorted(k for k in card if k.startswith("phase") and k[5:].isdigit())]
     steps = sum(p["steps_done"] for p in phases) + card["training"]["steps_done"]
     hours = (sum(p["wall_s"] for p in phases) + card["training"]["wall_time_s"]) / 3600
-    phases.append(card["training"])
+    lengths = [str(n) for n in sorted({p["config"]["frames"] for p in phases} | {card["training_data"]["frames"]})]
+    lengths = " and ".join([", ".join(lengths[:-1]), lengths[-1]] if len(lengths) > 1 else lengths)
     lines = [
         f"Held-out, against the baselines: depth AbsRel {ratio['abs_rel']:.2f}x the mean-depth map (bar: 0.5x), "
         f"rotation error {ratio['rotation_deg_all_pairs']:.2f}x the identity (bar: 0.5x). On the demo's 240 "
@@ -233,8 +234,8 @@ def outlook_section(card: dict) -> dict:
         f"diagonal (bar: 2 %), rotation error {demo['rre_deg']:.1f} deg against the identity's "
         f"{demo['baselines']['rre_deg_identity']:.1f}.",
         "",
-        f"All {len(phases)} phases together ran about {hours:.1f} hours on two CPU cores, {steps:,} optimizer steps "
-        "of 4- and 8-frame clips. The "
+        f"All {len(phases) + 1} phases together ran about {hours:.1f} hours on two CPU cores, {steps:,} optimizer "
+        f"steps of {lengths}-frame clips. The "
         "held-out curves were still falling when each phase stopped (see the tables), and the training loss "
         "had not flattened. Depth is the closer of the two to its bar; the camera head learns slowest, and "
         "on a long stream its error compounds: the demo's rotation error over all frame pairs is what keeps "
