@@ -223,9 +223,9 @@ RESULTS_SCHEMA = pa.schema([
     column("nc", _F64, "normal consistency (higher is better)"),
     column("abs_rel", _F64, "depth absolute relative error (lower is better)"),
     column("ate_m", _F64, "absolute trajectory error, RMSE after Sim(3) alignment, metres (lower is better)"),
-    column("fused_ply", _S, "the fused point cloud"),
-    column("mesh_ply", _S, "the mesh"),
-    column("metrics_json", _S, "every metric"),
+    column("fused_ply", _S, "absolute path of the fused point cloud"),
+    column("mesh_ply", _S, "absolute path of the mesh"),
+    column("metrics_json", _S, "absolute path of metrics.json: every metric"),
     column("substitutions", _S, "parameters a stage could not honour and replaced, \"; \"-separated "
                                 "(stage: key requested replaced by used (why)); null: none"),
 ])
