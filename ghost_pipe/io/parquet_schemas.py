@@ -25,7 +25,7 @@ import pyarrow as pa
 import pyarrow.parquet as pq
 
 from ghost_pipe.io.atomic import commit_file
-from ghost_pipe.io.run_folder import (BENCH_RESULTS, FRAMES_TABLE, PART_PATTERN, PARTS_DIR, REFINE_FRAMES, REFINE_LOOPS,
+from ghost_pipe.io.run_folder import (BENCH_RESULTS, FRAMES_TABLE, PART_PATTERN, PARTS_DIR, REFINE_FRAMES, REFINE_LOOPS, TRACK_FRAMES,
                                      RETENTION_DIR, SIGNALS_DIR)
 
 SCHEMA_VERSION = "1"
@@ -185,6 +185,25 @@ REFINE_FRAMES_SCHEMA = pa.schema([
                                                "row-major"),
 ])
 
+# The tracked world is frame 0's camera in frame 0's depth units (the stream's world at frame 0).
+TRACK_FRAMES_SCHEMA = pa.schema([
+    _col("frame_index", _I64, "0.. over the processed frames"),
+    _col("keyframe", _I64, "the keyframe this frame was aligned to (frame_index; itself for frame 0)"),
+    _col("edge_ok", pa.bool_(), "the alignment passed every check (else the frame took a fallback pose)"),
+    _col("reason", pa.string(), "\"ok\", or the check the edge failed"),
+    _col("fallback", pa.string(), "\"\" (tracked), \"head\" (the camera head's relative pose) or \"constant "
+                                  "velocity\""),
+    _col("overlap", _F64, "share of the keyframe's valid pixels seen in the frame after alignment"),
+    _col("residual", _F64, "mean absolute intensity difference (0-1) after alignment"),
+    _col("head_residual", _F64, "the same for the camera head's own relative pose and intrinsics; NaN if none"),
+    _col("depth_ratio", _F64, "median ratio of the frame's depth to the keyframe's warped depth (the Sim(3) "
+                              "edge's scale)"),
+    _col("depth_agreement", _F64, "share of the seen pixels whose depths agree within 10 % after the ratio"),
+    _col("depth_scale", _F64, "factor taking the frame's predicted depth into frame 0's units"),
+    _col("cam_from_world", pa.list_(_F64, 16), "the tracked camera: tracked world -> camera 4 x 4 (rigid), "
+                                               "row-major"),
+])
+
 REFINE_LOOPS_SCHEMA = pa.schema([
     _col("query_frame", _I64, "the loop's earlier keyframe i (frame_index)"),
     _col("match_frame", _I64, "the loop's later keyframe j (frame_index)"),
@@ -301,6 +320,9 @@ RUN_TABLES: tuple[ParquetTable, ...] = (
     ParquetTable("signals", RUN, f"{SIGNALS_DIR}/{PART_PATTERN}", "the stream stage",
                  "GHOST's per-frame signals, one row per frame: those the ghost policy stored, or the same functions "
                  f"of the same outputs for other policies (file metadata signals_source), {_PARTS}", SIGNALS_SCHEMA),
+    ParquetTable("track-frames", RUN, TRACK_FRAMES, "the track stage",
+                 "one row per frame: its edge to its keyframe, the checks' figures, its tracked camera",
+                 TRACK_FRAMES_SCHEMA),
     ParquetTable("refine-frames", RUN, REFINE_FRAMES, "the refine stage (absent when refine did not run)",
                  "one row per frame: its Sim(3) correction and refined camera", REFINE_FRAMES_SCHEMA),
     ParquetTable("refine-loops", RUN, REFINE_LOOPS, "the refine stage (absent when refine did not run)",

@@ -9,6 +9,7 @@
                  stream/chunk-00000/    per-frame arrays of chunk 0 (.npy)
                  stream/parts|retention|signals/part-00000.parquet
                  snapshots/snap-00000/  the streaming state after chunk 0
+                 track/                 cameras from the model's depth: intrinsics, edges, tracked cameras
                  refine/                loop closure: per-frame Sim(3) corrections, refined cameras, loops
                  fused.ply  mesh.ply  metrics.json  report/  export/<format>/
                  demo_summary.json      `ghost-pipe demo`'s figures
@@ -45,6 +46,11 @@ PARTS_DIR = "stream/parts"
 RETENTION_DIR = "stream/retention"
 SIGNALS_DIR = "stream/signals"
 SNAPSHOT_DIR = "snapshots"
+TRACK_DIR = "track"
+TRACK_CORRECTIONS = "track/corrections.npy"       # [n, 4, 4] float64 Sim(3) stream world -> tracked world per frame
+TRACK_CAMERAS = "track/cam_from_world.npy"        # [n, 4, 4] float64 tracked cameras (rigid)
+TRACK_FRAMES = "track/frames.parquet"             # one row per frame: its edge, the checks, its camera
+TRACK_SUMMARY = "track/track.json"                # intrinsics (calibration), the source decision, failed frames
 REFINE_DIR = "refine"
 REFINE_CORRECTIONS = "refine/corrections.npy"     # [n, 4, 4] float64 Sim(3) [[s R, t], [0, 1]] per frame
 REFINE_CAMERAS = "refine/cam_from_world.npy"      # [n, 4, 4] float64 refined cameras (rigid)

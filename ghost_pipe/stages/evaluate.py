@@ -27,7 +27,7 @@ from __future__ import annotations
 import math
 import time
 from collections.abc import Iterator
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 from typing import Literal
 from pathlib import Path
 
@@ -45,6 +45,7 @@ from ghost_pipe.io.run_folder import FRAMES_TABLE, METRICS_JSON
 from ghost_pipe.stages.decode import GT_KINDS, DecodeParams, open_source
 from ghost_pipe.stages.intrinsics import known_camera
 from ghost_pipe.stages.params import check_choices, param
+from ghost_pipe.stages import refine_outputs
 from ghost_pipe.stages.refine_outputs import iter_frames
 from ghost_pipe.stages.stream_outputs import ROW_COLUMNS, arrays_for, read_stream_table
 from ghost_pipe.stages.substitution import run_substitutions
@@ -68,8 +69,8 @@ class EvaluateParams:
                                        "(a seeded sample); 0 = all")
     pose_max_frames: int = param(64, "frames (spread evenly) whose relative rotations are scored; 0 = none")
     trajectory_max_frames: int = param(2000, "frames (spread evenly) of ATE / RPE (metrics/trajectory.py); 0 = none")
-    source: Literal["points", "depth"] = param(
-        "points", "the evaluated point maps: points (point head) or depth (+ camera), as [fuse] source")
+    source: Literal["auto", "points", "depth"] = param(
+        "auto", "the evaluated point maps: points (point head), depth (+ camera) or auto, as [fuse] source")
 
     KEY_WHEN_SET = ("max_points",)  # in the key only when set (jobs/runner.key_params): older keys hold
 
@@ -164,7 +165,6 @@ def _pose_metrics(run_dir: Path, source, max_frames: int) -> dict | None:
 def _trajectory_metrics(run_dir: Path, source, max_frames: int) -> dict:
     """ATE / RPE of the run's cameras (the refined ones when refine corrected the run, and then the stream's
     as `trajectory_before_refine`) against the GT poses, over up to `max_frames` frames spread evenly."""
-    from ghost_pipe.stages import refine_outputs
     from ghost_pipe.stages.metrics.trajectory import trajectory_errors
     table = read_stream_table(run_dir, ["source_frame_index", "cam_from_world", "world_from_cam"])
     picks = np.arange(len(table))
@@ -181,12 +181,18 @@ def _trajectory_metrics(run_dir: Path, source, max_frames: int) -> dict:
         return {}
     gt = np.stack(gt)
     out = {}
-    refined = refine_outputs.load(run_dir) is not None
-    versions = (("trajectory", True), ("trajectory_before_refine", False)) if refined else (("trajectory", False),)
-    for key, use_refined in versions:
-        world_from_cam = refine_outputs.cameras(run_dir, table, refined=use_refined)[1][kept]
+    latest = refine_outputs.load(run_dir)
+    versions = [("trajectory", "refine")]
+    if latest is not None and latest.stage == "refine":
+        versions.append(("trajectory_before_refine", "track"))
+    if refine_outputs.tracked(run_dir):
+        versions.append(("trajectory_head", "stream"))      # the camera head's own, beside the tracked ones
+    for key, upto in versions:
+        used = refine_outputs.load(run_dir, upto)
+        world_from_cam = refine_outputs.cameras(run_dir, table, upto=upto)[1][kept]
         if np.all(np.isfinite(world_from_cam)):
-            out[key] = {**trajectory_errors(world_from_cam, gt), "refined": use_refined}
+            out[key] = {**trajectory_errors(world_from_cam, gt), "refined": used is not None and used.stage == "refine",
+                        "cameras": "head" if used is None else "tracked" if used.stage == "track" else "refined"}
     return out
 
 
@@ -233,6 +239,7 @@ def run_evaluate(ctx: StageContext, input_path: str | Path, kind: str, decode: D
     eval` of a run made from, say, an image folder of a benchmark sequence); by default the decoded kind."""
     p.validate()
     started = time.perf_counter()
+    p = replace(p, source=refine_outputs.points_source(ctx.run_dir, p.source))
     frames_meta = pq.read_schema(ctx.path(FRAMES_TABLE)).metadata or {}
     kind = source_kind or frames_meta.get(b"source_kind", kind.encode()).decode()
     if not wants_evaluation(p, kind):
@@ -247,7 +254,7 @@ def run_evaluate(ctx: StageContext, input_path: str | Path, kind: str, decode: D
     rows = _evaluated_rows(ctx.run_dir, p)
     table = pq.read_table(ctx.path(FRAMES_TABLE), columns=["height_px", "width_px"])
     height, width = table.column("height_px")[0].as_py(), table.column("width_px")[0].as_py()
-    metrics: dict = {"kind": kind, "frames_evaluated": len(rows), "decode_mode": decode.mode,
+    metrics: dict = {"kind": kind, "frames_evaluated": len(rows), "decode_mode": decode.mode, "source": p.source,
                      "model_resolution": [width, height], **(extra or {})}
     ctx.emit("evaluate_start", kind=kind, frames=len(rows))
     progress = _Progress(ctx)

@@ -11,7 +11,7 @@ write byte-identical files.
 from __future__ import annotations
 
 import time
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 from typing import Literal
 
 import numpy as np
@@ -23,7 +23,7 @@ from ghost_pipe.stages.substitution import Substitution, substitute
 from ghost_pipe.io.run_folder import FUSED_PLY
 from ghost_pipe.stages.decode import load_rgb
 from ghost_pipe.stages.intrinsics import known_camera
-from ghost_pipe.stages.refine_outputs import iter_frames
+from ghost_pipe.stages.refine_outputs import iter_frames, points_source
 from ghost_pipe.stages.stream_outputs import arrays_for, read_stream_table, scene_scale
 POINTS_IGNORE_KNOWN = ("[fuse] source = \"points\": the point head's world points do not use the job's known "
                        "intrinsics; [fuse] source = \"depth\" unprojects the depth with them in the predicted poses")
@@ -34,10 +34,12 @@ _OFFSET = 1 << (_BITS - 1)
 @dataclass(frozen=True)
 class FuseParams:
     # points: the point head's world points (as StreamVGGT's demo); depth: the depth head's map unprojected
-    # with the predicted camera (VGGT sec. 4.3 finds depth + camera more accurate than the point map), with
-    # the job's known intrinsics in the predicted pose where it has them (stages/intrinsics.py).
-    source: Literal["points", "depth"] = param(
-        "points", "points: the point head's world points; depth: the depth head's map unprojected with the camera")
+    # with the run's camera (VGGT sec. 4.3 finds depth + camera more accurate than the point map), with the
+    # job's known intrinsics or tracking's calibrated ones where it has them (stages/intrinsics.py). auto: depth
+    # with the track stage's cameras (the point head's points live in the camera head's world), else points.
+    source: Literal["auto", "points", "depth"] = param(
+        "auto", "points: the point head's world points; depth: the depth map unprojected with the camera; "
+                "auto: depth when the cameras are tracked, else points")
     conf_filter: Literal["percentile", "absolute"] = param(
         "percentile", "percentile: drop each frame's lowest conf_percentile %; absolute: keep conf >= conf_threshold")
     # VGGT maintainers' advice: drop the lowest ~20 % (vggt #74).
@@ -129,6 +131,7 @@ class VoxelAccumulator:
 def run_fuse(ctx: StageContext, p: FuseParams) -> dict:
     p.validate()
     started = time.perf_counter()
+    p = replace(p, source=points_source(ctx.run_dir, p.source))
     known = known_camera(ctx.run_dir) is not None
     if known and p.source == "points":
         ctx.warn(POINTS_IGNORE_KNOWN)
@@ -206,4 +209,4 @@ def run_fuse(ctx: StageContext, p: FuseParams) -> dict:
             "conf_threshold_median": float(np.median(thresholds)) if thresholds else None,
             **({"substitutions": substitutions} if substitutions else {}),
             **({"intrinsics": "known" if p.source == "depth" else "not used (source = points)"} if known else {}),
-            "throughput": throughput(started, frames=n, points=seen)}
+            "source": p.source, "throughput": throughput(started, frames=n, points=seen)}

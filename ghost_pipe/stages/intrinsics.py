@@ -1,6 +1,7 @@
 """The camera intrinsics the stages after the model use, frame by frame: the job's known camera when it gave
-one ([input] intrinsics or intrinsics_file), else the stream stage's prediction. The one place that choice
-is made.
+one ([input] intrinsics or intrinsics_file), else the track stage's self-calibrated pinhole when the run's
+cameras are the tracked ones (track/track.json, stages/track.py), else the stream stage's prediction. The one
+place that choice is made.
 
 The known camera is recorded at the source resolution by decode (frames.parquet's file metadata
 KNOWN_INTRINSICS_META) beside each frame's source -> model pixel map (its src_* columns), so on the model's
@@ -13,6 +14,8 @@ The poses stay the model's (or the refine stage's); only the intrinsics are repl
     is_per_frame(camera)           whether it is a per-frame table's (one camera per frame)
     known_source_matrix(camera, i) frame i's known K at the source resolution
     known_model_intrinsics(run)    {frame index: K on the model's grid} of the known camera, or None
+    calibrated_camera(run)         the track stage's calibration record when its cameras are used, or None
+    model_intrinsics(run)          {frame index: K on the model's grid}: known, else calibrated, else None
     frame_intrinsics(run, table)   FrameIntrinsics of the stream table's rows: the ones to use
     predicted_intrinsics(table)    the model's own, from the stream table's columns
 
@@ -31,7 +34,7 @@ import numpy as np
 
 from ghost_pipe.datasets.calibration import map_intrinsics
 from ghost_pipe.io.parquet_schemas import KNOWN_INTRINSICS_META, SOURCE_MAP_COLUMNS, read_metadata
-from ghost_pipe.io.run_folder import FRAMES_TABLE
+from ghost_pipe.io.run_folder import FRAMES_TABLE, TRACK_SUMMARY
 
 # The stream table's columns `predicted_intrinsics` reads.
 PREDICTED_COLUMNS = ("fx_px", "fy_px", "cx_px", "cy_px", "width_px", "height_px",
@@ -48,10 +51,11 @@ class FrameIntrinsics:
     sizes: list[tuple[int, int]]
     K_src: np.ndarray                   # [n, 3, 3] source resolution
     src_sizes: list[tuple[int, int]]
+    calibrated: bool = False            # the track stage's self-calibrated pinhole (not known, not predicted)
 
     @property
     def source(self) -> str:
-        return "known" if self.known else "predicted"
+        return "known" if self.known else "calibrated" if self.calibrated else "predicted"
 
 
 def known_camera(run_dir: str | Path) -> dict | None:
@@ -96,6 +100,32 @@ def known_model_intrinsics(run_dir: str | Path) -> dict[int, np.ndarray] | None:
             for i, r in _frames_rows(Path(run_dir)).items()}
 
 
+def calibrated_camera(run_dir: str | Path) -> dict | None:
+    """The track stage's self-calibration record (track.json's intrinsics: focal_px, K, K_source, curve, ...)
+    when the run's cameras are the tracked ones and the job gave no camera; None otherwise."""
+    path = Path(run_dir) / TRACK_SUMMARY
+    if not path.is_file():
+        return None
+    summary = json.loads(path.read_text())
+    camera = summary.get("intrinsics") or {}
+    if summary.get("source") != "odometry" or camera.get("method") == "known" or "K" not in camera:
+        return None
+    return camera
+
+
+def model_intrinsics(run_dir: str | Path) -> dict[int, np.ndarray] | None:
+    """{frame index: K on the model's grid} of the camera the later stages use in place of the predicted one:
+    the known camera, else the self-calibrated one; None when neither (the predicted intrinsics stand)."""
+    known = known_model_intrinsics(run_dir)
+    if known is not None:
+        return known
+    camera = calibrated_camera(run_dir)
+    if camera is None:
+        return None
+    K = np.asarray(camera["K"], dtype=np.float64)
+    return {i: K for i in _frames_rows(Path(run_dir))}
+
+
 def _stack(fx, fy, cx, cy) -> np.ndarray:
     K = np.zeros((len(fx), 3, 3))
     K[:, 0, 0], K[:, 1, 1], K[:, 0, 2], K[:, 1, 2], K[:, 2, 2] = fx, fy, cx, cy, 1.0
@@ -118,7 +148,17 @@ def frame_intrinsics(run_dir: str | Path, table) -> FrameIntrinsics:
     the job has one, else the predicted."""
     camera = known_camera(run_dir)
     if camera is None:
-        return predicted_intrinsics(table)
+        calibrated = calibrated_camera(run_dir)
+        if calibrated is None:
+            return predicted_intrinsics(table)
+        n = len(table)
+        rows = _frames_rows(Path(run_dir))
+        frames = [rows[i] for i in table.column("frame_index").to_pylist()]
+        return FrameIntrinsics(
+            known=False, calibrated=True, K=np.repeat(np.asarray(calibrated["K"])[None], n, axis=0),
+            sizes=[(r["width_px"], r["height_px"]) for r in frames],
+            K_src=np.repeat(np.asarray(calibrated["K_source"])[None], n, axis=0),
+            src_sizes=[(r["orig_width_px"], r["orig_height_px"]) for r in frames])
     rows = _frames_rows(Path(run_dir))
     indices = table.column("frame_index").to_pylist()
     frames = [rows[i] for i in indices]
@@ -131,5 +171,5 @@ def frame_intrinsics(run_dir: str | Path, table) -> FrameIntrinsics:
         src_sizes=[(r["orig_width_px"], r["orig_height_px"]) for r in frames])
 
 
-__all__ = ["FrameIntrinsics", "PREDICTED_COLUMNS", "frame_intrinsics", "is_per_frame", "known_camera",
-           "known_model_intrinsics", "known_source_matrix", "predicted_intrinsics"]
+__all__ = ["FrameIntrinsics", "PREDICTED_COLUMNS", "calibrated_camera", "frame_intrinsics", "is_per_frame",
+           "known_camera", "known_model_intrinsics", "known_source_matrix", "model_intrinsics", "predicted_intrinsics"]

@@ -21,15 +21,18 @@ short run of the predictor, and spreads the correction over the path:
    residual, on both sides; and the co-visibility of frames i and j in the fresh run (the share of each
    one's points that the other camera sees at the depth it measured), without which a fresh run of two
    unrelated places is only two separate reconstructions. A rejected loop is kept with its reason.
-5. Pose graph (pose_graph.py, gtsam): odometry edges between consecutive keyframes at the identity with a
-   standard deviation growing with the square root of the frames between them, the accepted loops with a
-   Huber kernel, a gauge prior on frame 0; Levenberg-Marquardt from the identity.
+5. Pose graph (pose_graph.py, gtsam) over the cameras before refine (the track stage's when it made them,
+   refine_outputs.py, else the stream's): odometry edges between consecutive keyframes at their relative
+   pose with a standard deviation growing with the square root of the frames between them (x
+   FALLBACK_SIGMA_FACTOR over a frame whose track edge fell back to the camera head), the accepted loops
+   with a Huber kernel, a gauge prior on frame 0; Levenberg-Marquardt from the identity.
 6. Every frame's correction interpolated between its two keyframes (geodesic in rotation, log-linear in
-   scale); its refined camera from the stream's camera and the correction, re-orthonormalised.
+   scale); its refined camera from the camera before refine and the correction, re-orthonormalised.
 
 Outputs, written to a temporary folder and renamed (a kill leaves the old folder or none; the stage then
 re-runs whole, deterministically, so a resumed run writes the same bytes):
-    refine/corrections.npy   [n, 4, 4] float64    Sim(3) per frame: refined = s R x_stream + t
+    refine/corrections.npy   [n, 4, 4] float64    Sim(3) per frame: refined = s R x_stream + t (the stream's world
+                                                  to the refined one: tracking's correction included)
     refine/cam_from_world.npy [n, 4, 4] float64   refined cameras
     refine/frames.parquet    the same, one row per frame (io/parquet_schemas.py REFINE_FRAMES_SCHEMA)
     refine/loops.parquet     every candidate measured, accepted or why not (REFINE_LOOPS_SCHEMA)
@@ -53,12 +56,13 @@ import pyarrow.parquet as pq
 
 from ghost_pipe.io.atomic import commit_dir
 from ghost_pipe.io.parquet_schemas import REFINE_FRAMES_SCHEMA, REFINE_LOOPS_SCHEMA, make_table
-from ghost_pipe.io.run_folder import FRAMES_TABLE, REFINE_DIR
+from ghost_pipe.io.run_folder import FRAMES_TABLE, REFINE_DIR, TRACK_FRAMES
 from ghost_pipe.stages import sim3
 from ghost_pipe.stages.context import StageContext, StageError, throughput
 from ghost_pipe.stages.params import param
 from ghost_pipe.stages.pose_graph import Edge, Sigmas, optimise
-from ghost_pipe.stages.stream_outputs import iter_frames, read_descriptors, read_stream_table, scene_scale
+from ghost_pipe.stages.refine_outputs import iter_frames, load, points_source, tracked
+from ghost_pipe.stages.stream_outputs import arrays_for, read_descriptors, read_stream_table, scene_scale
 
 
 @dataclass(frozen=True)
@@ -279,7 +283,14 @@ def measure_loop(loop: Loop, runner: _WindowRunner, run_dir: Path, n: int, p: Re
         loop.reason = "the two windows overlap"
         return loop
     run = runner.run(frames)
-    stream = {fr.frame_index: fr.arrays for fr in iter_frames(run_dir, ("points", "points_conf"), frames=frames)}
+    # The run's points before refine, in the world of the cameras refine corrects: tracking's (depth through the
+    # tracked cameras) or the stream's (the point head's).
+    source = points_source(run_dir, "auto")
+    stream = {}
+    for fr in iter_frames(run_dir, arrays_for(source), frames=frames, upto="track"):
+        points, conf = fr.world_points(source)
+        h, w = fr.arrays["depth" if source == "depth" else "points_conf"].shape[:2]
+        stream[fr.frame_index] = {"points": points.reshape(h, w, 3), "points_conf": conf.reshape(h, w)}
     fit_i, inl_i, res_i, why_i = _align_side(run[: len(around_i)], stream, around_i, p, scale)
     fit_j, inl_j, res_j, why_j = _align_side(run[len(around_i):], stream, around_j, p, scale)
     loop.inliers, loop.residuals = (inl_i, inl_j), (res_i, res_j)
@@ -305,12 +316,32 @@ def measure_loop(loop: Loop, runner: _WindowRunner, run_dir: Path, n: int, p: Re
     return loop
 
 
-def _edges(keyframes: list[int], poses: np.ndarray, loops: list[Loop], p: RefineParams, scale: float) -> list[Edge]:
-    """Odometry and loop edges over the keyframes' camera-to-world poses `poses` (pose_graph.py)."""
+# An odometry edge over a frame whose track edge failed (the camera head's relative pose stands in for the
+# alignment) is this many times less certain: the loops and the neighbouring edges then decide it.
+FALLBACK_SIGMA_FACTOR = 10.0
+
+
+def _fallback_frames(run_dir: Path) -> set[int]:
+    """The frames whose track edge fell back (track/frames.parquet), empty without tracked cameras."""
+    if not tracked(run_dir):
+        return set()
+    rows = pq.read_table(Path(run_dir) / TRACK_FRAMES, columns=["frame_index", "edge_ok"]).to_pylist()
+    return {r["frame_index"] for r in rows if not r["edge_ok"]}
+
+
+def _edges(keyframes: list[int], poses: np.ndarray, loops: list[Loop], p: RefineParams, scale: float,
+           fallback: set[int] = frozenset()) -> list[Edge]:
+    """Odometry and loop edges over the keyframes' camera-to-world poses `poses` (pose_graph.py); an odometry
+    edge spanning a `fallback` frame FALLBACK_SIGMA_FACTOR times less certain."""
     node = {f: k for k, f in enumerate(keyframes)}
     odometry = Sigmas(math.radians(p.odometry_rotation_deg), p.odometry_translation * scale, p.odometry_scale)
-    edges = [Edge(k, k + 1, np.linalg.inv(poses[k]) @ poses[k + 1],
-                  odometry.vector(math.sqrt((keyframes[k + 1] - keyframes[k]) / 100.0)), False)
+
+    def sigma(k: int) -> np.ndarray:
+        a, b = keyframes[k], keyframes[k + 1]
+        factor = FALLBACK_SIGMA_FACTOR if any(f in fallback for f in range(a + 1, b + 1)) else 1.0
+        return odometry.vector(math.sqrt((b - a) / 100.0)) * factor
+
+    edges = [Edge(k, k + 1, np.linalg.inv(poses[k]) @ poses[k + 1], sigma(k), False)
              for k in range(len(keyframes) - 1)]
     closing = Sigmas(math.radians(p.loop_rotation_deg), p.loop_translation * scale, p.loop_scale).vector()
     for lp in loops:
@@ -426,15 +457,25 @@ def _refine(ctx: StageContext, p: RefineParams, model_params, oracle_input, tabl
     finally:
         bar.close()
     accepted = [lp for lp in loops if lp.accepted]
-    stream_cams = np.concatenate([np.load(f) for f in _camera_files(ctx.run_dir)])
-    # The stream's camera-to-world poses, made exactly rigid (a model's rotations are orthonormal to float32).
+    # The cameras refine corrects: the track stage's when it made any (refine_outputs.py), else the stream's.
+    base = load(ctx.run_dir, "track")
+    base_cams = (base.cam_from_world if base is not None
+                 else np.concatenate([np.load(f) for f in _camera_files(ctx.run_dir)]))
+    # Camera-to-world poses, made exactly rigid (a model's rotations are orthonormal to float32).
     poses = np.stack([sim3.inverse(sim3.matrix(1.0, sim3.orthonormalize(c[:3, :3]), c[:3, 3]))
-                      for c in stream_cams[keyframes]])
-    refined, record = optimise(poses, _edges(keyframes, poses, loops, p, scale), p.max_iterations)
+                      for c in base_cams[keyframes]])
+    fallback = _fallback_frames(ctx.run_dir)
+    refined, record = optimise(poses, _edges(keyframes, poses, loops, p, scale, fallback), p.max_iterations)
     nodes = np.stack([q @ sim3.inverse(pose) for q, pose in zip(refined, poses)])
     corrections = frame_corrections(keyframes, nodes, n)
-    cameras = np.stack([sim3.correct_camera(cam, c) for cam, c in zip(stream_cams, corrections)])
-    summary = {"frames": n, "keyframes": len(keyframes), "candidates": len(loops), "loops_accepted": len(accepted),
+    cameras = np.stack([sim3.correct_camera(cam, c) for cam, c in zip(base_cams, corrections)])
+    if base is not None:
+        # What refine writes takes the stream's world to the refined one (refine_outputs.py): tracking's first.
+        corrections = np.stack([c @ t for c, t in zip(corrections, base.corrections)])
+    summary = {"frames": n, "cameras": "tracked" if base is not None else "head",
+               "odometry_edges_fallback": sum(1 for k in range(len(keyframes) - 1)
+                                              if any(f in fallback for f in range(keyframes[k] + 1, keyframes[k + 1] + 1))),
+               "keyframes": len(keyframes), "candidates": len(loops), "loops_accepted": len(accepted),
                "loops_rejected": len(loops) - len(accepted), "scene_scale": scale, **record,
                "max_correction_rotation_deg": max(math.degrees(float(np.linalg.norm(sim3.so3_log(sim3.parts(c)[1]))))
                                                   for c in corrections),

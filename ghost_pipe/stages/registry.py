@@ -6,7 +6,8 @@ adding a stage is adding a record here.
 
     decode   -> frames/                 (input, decode)
     stream   -> stream/, snapshots/     (model, stream)    reads decode; holds the model: the GPU stage
-    refine   -> refine/                 (refine)           reads stream; loop closure (the predictor on windows)
+    track    -> track/                  (track)            reads stream; cameras from the model's depth
+    refine   -> refine/                 (refine)           reads track; loop closure (the predictor on windows)
     fuse     -> fused.ply               (fuse)             reads refine (the point maps and refined cameras)
     mesh     -> mesh.ply                (mesh)             reads refine (TSDF) or fuse (Poisson)
     evaluate -> metrics.json            (evaluate)         reads refine
@@ -23,7 +24,8 @@ from pathlib import Path
 from typing import Any
 
 from ghost_pipe.datasets.calibration import KnownIntrinsics, PerFrameIntrinsics
-from ghost_pipe.io.run_folder import FRAMES_DIR, FUSED_PLY, MESH_PLY, METRICS_JSON, REFINE_DIR, SNAPSHOT_DIR, STREAM_DIR
+from ghost_pipe.io.run_folder import FRAMES_DIR, FUSED_PLY, MESH_PLY, METRICS_JSON, REFINE_DIR, SNAPSHOT_DIR, STREAM_DIR,
+                                     TRACK_DIR
 from ghost_pipe.stages.context import StageContext
 from ghost_pipe.stages.decode import DecodeParams
 from ghost_pipe.stages.evaluate import EvaluateParams
@@ -32,11 +34,12 @@ from ghost_pipe.stages.mesh import MeshParams
 from ghost_pipe.stages.oracle import OracleParams
 from ghost_pipe.stages.refine import RefineParams
 from ghost_pipe.stages.stream import ModelParams, StreamParams
+from ghost_pipe.stages.track import TrackParams
 
 # Job-file sections with a parameter class (its defaults are the spec's defaults, its validate() the checks).
 # [oracle] belongs to no stage of its own: the oracle predictor's drift, part of the stream's identity.
 SECTIONS: dict[str, type] = {"decode": DecodeParams, "model": ModelParams, "oracle": OracleParams,
-                             "stream": StreamParams, "refine": RefineParams, "fuse": FuseParams, "mesh": MeshParams,
+                             "stream": StreamParams, "track": TrackParams, "refine": RefineParams, "fuse": FuseParams, "mesh": MeshParams,
                              "evaluate": EvaluateParams}
 
 
@@ -116,6 +119,11 @@ def _oracle_input(job: StageJob) -> tuple:
     return job.input_path, job.input_kind, job.params["decode"], job.params["oracle"]
 
 
+def _track(ctx: StageContext, job: StageJob) -> dict:
+    from ghost_pipe.stages.track import run_track
+    return run_track(ctx, job.params["track"])
+
+
 def _refine(ctx: StageContext, job: StageJob) -> dict:
     from ghost_pipe.stages.refine import run_refine
     return run_refine(ctx, job.params["refine"], job.params["model"], _oracle_input(job))
@@ -138,7 +146,8 @@ def _evaluate(ctx: StageContext, job: StageJob) -> dict:
 
 
 # Bumped versions so far: decode 2 / stream 2 (source-resolution intrinsics), stream 3 (kv_alloc_bytes),
-# fuse 2 (max_points), evaluate 2 (rotation error), stream 4 (retrieval descriptors), evaluate 3 (ATE, RPE).
+# fuse 2 (max_points), evaluate 2 (rotation error), stream 4 (retrieval descriptors), evaluate 3 (ATE, RPE),
+# refine 2 (on the tracked cameras).
 def _mesh_reads(data: Mapping[str, Any]) -> tuple[str, ...]:
     # TSDF integrates the (refined) depth maps; Poisson meshes fused.ply.
     return ("fuse",) if data["mesh"]["method"] == "poisson" else ("refine",)
@@ -146,6 +155,7 @@ def _mesh_reads(data: Mapping[str, Any]) -> tuple[str, ...]:
 
 # The registry's order is the run order, and every stage comes after the stages it reads. Refine reads the
 # stream (whose key holds decode's): with refine off it writes nothing and what reads it reads the stream.
+# Track reads the stream and refine reads track: refine_outputs.py is the one reader of what both wrote.
 REGISTRY: tuple[Stage, ...] = (
     Stage("decode", 2, ("input", "decode"), (FRAMES_DIR,), _decode, identity="input", preflight=("disk",),
           doc="video, image folder or benchmark sequence -> frames at model resolution (PNG + Parquet)"),
@@ -153,7 +163,9 @@ REGISTRY: tuple[Stage, ...] = (
           uses_gpu=True, reads=("decode",), identity="model", resumes=True, preflight=("memory", "disk"),
           doc="frames through StreamVGGT with the eviction policy, in chunks with snapshots"),
     # uses_gpu: its loop edges are fresh runs of the model (a few steps per loop).
-    Stage("refine", 1, ("refine",), (REFINE_DIR,), _refine, uses_gpu=True, reads=("stream",),
+    Stage("track", 1, ("track",), (TRACK_DIR,), _track, reads=("stream",), default_minutes=120.0,
+          doc="cameras from the model's depth: self-calibrated intrinsics, checked Sim(3) edges frame to keyframe"),
+    Stage("refine", 2, ("refine",), (REFINE_DIR,), _refine, uses_gpu=True, reads=("track",),
           doc="loop closure: retrieval, fresh window runs, verified Sim(3) loops, pose graph, per-frame corrections"),
     Stage("fuse", 2, ("fuse",), (FUSED_PLY,), _fuse, reads=("refine",), default_minutes=240.0,
           doc="confidence-filtered point maps -> one voxel cloud"),

@@ -44,6 +44,7 @@ CATALOG: dict[tuple[str, str], MetricInfo] = {
     ("trajectory", "alignment_scale"): _M("Alignment scale", "", NEITHER, "the Sim(3) scale taking the prediction to GT units"),
     ("trajectory", "frames"): _M("Frames", "", NEITHER, "frames in the trajectory comparison"),
     ("trajectory", "refined"): _M("Refined", "", NEITHER, "whether these are the refine stage's cameras"),
+    ("trajectory", "cameras"): _M("Cameras", "", NEITHER, "whose cameras: head (the model's camera head), tracked (the track stage's), refined"),
     # Section 2: how the predicted cloud was put into the GT's frame before the cloud metrics.
     ("alignment", "scale"): _M("Alignment scale", "", NEITHER, "scale from the prediction's units to metres"),
     ("alignment", "icp_fitness"): _M("ICP fitness", "share", HIGHER, "share of predicted points within the ICP threshold of GT after ICP"),
