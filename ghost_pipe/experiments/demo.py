@@ -39,7 +39,8 @@ def demo_job(out: Path, frames: int, checkpoint: Path | None, video: Path | None
         "job": {"name": "demo", "description": "ghost-pipe demo"},
         "input": ({"path": str(video), "kind": "video"} if video else {"path": str(scene_dir / "seq-01"), "kind": "7scenes"}),
         **model_sections(str(checkpoint) if checkpoint else "", width),
-        "evaluate": {"max_frames": 4},   # 4 frames spread over the video keep ICP and the metrics quick
+        # 24 frames spread over the video: 4 made Acc / Comp chaotic (which 4 of the room's walls they saw).
+        "evaluate": {"max_frames": 24},
     }
     spec["decode"]["max_frames"] = frames
     return spec

@@ -25,8 +25,8 @@ import pyarrow as pa
 import pyarrow.parquet as pq
 
 from ghost_pipe.io.atomic import commit_file
-from ghost_pipe.io.run_folder import (BENCH_RESULTS, FRAMES_TABLE, PART_PATTERN, PARTS_DIR, REFINE_FRAMES, REFINE_LOOPS, TRACK_FRAMES,
-                                     RETENTION_DIR, SIGNALS_DIR)
+from ghost_pipe.io.run_folder import (BENCH_RESULTS, FRAMES_TABLE, PART_PATTERN, PARTS_DIR, REFINE_FRAMES, REFINE_LOOPS,
+                                      RETENTION_DIR, SIGNALS_DIR, TRACK_FRAMES)
 
 SCHEMA_VERSION = "1"
 WORLD_FRAME = "camera of the first processed frame (frame_index 0); OpenCV axes: x right, y down, z forward"

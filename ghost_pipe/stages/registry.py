@@ -24,8 +24,8 @@ from pathlib import Path
 from typing import Any
 
 from ghost_pipe.datasets.calibration import KnownIntrinsics, PerFrameIntrinsics
-from ghost_pipe.io.run_folder import FRAMES_DIR, FUSED_PLY, MESH_PLY, METRICS_JSON, REFINE_DIR, SNAPSHOT_DIR, STREAM_DIR,
-                                     TRACK_DIR
+from ghost_pipe.io.run_folder import (FRAMES_DIR, FUSED_PLY, MESH_PLY, METRICS_JSON, REFINE_DIR, SNAPSHOT_DIR,
+                                      STREAM_DIR, TRACK_DIR)
 from ghost_pipe.stages.context import StageContext
 from ghost_pipe.stages.decode import DecodeParams
 from ghost_pipe.stages.evaluate import EvaluateParams
@@ -39,8 +39,8 @@ from ghost_pipe.stages.track import TrackParams
 # Job-file sections with a parameter class (its defaults are the spec's defaults, its validate() the checks).
 # [oracle] belongs to no stage of its own: the oracle predictor's drift, part of the stream's identity.
 SECTIONS: dict[str, type] = {"decode": DecodeParams, "model": ModelParams, "oracle": OracleParams,
-                             "stream": StreamParams, "track": TrackParams, "refine": RefineParams, "fuse": FuseParams, "mesh": MeshParams,
-                             "evaluate": EvaluateParams}
+                             "stream": StreamParams, "track": TrackParams, "refine": RefineParams, "fuse": FuseParams,
+                             "mesh": MeshParams, "evaluate": EvaluateParams}
 
 
 @dataclass(frozen=True)

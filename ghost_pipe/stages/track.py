@@ -57,7 +57,7 @@ from ghost_pipe.stages.context import StageContext, StageError, throughput
 from ghost_pipe.stages.decode import load_rgb
 from ghost_pipe.stages.odometry import AlignFrame
 from ghost_pipe.stages.params import check_choices, param
-from ghost_pipe.stages.stream_outputs import iter_frames, read_stream_table
+from ghost_pipe.stages.stream_outputs import ROW_COLUMNS, iter_frames, read_stream_table
 
 SOURCES = ("auto", "odometry", "head")
 
@@ -76,8 +76,9 @@ class TrackParams:
     max_residual: float = param(0.06, "most mean absolute intensity difference (0-1) after alignment")
     min_depth_agreement: float = param(0.5, "least share of the seen pixels whose depths agree within 10 %")
     max_depth_ratio: float = param(1.5, "most change of the depth scale from keyframe to frame (either way)")
-    calibration_pairs: int = param(12, "frame pairs the self-calibration aligns (spread over the video)")
-    calibration_gap: int = param(4, "frames between the two frames of a calibration pair")
+    calibration_pairs: int = param(8, "frame pairs the self-calibration aligns (spread over the video)")
+    # 8 frames (~7 deg on the demo) tell the focal better than 4; 12 fail to align from the identity.
+    calibration_gap: int = param(8, "frames between the two frames of a calibration pair")
     threads: int = param(1, "Open3D threads (1: measured fastest at model resolution, and deterministic)")
 
     def validate(self) -> None:
@@ -141,7 +142,8 @@ class _TrackRun:
 
     def __init__(self, ctx: StageContext, p: TrackParams) -> None:
         self.ctx, self.p = ctx, p
-        self.table = read_stream_table(ctx.run_dir, ["frame_index", "cam_from_world", *intrinsics.PREDICTED_COLUMNS])
+        columns = dict.fromkeys([*ROW_COLUMNS, "cam_from_world", *intrinsics.PREDICTED_COLUMNS])
+        self.table = read_stream_table(ctx.run_dir, list(columns))
         self.n = len(self.table)
         frames_rows = pq.read_table(ctx.path(FRAMES_TABLE)).to_pylist()
         self.frames_rows = {r["frame_index"]: r for r in frames_rows}
