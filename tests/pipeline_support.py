@@ -65,7 +65,7 @@ def uninterrupted_run(root: Path, data: dict, timeout: float = 120) -> Path:
 def output_files(run_dir: Path) -> list[str]:
     """Every product of a run (not its bookkeeping: events, state, lock, manifests, job.toml)."""
     names = []
-    for sub in ("frames", "stream", "refine"):
+    for sub in ("frames", "stream", "track", "refine"):
         names += [str(p.relative_to(run_dir)) for p in sorted((run_dir / sub).rglob("*")) if p.is_file()]
     names += [n for n in ("fused.ply", "mesh.ply", "metrics.json") if (run_dir / n).is_file()]
     return names

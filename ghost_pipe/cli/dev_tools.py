@@ -148,9 +148,11 @@ def profile_layers_cmd(inputs, out_path, preset, checkpoint, total_budget, tau, 
 @click.option("--gt-stride", type=click.IntRange(min=1), default=8, show_default=True,
               help="GT cloud: keep every Nth pixel row and column of every frame (1 = all pixels).")
 @click.option("--device", default="cpu", show_default=True, help="Torch device to ray-cast on.")
+@click.option("--hfov", type=click.FloatRange(min=1.0, max=179.0), default=None,
+              help="Horizontal field of view, degrees [7-Scenes' Kinect: 62.7].")
 @click.argument("out", type=click.Path(file_okay=False))
 def make_scene_cmd(frames: int, seed: int, width: int, height: int, video: bool, gt_stride: int, device: str,
-                   out: str) -> None:
+                   hfov: float | None, out: str) -> None:
     """Render a synthetic room with exact GT (RGB, depth, poses, intrinsics, GT cloud) into OUT/ in the
     7-Scenes layout, so that it reads back as a 7-Scenes scene."""
     import time
@@ -159,11 +161,14 @@ def make_scene_cmd(frames: int, seed: int, width: int, height: int, video: bool,
 
     from ghost_pipe.datasets.synthetic import write_scene
 
+    import math
+    focal = None if hfov is None else width / 2.0 / math.tan(math.radians(hfov) / 2.0)
     start = time.perf_counter()
     with tqdm(total=frames, desc="make-scene", unit="frame", disable=None) as bar:
         try:
             written = write_scene(out, frames, seed=seed, width=width, height=height, video=video,
-                                  gt_stride=gt_stride, device=device, on_frame=lambda _: bar.update())
+                                  gt_stride=gt_stride, device=device, on_frame=lambda _: bar.update(),
+                                  focal=focal)
         except (FileExistsError, OSError, ValueError, RuntimeError) as exc:
             raise click.ClickException(str(exc)) from exc
     click.echo(f"wrote {written.num_frames} frames ({width}x{height}, seed {seed}) to {written.sequence_dir} "

@@ -25,7 +25,7 @@ from ghost_pipe.jobs.backends.registry import DEFAULT_BACKEND, RESUME_BACKENDS
 @job_errors
 def run_cmd(targets: tuple[str, ...], root: str | None, force: tuple[str, ...], until: str | None,
             progress: bool | None, dry_run: bool, **spec_options) -> None:
-    """Run each JOB_FILE (TOML) or INPUT in the foreground: decode -> stream -> refine -> fuse -> mesh ->
+    """Run each JOB_FILE (TOML) or INPUT in the foreground: decode -> stream -> track -> refine -> fuse -> mesh ->
     evaluate. An INPUT (a video, an image folder, a dataset sequence, a folder of videos, a glob) needs no job
     file: its job is the defaults (or --job TEMPLATE.toml) with --set on top, named after the input.
 

@@ -577,6 +577,7 @@ def write_scene(
     fps: float = 30.0,
     device: str | torch.device = "cpu",
     on_frame: Callable[[int], None] | None = None,
+    focal: float | None = None,
 ) -> WrittenScene:
     """Render `num_frames` frames and write them as a 7-Scenes scene folder.
 
@@ -586,7 +587,8 @@ def write_scene(
 
     The GT cloud holds the exact surface point (float32, before any depth quantisation), its normal
     and its colour, seen through every `gt_stride`-th pixel row and column of every frame; 1 keeps all
-    pixels (the section-3 GT of the evaluated frames), larger strides keep long scenes small.
+    pixels (the section-3 GT of the evaluated frames), larger strides keep long scenes small. `focal`: the
+    camera's focal length in pixels (fx = fy; default 525 x width / 640, 7-Scenes' Kinect).
     Everything is written under a temporary name and renamed at the end, so an interrupted run never
     leaves a folder that looks complete. Raises FileExistsError if OUT exists and is not empty.
     """
@@ -597,7 +599,7 @@ def write_scene(
         raise ValueError(f"gt_stride must be at least 1, got {gt_stride}")
     if out_dir.exists() and (not out_dir.is_dir() or any(out_dir.iterdir())):
         raise FileExistsError(f"{out_dir} already exists and is not empty")
-    scene = SyntheticScene(seed, width=width, height=height, device=device)
+    scene = SyntheticScene(seed, width=width, height=height, device=device, focal=focal)
     partial = out_dir.parent / f".{out_dir.name}.partial-{os.getpid()}"
     shutil.rmtree(partial, ignore_errors=True)
     sequence_dir = partial / "seq-01"

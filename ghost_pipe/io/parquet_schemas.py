@@ -193,12 +193,12 @@ TRACK_FRAMES_SCHEMA = pa.schema([
     _col("reason", pa.string(), "\"ok\", or the check the edge failed"),
     _col("fallback", pa.string(), "\"\" (tracked), \"head\" (the camera head's relative pose) or \"constant "
                                   "velocity\""),
-    _col("overlap", _F64, "share of the keyframe's valid pixels seen in the frame after alignment"),
-    _col("residual", _F64, "mean absolute intensity difference (0-1) after alignment"),
-    _col("head_residual", _F64, "the same for the camera head's own relative pose and intrinsics; NaN if none"),
-    _col("depth_ratio", _F64, "median ratio of the frame's depth to the keyframe's warped depth (the Sim(3) "
-                              "edge's scale)"),
-    _col("depth_agreement", _F64, "share of the seen pixels whose depths agree within 10 % after the ratio"),
+    column("overlap", _F64, "share of the keyframe's valid pixels seen in the frame after alignment; null where not measured (frame 0)", nullable=True),
+    column("residual", _F64, "mean absolute intensity difference (0-1) after alignment; null where not measured (frame 0)", nullable=True),
+    column("head_residual", _F64, "the same for the camera head's own relative pose and intrinsics; null if none", nullable=True),
+    column("depth_ratio", _F64, "median ratio of the frame's depth to the keyframe's warped depth (the Sim(3) "
+                                "edge's scale); null where not measured", nullable=True),
+    column("depth_agreement", _F64, "share of the seen pixels whose depths agree within 10 % after the ratio; null where not measured (frame 0)", nullable=True),
     _col("depth_scale", _F64, "factor taking the frame's predicted depth into frame 0's units"),
     _col("cam_from_world", pa.list_(_F64, 16), "the tracked camera: tracked world -> camera 4 x 4 (rigid), "
                                                "row-major"),

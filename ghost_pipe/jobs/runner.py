@@ -1,4 +1,4 @@
-"""The stage graph of one job (stages/registry.py: decode -> stream -> refine -> fuse, mesh, evaluate), each
+"""The stage graph of one job (stages/registry.py: decode -> stream -> track -> refine -> fuse, mesh, evaluate), each
 stage skipped when done.
 
 A stage is done when `manifests/<stage>.json` exists, its key matches, and the outputs it lists are there

@@ -10,6 +10,10 @@ Units are the GT's (metres), not normalised; confidences are 2 where GT depth is
 invalid pixels have depth 0 (TSDF integration skips them) and non-finite points (fusion drops them). There is
 no KV cache: the oracle runs with policy "full", and its state is the frame counter alone.
 
+Head noise (`[oracle] head_noise_*`, 0 by default): each frame's camera alone perturbed, independently, the
+depth and points left exact: a weak camera head over good geometry (the built-in demo model's), what the
+track stage (stages/track.py) must see through.
+
 Drift (`[oracle] drift_*`, all 0 by default: the exact ground truth, the same bytes as without drift): a
 seeded random walk of Sim(3) errors that grows along the path, as a streaming model's drift does. Each frame
 adds an increment about the current (drifted) camera centre: a rotation of `drift_rotation_deg` / 100
@@ -56,10 +60,19 @@ class OracleParams:
     drift_translation: float = param(0.0, "translation drift per 100 frames, a fraction of the scene scale")
     drift_scale: float = param(0.0, "scale drift per 100 frames (0.02: 2 %)")
     drift_seed: int = param(0, "seed of the drift's random walk (its axis, direction and scale phase)")
+    # A weak camera head (the demo model's): every frame's camera alone is off, the depth and points are not.
+    head_noise_rotation_deg: float = param(0.0, "standard deviation of each frame's camera-head rotation noise "
+                                                "(the camera only: depth and points stay exact), degrees")
+    head_noise_translation: float = param(0.0, "the same for its translation, a fraction of the scene scale")
 
     def validate(self) -> None:
-        if min(self.drift_rotation_deg, self.drift_translation, self.drift_scale) < 0:
-            raise ValueError("[oracle] drift_rotation_deg, drift_translation and drift_scale must be >= 0")
+        if min(self.drift_rotation_deg, self.drift_translation, self.drift_scale, self.head_noise_rotation_deg,
+               self.head_noise_translation) < 0:
+            raise ValueError("[oracle] drift_* and head_noise_* must be >= 0")
+
+    @property
+    def noisy_head(self) -> bool:
+        return bool(self.head_noise_rotation_deg or self.head_noise_translation)
 
     @property
     def drifts(self) -> bool:
@@ -96,6 +109,18 @@ def drift_walk(p: OracleParams, camera_centres: np.ndarray, scene_scale: float) 
     return drift
 
 
+def head_noise(p: OracleParams, n: int, scene_scale: float) -> np.ndarray:
+    """[n, 4, 4] rigid perturbations of each frame's camera (independent, seeded by drift_seed + 1; frame 0's the
+    identity: the world stays frame 0's camera): rotation about a random axis by N(0, head_noise_rotation_deg),
+    translation N(0, head_noise_translation x scene_scale) per axis."""
+    rng = np.random.default_rng(p.drift_seed + 1)
+    out = np.repeat(np.eye(4)[None], n, axis=0)
+    for t in range(1, n):
+        out[t, :3, :3] = sim3.so3_exp(np.deg2rad(p.head_noise_rotation_deg) * rng.normal(size=3) / math.sqrt(3))
+        out[t, :3, 3] = p.head_noise_translation * scene_scale * rng.normal(size=3)
+    return out
+
+
 class OraclePredictor:
     """`new_state()` and `step(image, state)` as StreamVGGT's, answering from the input's ground truth."""
 
@@ -126,6 +151,11 @@ class OraclePredictor:
                                 for t in range(len(self.source_index))])
             depth, _ = self._gt(0)
             self.drift = drift_walk(self.params, centres, float(np.median(depth[depth > 0])))
+        self.head_noise = None
+        if self.params.noisy_head:
+            self.compute_dtype = "ground truth with a noisy camera head (no model)"
+            depth, _ = self._gt(0)
+            self.head_noise = head_noise(self.params, len(self.source_index), float(np.median(depth[depth > 0])))
 
     def _pose(self, frame_index: int) -> np.ndarray:
         pose = self.source[self.source_index[frame_index]].cam_from_world
@@ -179,6 +209,8 @@ class OraclePredictor:
         t = state.frames_seen
         g = self.geometry(t, self.first_from_world, None if self.drift is None else self.drift[t])
         depth, K, points, conf, cam_from_first = g["depth"], g["K"], g["points"], g["conf"], g["cam_from_world"]
+        if self.head_noise is not None:
+            cam_from_first = self.head_noise[t] @ cam_from_first
         rotation = cam_from_first[:3, :3]
         extrinsic = torch.from_numpy(cam_from_first[:3, :4]).float()
         quat = rotation_to_quat(torch.from_numpy(rotation).float())

@@ -77,8 +77,9 @@ class TrackParams:
     min_depth_agreement: float = param(0.5, "least share of the seen pixels whose depths agree within 10 %")
     max_depth_ratio: float = param(1.5, "most change of the depth scale from keyframe to frame (either way)")
     calibration_pairs: int = param(8, "frame pairs the self-calibration aligns (spread over the video)")
-    # 8 frames (~7 deg on the demo) tell the focal better than 4; 12 fail to align from the identity.
-    calibration_gap: int = param(8, "frames between the two frames of a calibration pair")
+    # Aligned from the identity: 4 frames on the demo (3.6 deg) found 301.2 px (true 310.1), 8 the same;
+    # 8 fail on a faster path (the tests' oracle room: 215 px against 103), 12 fail on the demo.
+    calibration_gap: int = param(4, "frames between the two frames of a calibration pair")
     threads: int = param(1, "Open3D threads (1: measured fastest at model resolution, and deterministic)")
 
     def validate(self) -> None:
@@ -325,6 +326,21 @@ def _correction(pose: np.ndarray, sigma: float, head: np.ndarray) -> np.ndarray:
     return np.linalg.inv(pose) @ S @ P
 
 
+def _finite(value):
+    """`value` with every NaN or infinity replaced by None (null): strict JSON, equal to itself when read back."""
+    if isinstance(value, float):
+        return _number(value)
+    if isinstance(value, dict):
+        return {k: _finite(v) for k, v in value.items()}
+    if isinstance(value, (list, tuple)):
+        return [_finite(v) for v in value]
+    return value
+
+
+def _number(x: float) -> float | None:
+    return float(x) if math.isfinite(x) else None
+
+
 def _frame_columns(edges: list[Edge], poses: np.ndarray, sigmas: np.ndarray) -> dict[str, list]:
     cols: dict[str, list] = {name: [] for name in TRACK_FRAMES_SCHEMA.names}
     for e, pose, sigma in zip(edges, poses, sigmas):
@@ -334,11 +350,12 @@ def _frame_columns(edges: list[Edge], poses: np.ndarray, sigmas: np.ndarray) -> 
         cols["edge_ok"].append(e.ok)
         cols["reason"].append(e.reason)
         cols["fallback"].append(e.fallback)
-        cols["overlap"].append(c.overlap if c else math.nan)
-        cols["residual"].append(c.residual if c else math.nan)
-        cols["head_residual"].append(e.head_residual)
-        cols["depth_ratio"].append(c.depth_ratio if c else math.nan)
-        cols["depth_agreement"].append(c.depth_agreement if c else math.nan)
+        # Null, not NaN, where nothing was measured (frame 0, no head pose): a null compares equal to a null.
+        cols["overlap"].append(_number(c.overlap) if c else None)
+        cols["residual"].append(_number(c.residual) if c else None)
+        cols["head_residual"].append(_number(e.head_residual))
+        cols["depth_ratio"].append(_number(c.depth_ratio) if c else None)
+        cols["depth_agreement"].append(_number(c.depth_agreement) if c else None)
         cols["depth_scale"].append(float(sigma))
         cols["cam_from_world"].append(pose.reshape(16).tolist())
     return cols
@@ -356,5 +373,5 @@ def _write(ctx: StageContext, edges: list[Edge], poses: np.ndarray, sigmas: np.n
     meta = {"stage": "track", "source": summary["source"]}
     pq.write_table(make_table(_frame_columns(edges, poses, sigmas), TRACK_FRAMES_SCHEMA, meta),
                    tmp / "frames.parquet", compression="zstd")
-    (tmp / "track.json").write_text(json.dumps(summary, indent=2, sort_keys=True) + "\n")
+    (tmp / "track.json").write_text(json.dumps(_finite(summary), indent=2, sort_keys=True, allow_nan=False) + "\n")
     commit_dir(tmp, final)
