@@ -64,9 +64,10 @@ def test_key_when_set_defaults_are_class_attributes():
 def test_the_fixed_choices_are_literal():
     want = {("decode", "mode"): ("crop", "pad", "eval"), ("decode", "reduce"): ("first", "linspace"),
             ("model", "predictor"): ("model", "oracle"), ("model", "dtype"): ("fp32", "bf16", "auto"),
-            ("stream", "array_dtype"): ("float32", "float16"), ("fuse", "source"): ("points", "depth"),
+            ("stream", "array_dtype"): ("float32", "float16"), ("fuse", "source"): ("auto", "points", "depth"),
             ("fuse", "conf_filter"): ("percentile", "absolute"), ("mesh", "method"): ("tsdf", "poisson", "none"),
-            ("evaluate", "run"): ("auto", "on", "off"), ("evaluate", "source"): ("points", "depth")}
+            ("evaluate", "run"): ("auto", "on", "off"), ("evaluate", "source"): ("auto", "points", "depth"),
+            ("track", "source"): ("auto", "odometry", "head")}
     found = {(section, k.name): choices(k.type) for section, cls in ALL_TABLES.items() for k in keys(cls)
              if choices(k.type) is not None}
     assert found == want

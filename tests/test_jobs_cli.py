@@ -196,7 +196,7 @@ def test_the_heartbeat_names_each_stage_as_it_runs_however_short(tmp_path):
         if event == "stage_done":
             named[fields["stage"]] = json.loads((root / "a" / "lock.json").read_text()).get("stage")
     Runner(root / "a", load_job(job), on_event=at_stage_end, executor=make_executor()).run()
-    assert set(named) == {"decode", "stream", "refine", "fuse", "mesh", "evaluate"}
+    assert set(named) == {"decode", "stream", "track", "refine", "fuse", "mesh", "evaluate"}
     assert named == {stage: stage for stage in named}, named
 
 

@@ -128,7 +128,7 @@ def test_changing_a_fuse_parameter_reruns_fuse_only(job_file, reference, tmp_pat
     events = read_events(run_dir)
     last_start = max(i for i, e in enumerate(events) if e["event"] == "job_start")
     latest = events[last_start:]
-    assert [e["stage"] for e in latest if e["event"] == "stage_skip"] == ["decode", "stream", "refine", "mesh",
+    assert [e["stage"] for e in latest if e["event"] == "stage_skip"] == ["decode", "stream", "track", "refine", "mesh",
                                                                            "evaluate"]
     assert [e["stage"] for e in latest if e["event"] == "stage_start"] == ["fuse"]
     assert all(p.stat().st_mtime_ns == stamps[p] for p in stream_files)

@@ -55,7 +55,7 @@ def _files(run_dir: Path) -> dict[str, list[Path]]:
 
 def test_every_column_of_every_table_a_run_writes_reads_back_with_its_description(run):
     files = _files(run)
-    assert len(files) == 6, sorted(files)         # frames, stream parts, retention, signals, refine x 2
+    assert len(files) == 7, sorted(files)         # frames, stream parts, retention, signals, track, refine x 2
     declared = {t.path: t for t in TABLES if t.folder == RUN}
     for pattern, paths in files.items():
         schema = declared[pattern].schema

@@ -50,7 +50,7 @@ def test_every_output_exists(run):
     assert sorted(p.name for p in (run_dir / "snapshots").iterdir()) == ["snap-00001", "snap-00002"]  # the last two
     assert json.loads((run_dir / "state.json").read_text())["state"] == "done"
     events = [json.loads(line)["event"] for line in (run_dir / "events.jsonl").read_text().splitlines()]
-    assert events.count("snapshot") == 3 and events.count("stage_done") == 6 and events[-1] == "job_done"
+    assert events.count("snapshot") == 3 and events.count("stage_done") == 7 and events[-1] == "job_done"
 
 
 def test_frames_are_the_official_preprocessing_losslessly(run, scene):

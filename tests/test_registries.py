@@ -55,7 +55,7 @@ def test_policy_errors_name_the_registry():
 def test_spec_sections_are_the_stage_registry_sections():
     assert set(defaults()) == {"job", "input", "limits", "slurm"} | set(SECTIONS)
     assert {s for stage in STAGES.values() for s in stage.sections} <= set(defaults())
-    assert STAGE_NAMES == ("decode", "stream", "refine", "fuse", "mesh", "evaluate")
+    assert STAGE_NAMES == ("decode", "stream", "track", "refine", "fuse", "mesh", "evaluate")
 
 
 def test_the_stage_graph_is_declared_in_the_registry_and_runs_in_its_order():

@@ -472,9 +472,10 @@ def _refine(ctx: StageContext, p: RefineParams, model_params, oracle_input, tabl
     if base is not None:
         # What refine writes takes the stream's world to the refined one (refine_outputs.py): tracking's first.
         corrections = np.stack([c @ t for c, t in zip(corrections, base.corrections)])
+    spans_fallback = [any(f in fallback for f in range(keyframes[k] + 1, keyframes[k + 1] + 1))
+                      for k in range(len(keyframes) - 1)]
     summary = {"frames": n, "cameras": "tracked" if base is not None else "head",
-               "odometry_edges_fallback": sum(1 for k in range(len(keyframes) - 1)
-                                              if any(f in fallback for f in range(keyframes[k] + 1, keyframes[k + 1] + 1))),
+               "odometry_edges_fallback": sum(spans_fallback),
                "keyframes": len(keyframes), "candidates": len(loops), "loops_accepted": len(accepted),
                "loops_rejected": len(loops) - len(accepted), "scene_scale": scale, **record,
                "max_correction_rotation_deg": max(math.degrees(float(np.linalg.norm(sim3.so3_log(sim3.parts(c)[1]))))

@@ -230,7 +230,8 @@ class _TrackRun:
             # The next frame's guess from the keyframe: this frame's pose then the last frame-to-frame motion.
             step = poses[t] @ np.linalg.inv(poses[t - 1])
             relative = poses[t] @ np.linalg.inv(kf_pose)
-            if edge.ok and (t - kf.index >= p.keyframe_frames or odometry.rotation_deg(motion) >= p.keyframe_rotation_deg):
+            turned = odometry.rotation_deg(motion) >= p.keyframe_rotation_deg
+            if edge.ok and (t - kf.index >= p.keyframe_frames or turned):
                 kf, kf_pose, kf_sigma, guess = current, poses[t], sigmas[t], _scaled(step, 1.0 / sigmas[t])
             elif not edge.ok and t - last_good >= 2 * p.keyframe_frames:
                 # Lost: re-anchor on this frame at its fallback pose rather than align to a keyframe long gone.
