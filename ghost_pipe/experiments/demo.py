@@ -39,7 +39,8 @@ def demo_job(out: Path, frames: int, checkpoint: Path | None, video: Path | None
         "job": {"name": "demo", "description": "ghost-pipe demo"},
         "input": ({"path": str(video), "kind": "video"} if video else {"path": str(scene_dir / "seq-01"), "kind": "7scenes"}),
         **model_sections(str(checkpoint) if checkpoint else "", width),
-        # 24 frames spread over the video: 4 made Acc / Comp chaotic (which 4 of the room's walls they saw).
+        # 24 frames spread over the video: 4 made Acc / Comp chaotic (which 4 of the room's walls they saw). All
+        # their 296,352 crop pixels (ICP ~25 s on two cores): a 100,000 sample moved Comp by 4 % (a sparser cloud).
         "evaluate": {"max_frames": 24},
     }
     spec["decode"]["max_frames"] = frames
@@ -154,7 +155,27 @@ def summarise(run_dir: Path, summaries: dict, wall: float, scene_dir: Path | Non
         "metrics": metrics, "run_dir": str(run_dir), "scene_dir": str(scene_dir) if scene_dir else None,
         "policy": spec.get("stream", {}).get("policy"), "budget": spec.get("stream", {}).get("budget"),
         "retention": retention_profile(run_dir, BUDGET_FRAMES_PER_LAYER),
+        "track": track_summary(run_dir, scene_dir),
     }
+
+
+def track_summary(run_dir: Path, scene_dir: Path | None) -> dict | None:
+    """What the track stage made of the cameras (track/track.json): whose cameras the later stages used, the
+    focal it self-calibrated (with the scene's true one beside it on the synthetic room), the frames whose
+    edges fell back. None when the stage did not run."""
+    from ghost_pipe.io.run_folder import TRACK_SUMMARY
+    path = run_dir / TRACK_SUMMARY
+    if not path.is_file():
+        return None
+    track = json.loads(path.read_text())
+    camera = track.get("intrinsics") or {}
+    true_focal = None
+    if scene_dir is not None and (scene_dir / "scene.json").is_file():
+        true_focal = json.loads((scene_dir / "scene.json").read_text())["intrinsic"][0][0]
+    return {"source": track["source"], "requested": track["source_requested"], "reason": track["source_reason"],
+            "head_residual_ratio": track.get("head_residual_ratio"), "method": camera.get("method"),
+            "focal_px": camera.get("focal_px"), "true_focal_px": true_focal, "source_size": camera.get("source_size"),
+            "failed_frames": track["failed_frames"], "frames": track["frames"]}
 
 
 def summary_lines(s: dict) -> list[str]:
@@ -173,6 +194,23 @@ def summary_lines(s: dict) -> list[str]:
         lines.append(f"KV cache  {s['policy']} at {s['budget']:,} tokens: peak {s['kv_bytes_peak'] / mib:.1f} MiB held; "
                      f"a full cache would hold {s['kv_bytes_full_cache'] / mib:.1f} MiB "
                      f"({s['kv_bytes_full_cache'] / max(s['kv_bytes_peak'], 1):.1f}x)")
+    track = s.get("track")
+    if track:
+        whose = "tracked from the model's depth" if track["source"] == "odometry" else "the camera head's"
+        ratio = track.get("head_residual_ratio")
+        why = (f"{track['requested']}: the camera head's residual {ratio:.2f}x the alignment's"
+               if track["requested"] == "auto" and ratio is not None else track["reason"])
+        line = f"cameras   {whose} ({why})"
+        if track.get("focal_px"):
+            line += f"; focal {track['focal_px']:.1f} px self-calibrated"
+            if track.get("true_focal_px"):
+                error = 100.0 * (track["focal_px"] / track["true_focal_px"] - 1.0)
+                line += f" (true {track['true_focal_px']:.1f} px: {error:+.1f} %)"
+        failed = track["failed_frames"]
+        line += (f"; {len(failed)} of {track['frames']} frames' edges fell back to the camera head "
+                 f"(frames {', '.join(map(str, failed[:8]))}{', ...' if len(failed) > 8 else ''})" if failed
+                 else f"; every one of {track['frames'] - 1} edges passed its checks")
+        lines.append(line)
     rec = (s["metrics"] or {}).get("reconstruction")
     if rec:
         tag = ("  (the input's ground truth: a check of the stages after the model)" if oracle
