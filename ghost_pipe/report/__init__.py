@@ -9,6 +9,8 @@
                  token_importance.png the GHOST score of each patch beside the frame, a few frames
                  frame_importance.png s_cam, s_geo and the frame-level importance F over the run
                  trajectory.png      camera centres top-down and side, coloured by time, GT when there is one
+                 calibration.png     the track stage's self-calibration: residual against focal length
+                 cloud_top_down.png  fused.ply from above beside the input's GT cloud (synthetic scenes)
                  depth_previews.png  depth and confidences of a few frames
 
 Reads a run folder only (works on a running job too: it draws the chunks written so far). The folder is
@@ -26,7 +28,7 @@ from collections.abc import Callable
 from dataclasses import dataclass
 from pathlib import Path
 
-from ghost_pipe.report import geometry, importance, memory, retention
+from ghost_pipe.report import geometry, importance, memory, retention, tracking
 from ghost_pipe.io.run_folder import REPORT_DIR
 from ghost_pipe.report.data import ReportError, RunData, load_run
 from ghost_pipe.report.html import FigureEntry, render
@@ -44,6 +46,8 @@ FIGURES: tuple[tuple[str, str, str, Callable], ...] = (
     ("token_importance", "importance", "Token importance (GHOST score per patch)", importance.token_importance),
     ("frame_importance", "importance", "Frame-level importance", importance.frame_importance),
     ("trajectory", "geometry", "Camera trajectory", geometry.trajectory),
+    ("calibration", "geometry", "Self-calibrated focal length", tracking.calibration),
+    ("cloud_top_down", "geometry", "The fused cloud from above, beside the ground truth", tracking.cloud_top_down),
     ("depth_previews", "geometry", "Depth and confidence", geometry.depth_previews),
 )
 FIGURE_NAMES = tuple(f[0] for f in FIGURES)

@@ -27,9 +27,16 @@ def predicted_centres(run: RunData) -> np.ndarray:
 
 
 def refined_centres(run: RunData) -> np.ndarray | None:
-    """The refine stage's camera centres (frame order), or None when refine did not correct the run."""
+    """The camera centres the later stages used (frame order): refine's, else the track stage's; None when
+    neither replaced the camera head's."""
     refinement = refine_outputs.load(run.run_dir)
     return None if refinement is None else np.linalg.inv(refinement.cam_from_world)[:, :3, 3]
+
+
+def cameras_name(run: RunData) -> str:
+    """Whose cameras the run's later stages used: "refined", "tracked" or "predicted" (the camera head's)."""
+    refinement = refine_outputs.load(run.run_dir)
+    return "predicted" if refinement is None else "refined" if refinement.stage == "refine" else "tracked"
 
 
 def umeyama(src: np.ndarray, dst: np.ndarray) -> tuple[float, np.ndarray, np.ndarray]:
@@ -65,9 +72,12 @@ def trajectory(run: RunData) -> Plot:
         frames, centres = gt
         s, R, t = umeyama(centres, pred[frames])
         gt_aligned = (frames, (s * (R @ centres.T)).T + t)
-        ate = float(np.sqrt(((gt_aligned[1] - pred[frames]) ** 2).sum(axis=1).mean()))
-        note = (f"GT (black, dashed) Sim(3)-aligned to the prediction over {len(frames)} frames: "
-                f"ATE RMSE {ate:.4f} {run.units}.")
+        # The ATE is the evaluate stage's (metrics.json: every frame, in metres), the one the tables show.
+        measured = (run.metrics or {}).get("trajectory") or {}
+        note = f"GT (black, dashed) Sim(3)-aligned to the prediction over {len(frames)} frames"
+        if measured.get("ate_rmse") is not None:
+            note += f"; ATE {measured['ate_rmse']:.4f} m over {measured['frames']} frames (metrics.json)"
+        note += "."
     fig = new_figure(9.0, 4.0)
     axes = fig.subplots(1, 2)
     cmap, norm = colormaps["viridis"], Normalize(0, max(n - 1, 1))
@@ -83,7 +93,8 @@ def trajectory(run: RunData) -> Plot:
             g = gt_aligned[1]
             ax.plot(g[:, i], sign * g[:, j], "k--", lw=1, label="GT (aligned)")
         if refined is not None:
-            ax.plot(stream[:, i], sign * stream[:, j], color="0.6", lw=1, label="stream (before refine)")
+            finite = np.isfinite(stream).all(axis=1)
+            ax.plot(stream[finite, i], sign * stream[finite, j], color="0.6", lw=1, label="camera head")
             for k, lp in enumerate(loops):
                 a, b = pred[lp["query_frame"]], pred[lp["match_frame"]]
                 style = dict(color="tab:green", lw=1.2) if lp["accepted"] else dict(color="tab:red", lw=0.8, ls=":")
@@ -97,15 +108,17 @@ def trajectory(run: RunData) -> Plot:
         ax.autoscale_view()
         ax.legend(loc="best")
     fig.colorbar(points, ax=axes.tolist(), label="frame", pad=0.01)
-    what = "predicted" if refined is None else "refined"
+    what = cameras_name(run)
     fig.suptitle(f"Camera trajectory ({what} camera centres, world = first frame's camera)")
     length = float(np.linalg.norm(np.diff(pred, axis=0), axis=1).sum())
-    if refined is not None:
+    if what == "tracked":
+        note += " Tracked from the model's depth (the track stage); the camera head's own trajectory in grey."
+    if loops:
         accepted = sum(lp["accepted"] for lp in loops)
         rejected = [lp for lp in loops if not lp["accepted"]]
         reasons = "; ".join(f"{lp['query_frame']}-{lp['match_frame']}: {lp['reason']}" for lp in rejected[:5])
         note += (f" Refined by loop closure: {accepted} loops accepted (green), {len(rejected)} rejected (red"
-                 f"{', e.g. ' + reasons if reasons else ''}); the stream's trajectory in grey.")
+                 f"{', e.g. ' + reasons if reasons else ''}); the camera head's trajectory in grey.")
     return Plot(fig, f"{n} frames, path length {length:.3f} {run.units}"
                      f"{' (scale normalised)' if run.units == 'model units' else ''}. {note}")
 
