@@ -1,5 +1,6 @@
-"""The README against the CLI (issue 32): every `ghost-pipe COMMAND --option` the README shows exists, and every
-command the CLI has is in the README. Read from the click group itself, not from a list kept here."""
+"""The README and its pages (docs/) against the CLI (issue 32): every `ghost-pipe COMMAND --option` they show
+exists, and every command the CLI has is shown in one of them. Read from the click group itself, not from a
+list kept here."""
 
 from __future__ import annotations
 
@@ -7,10 +8,12 @@ import re
 from pathlib import Path
 
 import click
+import pytest
 
 from ghost_pipe.cli import main
 
 README = Path(__file__).resolve().parents[1] / "README.md"
+PAGES = [README, *sorted((README.parent / "docs").glob("*.md"))]
 # One `ghost-pipe ...` invocation: up to the end of a code span, a shell comment, a pipe or `&&`, `;`, a line end.
 INVOCATION = re.compile(r"ghost-pipe\s+([a-z][a-z-]*)([^`#\n;&|]*)")
 OPTION = re.compile(r"(?<![\w-])(--[a-z][a-z0-9-]*)")
@@ -62,14 +65,25 @@ def missing_commands(text: str) -> list[str]:
     return sorted(set(main.commands) - {name for name, _, _ in _invocations(text)})
 
 
-def test_every_command_and_option_the_readme_shows_exists():
-    problems = readme_problems(README.read_text())
-    assert not problems, "\n".join(problems)
+@pytest.mark.parametrize("page", PAGES, ids=lambda p: p.name)
+def test_every_command_and_option_a_page_shows_exists(page):
+    problems = readme_problems(page.read_text())
+    assert not problems, f"{page.name}: " + "\n".join(problems)
 
 
-def test_every_command_is_in_the_readme():
-    missing = missing_commands(README.read_text())
-    assert not missing, f"commands the README never shows: {missing}"
+def test_every_command_is_in_the_readme_or_its_pages():
+    missing = set(main.commands)
+    for page in PAGES:
+        missing &= set(missing_commands(page.read_text()))
+    assert not missing, f"commands neither the README nor docs/ shows: {sorted(missing)}"
+
+
+def test_the_readme_is_a_page_and_links_only_to_pages_that_exist():
+    text = README.read_text()
+    assert len(text.splitlines()) <= 250
+    for target in re.findall(r"\]\(([^)#]+)\)", text):
+        if not target.startswith("http"):
+            assert (README.parent / target).exists(), target
 
 
 def test_the_checks_object_to_a_wrong_option_a_wrong_command_and_a_missing_one():

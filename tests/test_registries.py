@@ -16,12 +16,12 @@ from ghost_pipe.jobs.spec import JobSpecError, defaults, merge_tables, parse
 from ghost_pipe.stages.export_formats import EXPORT_FORMATS, FORMAT_NAMES, formats_help
 from ghost_pipe.stages.registry import SECTIONS, STAGE_NAMES, STAGES
 
-README = Path(__file__).resolve().parents[1] / "README.md"
+DOCS = Path(__file__).resolve().parents[1] / "docs"
 
 
 def readme_policy_table() -> dict[str, str]:
-    """`| `name` | rule |` rows of the README's policy table."""
-    text = README.read_text()
+    """`| `name` | rule |` rows of docs/eviction.md's policy table."""
+    text = (DOCS / "eviction.md").read_text()
     start = text.index("| policy | rule |")
     rows = {}
     for line in text[start:].splitlines()[2:]:
@@ -32,7 +32,7 @@ def readme_policy_table() -> dict[str, str]:
     return rows
 
 
-def test_readme_policy_table_is_the_registry():
+def test_docs_policy_table_is_the_registry():
     assert readme_policy_table() == {name: entry.summary for name, entry in REGISTRY.items()}
 
 
@@ -100,8 +100,8 @@ def test_recent_takes_the_cosine_temperature_as_ghost_does():
     assert recent.budgets == ghost.budgets != make_policy("recent", 40_000, 24, "cosine").budgets
 
 
-def test_readme_export_formats_are_the_registry():
-    m = re.search(r"ghost-pipe export JOB --format ([a-z|]+)", README.read_text())
+def test_docs_export_formats_are_the_registry():
+    m = re.search(r"ghost-pipe export JOB --format ([a-z|]+)", (DOCS / "jobs.md").read_text())
     assert m and tuple(m.group(1).split("|")) == FORMAT_NAMES
 
 

@@ -43,6 +43,7 @@ import math
 import os
 import shutil
 import time
+from collections.abc import Callable, Iterable
 from dataclasses import dataclass
 from typing import Literal
 
@@ -189,70 +190,85 @@ class _TrackRun:
         return K, record
 
     def track(self, K: np.ndarray, bar) -> tuple[np.ndarray, np.ndarray, list[Edge]]:
-        """Tracked cameras E_t (cam_from_world, world = frame 0's camera in frame 0's depth units), the frames'
-        depth scales sigma_t into those units, and every frame's edge."""
-        p, n = self.p, self.n
-        poses = np.empty((n, 4, 4))
-        sigmas = np.empty(n)
-        edges: list[Edge] = []
-        kf: AlignFrame | None = None
-        kf_pose, kf_sigma, guess = np.eye(4), 1.0, np.eye(4)
-        last_good = 0
-        for frame in iter_frames(self.ctx.run_dir, ("depth", "depth_conf"), table=self.table):
-            self.ctx.check_stop()
-            t = frame.frame_index
-            current = self.align_frame(frame)
-            if kf is None:
-                poses[t], sigmas[t], kf = np.eye(4), 1.0, current
-                edges.append(Edge(t, t, True, "first frame", None))
-                bar.update(1)
-                continue
-            motion, _info = odometry.align(kf, current, K, guess)
-            e = odometry.check(kf, current, K, motion)
-            why = edge_verdict(kf, current, e, p)
-            edge = Edge(t, kf.index, not why, why or "ok", e)
-            if edge.ok:
-                poses[t] = _scaled(motion, kf_sigma) @ kf_pose
-                sigmas[t] = kf_sigma / e.depth_ratio
-                head = self._head_motion(kf.index, t)
-                if head is not None:
-                    edge.head_residual = odometry.check(kf, current, self.head_K[kf.index], head).residual
-                last_good = t
-            else:
-                head = self._head_motion(kf.index, t)
-                if head is not None:
-                    # The head's relative pose, in its world's units (about frame 0's depth units, as the world).
-                    poses[t], edge.fallback = head @ kf_pose, "head"
-                else:
-                    poses[t], edge.fallback = self._velocity(poses, t) @ poses[t - 1], "constant velocity"
-                sigmas[t] = sigmas[t - 1]
-            edges.append(edge)
-            # The next frame's guess from the keyframe: this frame's pose then the last frame-to-frame motion.
-            step = poses[t] @ np.linalg.inv(poses[t - 1])
-            relative = poses[t] @ np.linalg.inv(kf_pose)
-            turned = odometry.rotation_deg(motion) >= p.keyframe_rotation_deg
-            if edge.ok and (t - kf.index >= p.keyframe_frames or turned):
-                kf, kf_pose, kf_sigma, guess = current, poses[t], sigmas[t], _scaled(step, 1.0 / sigmas[t])
-            elif not edge.ok and t - last_good >= 2 * p.keyframe_frames:
-                # Lost: re-anchor on this frame at its fallback pose rather than align to a keyframe long gone.
-                kf, kf_pose, kf_sigma, guess = current, poses[t], sigmas[t], np.eye(4)
-                last_good = t
-            else:
-                guess = _scaled(step @ relative, 1.0 / kf_sigma)
+        """track_frames over the run's frames, one stream chunk at a time."""
+        def on_frame(t: int) -> None:
             bar.update(1)
-            self.ctx.on_progress("track", t + 1, n)
-        return poses, sigmas, edges
+            self.ctx.on_progress("track", t + 1, self.n)
 
-    def _head_motion(self, a: int, b: int) -> np.ndarray | None:
-        """The head's relative motion from frame a's camera to frame b's (X_b = H X_a), None if not finite."""
-        pa, pb = _rigid(self.head[a]), _rigid(self.head[b])
-        if pa is None or pb is None:
-            return None
-        return pb @ np.linalg.inv(pa)
+        def frames():
+            for frame in iter_frames(self.ctx.run_dir, ("depth", "depth_conf"), table=self.table):
+                self.ctx.check_stop()
+                yield self.align_frame(frame)
 
-    @staticmethod
-    def _velocity(poses: np.ndarray, t: int) -> np.ndarray:
-        return poses[t - 1] @ np.linalg.inv(poses[t - 2]) if t >= 2 else np.eye(4)
+        return track_frames(frames(), K, self.head, self.head_K, self.p, on_frame)
+
+
+def _head_motion(head: np.ndarray, a: int, b: int) -> np.ndarray | None:
+    """The head's relative motion from frame a's camera to frame b's (X_b = H X_a), None if not finite."""
+    pa, pb = _rigid(head[a]), _rigid(head[b])
+    if pa is None or pb is None:
+        return None
+    return pb @ np.linalg.inv(pa)
+
+
+def _velocity(poses: np.ndarray, t: int) -> np.ndarray:
+    return poses[t - 1] @ np.linalg.inv(poses[t - 2]) if t >= 2 else np.eye(4)
+
+
+def track_frames(frames: Iterable[AlignFrame], K: np.ndarray, head: np.ndarray, head_K: np.ndarray, p: TrackParams,
+                 on_frame: Callable[[int], None] = lambda t: None) -> tuple[np.ndarray, np.ndarray, list[Edge]]:
+    """Frame-to-keyframe tracking (module docstring, steps 2-4) of `frames` (AlignFrames 0..n-1 in order, read
+    one at a time) with camera K, the camera head's cameras `head` [n, 4, 4] (cam_from_world) and intrinsics
+    `head_K` [n, 3, 3] for the fallbacks and the head's residual: the tracked cameras E_t (cam_from_world, world =
+    frame 0's camera in frame 0's depth units), the frames' depth scales sigma_t into those units, and every
+    frame's edge. Holds the keyframe and the current frame only."""
+    n = len(head)
+    poses = np.empty((n, 4, 4))
+    sigmas = np.empty(n)
+    edges: list[Edge] = []
+    kf: AlignFrame | None = None
+    kf_pose, kf_sigma, guess = np.eye(4), 1.0, np.eye(4)
+    last_good = 0
+    for current in frames:
+        t = current.index
+        if kf is None:
+            poses[t], sigmas[t], kf = np.eye(4), 1.0, current
+            edges.append(Edge(t, t, True, "first frame", None))
+            on_frame(t)
+            continue
+        motion, _info = odometry.align(kf, current, K, guess)
+        e = odometry.check(kf, current, K, motion)
+        why = edge_verdict(kf, current, e, p)
+        edge = Edge(t, kf.index, not why, why or "ok", e)
+        head_motion = _head_motion(head, kf.index, t)
+        if edge.ok:
+            poses[t] = _scaled(motion, kf_sigma) @ kf_pose
+            sigmas[t] = kf_sigma / e.depth_ratio
+            if head_motion is not None:
+                edge.head_residual = odometry.check(kf, current, head_K[kf.index], head_motion).residual
+            last_good = t
+        else:
+            if head_motion is not None:
+                # The head's relative pose, in its world's units (about frame 0's depth units, as the world).
+                poses[t], edge.fallback = head_motion @ kf_pose, "head"
+            else:
+                poses[t], edge.fallback = _velocity(poses, t) @ poses[t - 1], "constant velocity"
+            sigmas[t] = sigmas[t - 1]
+        edges.append(edge)
+        # The next frame's guess from the keyframe: this frame's pose then the last frame-to-frame motion.
+        step = poses[t] @ np.linalg.inv(poses[t - 1])
+        relative = poses[t] @ np.linalg.inv(kf_pose)
+        turned = odometry.rotation_deg(motion) >= p.keyframe_rotation_deg
+        if edge.ok and (t - kf.index >= p.keyframe_frames or turned):
+            kf, kf_pose, kf_sigma, guess = current, poses[t], sigmas[t], _scaled(step, 1.0 / sigmas[t])
+        elif not edge.ok and t - last_good >= 2 * p.keyframe_frames:
+            # Lost: re-anchor on this frame at its fallback pose rather than align to a keyframe long gone.
+            kf, kf_pose, kf_sigma, guess = current, poses[t], sigmas[t], np.eye(4)
+            last_good = t
+        else:
+            guess = _scaled(step @ relative, 1.0 / kf_sigma)
+        on_frame(t)
+    return poses, sigmas, edges
 
 
 def decide_source(p: TrackParams, edges: list[Edge]) -> tuple[str, str, float]:

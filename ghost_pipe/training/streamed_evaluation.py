@@ -32,11 +32,13 @@ FIRST_CLIP = 1000
 
 @torch.no_grad()
 def evaluate_streamed(model: StreamVGGT, num_clips: int, frames: int, height: int, width: int, policy: str = "ghost",
-                      frames_per_layer: int = 12, device: str | torch.device = "cpu", supersample: int = 1) -> dict:
+                      frames_per_layer: int = 12, device: str | torch.device = "cpu", supersample: int = 1,
+                      on_clip=None) -> dict:
     """Means over `num_clips` held-out clips of `frames` consecutive frames at height x width, streamed under
     `policy` at `frames_per_layer` frames' tokens a layer ("full": no eviction), and the identity's rotation
     errors on the same frames; per-clip rows under "per_clip". supersample: TrainConfig.supersample (3: the
-    demo's frames, 3x renders brought down)."""
+    demo's frames, 3x renders brought down). on_clip(clip, outputs) -> dict: more figures of a clip from its
+    rendered clip and the model's step outputs (a benchmark's: the track stage's cameras), under "extra"."""
     # The clip recipe (size, frames, stride 1); the preset is the model's own config (checks the patch size).
     cfg = TrainConfig(preset=model.cfg, frames=frames, height=height, width=width, stride_range=(1, 1),
                       supersample=supersample)
@@ -60,6 +62,7 @@ def evaluate_streamed(model: StreamVGGT, num_clips: int, frames: int, height: in
                       **rotation_keys(relative_rotation_errors(rotation[finite], gt)),
                       "nonfinite": int((~finite).sum())},
             "identity": rotation_keys(relative_rotation_errors(identity, gt)),
+            **({"extra": on_clip(clip, outs)} if on_clip is not None else {}),
         })
     summary = {name: {key: sum(r[name][key] for r in rows) / len(rows) for key in rows[0][name]}
                for name in ("model", "identity")}

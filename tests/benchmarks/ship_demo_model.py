@@ -1,6 +1,11 @@
 """Ship a trained demo model into the package and measure it where users meet it: the demo and the bench.
 
     .venv/bin/python tests/benchmarks/ship_demo_model.py TRAIN_OUT [--phase EARLIER_RUN ...] [--skip-bench]
+    .venv/bin/python tests/benchmarks/ship_demo_model.py --remeasure [--skip-bench]
+
+--remeasure keeps the shipped weights and their training sections and measures steps 2-4 again (after a change
+to the pipeline, not the model: the track stage's cameras); the demo's trivial baselines are kept from the card
+when the training pool is not on this machine.
 
 1. copies TRAIN_OUT/model.safetensors to ghost_pipe/weights/demo.safetensors, stored as float16 (half the
    bytes: the package keeps it under 20 MB; the model computes in float32, loading casts), and the card to
@@ -92,6 +97,11 @@ def demo_baselines(out: Path, card: dict) -> dict:
     from ghost_pipe.training.pool import ClipSource
     run = out / "demo"
     metrics = json.loads((run / "metrics.json").read_text())
+    if not Path(card["training_data"].get("pool_dir") or "").is_dir():
+        old = next((s for s in card.get("sections", []) if s["key"] == "demo"), None)
+        if old is None:
+            raise SystemExit("the training pool is not here and the card has no demo baselines to keep")
+        return old["figures"]["baselines"]
     cfg = TrainConfig.from_dict(card["recipe"])
     source = ClipSource(cfg, Path(card["training_data"]["pool_dir"]), torch.device("cpu"), progress=False)
     mean_depth = source.mean_depth(0)[0].numpy()
@@ -120,7 +130,13 @@ def demo_section(out: Path, card: dict) -> dict:
     rec, depth, pose = metrics["reconstruction"], metrics["depth"], metrics.get("pose", {})
     # Acc / Comp are in GT units after the protocol's alignment (metres in the synthetic room).
     diag = scene_diagonal(out / "scene")
+    track = summary.get("track") or {}
     figures = {"acc": rec["acc"], "comp": rec["comp"], "nc": rec["nc"], "abs_rel": depth["abs_rel"],
+               "cameras": track.get("source"), "focal_px": track.get("focal_px"),
+               "true_focal_px": track.get("true_focal_px"), "track_failed_frames": len(track.get("failed_frames", [])),
+               "ate_rmse": (metrics.get("trajectory") or {}).get("ate_rmse"),
+               "ate_rmse_head": (metrics.get("trajectory_head") or {}).get("ate_rmse"),
+               "frames_evaluated": metrics.get("frames_evaluated"),
                "rre_deg": pose.get("rre_deg"), "scene_diagonal": diag,
                "acc_over_diagonal": rec["acc"] / diag, "comp_over_diagonal": rec["comp"] / diag,
                "frames": summary["frames"], "kv_bytes_peak": summary["kv_bytes_peak"],
@@ -133,7 +149,9 @@ def demo_section(out: Path, card: dict) -> dict:
     bar = 0.02
     lines = [
         f"`ghost-pipe demo` (the default {figures['frames']} frames at 126x98, GHOST at 12 frames per layer, "
-        "fused cloud and TSDF mesh), measured by tests/benchmarks/ship_demo_model.py:",
+        f"cameras {'tracked from the depth' if figures['cameras'] == 'odometry' else 'of the camera head'} "
+        f"(the track stage), fused cloud and TSDF mesh; Acc / Comp over {figures['frames_evaluated']} frames), "
+        "measured by tests/benchmarks/ship_demo_model.py:",
         "",
         "| Acc | Comp | NC | Acc / diagonal | Comp / diagonal | depth AbsRel | RRE (deg) | KV peak / full |",
         "|---:|---:|---:|---:|---:|---:|---:|---:|",
@@ -141,6 +159,11 @@ def demo_section(out: Path, card: dict) -> dict:
         f"{figures['comp_over_diagonal']:.4f} | {depth['abs_rel']:.3f} | "
         f"{pose.get('rre_deg', float('nan')):.2f} | "
         f"{summary['kv_bytes_peak'] / 2**20:.1f} / {summary['kv_bytes_full_cache'] / 2**20:.1f} MiB |",
+        "",
+        f"Cameras: focal {figures['focal_px'] or float('nan'):.1f} px self-calibrated (true "
+        f"{figures['true_focal_px'] or float('nan'):.1f} px), {figures['track_failed_frames']} frames' edges fell "
+        f"back; ATE {figures['ate_rmse'] or float('nan'):.4f} m (the camera head's own: "
+        f"{figures['ate_rmse_head'] or float('nan'):.4f} m).",
         "",
         f"Baselines under the same protocol: the training pool's mean depth map gives depth AbsRel "
         f"{baselines['abs_rel_mean_depth_map']:.3f}; the identity rotation gives RRE "
@@ -238,8 +261,10 @@ def outlook_section(card: dict) -> dict:
         f"steps of {lengths}-frame clips. The "
         "held-out curves were still falling when each phase stopped (see the tables), and the training loss "
         "had not flattened. Depth is the closer of the two to its bar; the camera head learns slowest, and "
-        "on a long stream its error compounds: the demo's rotation error over all frame pairs is what keeps "
-        "the fused cloud from the 2 % bar (the oracle run shows the stages after the model add no error).",
+        "on a long stream its error compounds, so the pipeline's cameras come from the model's depth (the "
+        "track stage: dense alignment, a self-calibrated focal), the head's rotation error stays the head's. "
+        "What keeps the fused cloud from the 2 % bar now is the depth itself (AbsRel above; the oracle run "
+        "shows the stages after the model add no error).",
         "",
         "What we expect would reach the bars: the same recipe for 10-20x the steps (a few GPU-hours, or a long "
         "CPU run resumed across sessions with `--resume`), clips of 16+ frames with strides up to 32 so that "
@@ -251,13 +276,31 @@ def outlook_section(card: dict) -> dict:
 
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    ap.add_argument("train_out", type=Path)
+    ap.add_argument("train_out", type=Path, nargs="?")
     ap.add_argument("--skip-bench", action="store_true")
+    ap.add_argument("--remeasure", action="store_true",
+                    help="keep the shipped weights and training sections; measure the demo and the bench again")
     ap.add_argument("--pool-dir", type=Path, default=None, help="the run's clip pool, if its card does not say")
     ap.add_argument("--phase", type=Path, action="append", default=[],
                     help="an earlier run of the recipe, in order (the last one's weights started TRAIN_OUT via "
                          "--init-weights): its recipe and curve; repeatable")
     args = ap.parse_args()
+    if args.remeasure:
+        card = json.loads((WEIGHTS_DIR / "model_card.json").read_text())
+        kept = [s for s in card["sections"] if s["key"].startswith("phase")]
+        old_demo = [s for s in card["sections"] if s["key"] == "demo"]
+        card["sections"] = kept + old_demo          # demo_baselines reads the old demo's baselines
+        demo = demo_section(REPO / "outputs" / "ship" / "demo", card)
+        card["sections"] = kept + [demo]
+        if not args.skip_bench:
+            card["sections"].append(bench_section())
+        card["sections"].append(outlook_section(card))
+        write_json_atomic(WEIGHTS_DIR / "model_card.json", card)
+        write_text_atomic(WEIGHTS_DIR / "MODEL_CARD.md", render_markdown(card))
+        print(render_markdown(card))
+        return
+    if args.train_out is None:
+        ap.error("TRAIN_OUT is required without --remeasure")
     WEIGHTS_DIR.mkdir(exist_ok=True)
     weights = WEIGHTS_DIR / "demo.safetensors"
     tensors = load_file(str(args.train_out / "model.safetensors"))
