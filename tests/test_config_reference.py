@@ -6,6 +6,7 @@ from __future__ import annotations
 
 import dataclasses
 import json
+import math
 import re
 from pathlib import Path
 from typing import Literal
@@ -151,3 +152,25 @@ def test_config_command_unknown_section():
     assert result.exit_code == 2
     lines = result.output.strip().splitlines()
     assert len(lines) == 1 and "meshes" in lines[0] and ", ".join(ALL_TABLES) in lines[0]
+
+
+FLOAT_KEYS = [(section, k.name) for section, cls in ALL_TABLES.items() for k in keys(cls) if k.type is float]
+
+
+@pytest.mark.parametrize("value", [math.nan, math.inf, -math.inf])
+def test_nan_and_inf_are_refused_for_every_float_key(tmp_path, value):
+    """One rule in the declaration (params.check_value), not a range check per stage: TOML's nan passes
+    `x < 0` and `x > 1` alike, so it ran to the end before (a loop rejected as "SVD did not converge")."""
+    assert len(FLOAT_KEYS) > 30
+    for section, key in FLOAT_KEYS:
+        data = {"job": {"name": "j"}, "input": {"path": "in"}, section: {key: value}}
+        with pytest.raises(JobSpecError, match=rf"\[{section}\] {key} must be a finite number"):
+            parse(data, "job.toml", tmp_path)
+
+
+def test_forced_pairs_must_join_two_frames():
+    from ghost_pipe.stages.refine import RefineParams
+    for bad in ("5-5", "-1-4", "3"):
+        with pytest.raises(ValueError, match="forced_pairs"):
+            RefineParams(forced_pairs=bad).validate()
+    RefineParams(forced_pairs="0-400, 10-500").validate()

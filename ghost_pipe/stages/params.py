@@ -7,7 +7,7 @@ default the default, and `param(default, help)` its one-line help.
         voxel_size: float = param(0.0, "TSDF voxel, model units; 0 = ...")
 
 The job spec checks a section's values against the annotations (`check_section`: bool, int, float (an
-integer is taken as a float), str, dict (a table), list, Literal[...] for fixed choices, Any for a key its
+integer is taken as a float; NaN and inf refused), str, dict (a table), list, Literal[...] for fixed choices, Any for a key its
 parse checks itself); each class's validate() keeps its range checks and calls `check_choices` for the
 Literal keys of an instance built in code. `ghost-pipe config` prints the same declarations (`describe`).
 Here, under stages/, so the stages' classes and the jobs' ([limits], [slurm]) can both use it.
@@ -17,6 +17,7 @@ from __future__ import annotations
 
 import copy
 import dataclasses
+import math
 from functools import cache
 from typing import Any, Literal, get_args, get_origin, get_type_hints
 
@@ -99,6 +100,9 @@ def check_value(section: str, key: str, tp: Any, value: Any) -> Any:
         if isinstance(value, bool) or not isinstance(value, (int, float)):
             raise ValueError(f"[{section}] {key} must be a number, got {value!r}")
         value = float(value)
+        # TOML has nan and inf; no parameter means either (a NaN passes every range check: x < 0 is false).
+        if not math.isfinite(value):
+            raise ValueError(f"[{section}] {key} must be a finite number, got {value!r}")
     elif tp is int:
         if isinstance(value, bool) or not isinstance(value, int):
             raise ValueError(f"[{section}] {key} must be an integer, got {value!r}")

@@ -129,6 +129,8 @@ def parse_pairs(text: str) -> list[tuple[int, int]]:
             a, b = (int(x) for x in item.split("-"))
         except ValueError:
             raise ValueError(f"[refine] forced_pairs: {item!r} is not I-J (frame indices)") from None
+        if a == b or min(a, b) < 0:
+            raise ValueError(f"[refine] forced_pairs: {item!r} must join two different frames (indices >= 0)")
         pairs.append((min(a, b), max(a, b)))
     return pairs
 
@@ -423,6 +425,8 @@ def run_refine(ctx: StageContext, p: RefineParams, model_params, oracle_input: t
     keyframes = keyframes_of(n, p.keyframe_interval)
     loops = find_candidates(descriptors, keyframes, p)
     for a, b in parse_pairs(p.forced_pairs):
+        if b >= n:
+            raise StageError(f"[refine] forced_pairs: {a}-{b} is past the run's last frame ({n - 1})")
         snap = [min(keyframes, key=lambda k: (abs(k - f), k)) for f in (a, b)]
         if snap[0] != snap[1]:
             loops.append(Loop(snap[0], snap[1], math.nan, forced=True))
