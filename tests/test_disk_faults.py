@@ -132,3 +132,36 @@ def test_free_space_is_named_only_when_space_is_the_cause(tmp_path, mount_point)
     line = disk_error_message(read_only.value, mount_point)
     assert line == (f"{mount_point / 'small.txt'}: Read-only file system; the file system is read-only: "
                     "choose a writable --root"), line
+
+
+@pytest.mark.slow        # real faults in real processes: CI's slow run
+def test_disk_full_during_an_export_keeps_the_previous_one(tmp_path, mount_point, reference):
+    """An export to a tmpfs too small for it: one line naming the export and what to do, the earlier export
+    left whole (no truncated file under a final name), no temporary folder; with room, the export is written."""
+    import shutil
+    _mount(mount_point, "256k")
+    out = mount_point / "ply"
+    first = cli_subprocess("export", str(reference), "--format", "tum", "--out", str(out))
+    assert first.returncode == 0, first.stderr
+    before = {p.name: p.read_bytes() for p in out.iterdir()}
+    result = cli_subprocess("export", str(reference), "--format", "ply", "--out", str(out))
+    assert result.returncode == 1
+    line = _one_line_error(result, str(out), "the ply export failed", "the previous export is kept")
+    assert "No space left" in line, line
+    assert {p.name: p.read_bytes() for p in out.iterdir()} == before
+    assert not [p for p in mount_point.iterdir() if ".tmp-" in p.name]
+    _remount(mount_point, "size=64m")
+    again = cli_subprocess("export", str(reference), "--format", "ply", "--out", str(out))
+    assert again.returncode == 0, again.stderr
+    assert (out / "fused.ply").read_bytes() == (reference / "fused.ply").read_bytes()
+    shutil.rmtree(out)
+
+
+def test_an_export_will_not_replace_a_folder_it_did_not_write(tmp_path, reference):
+    mine = tmp_path / "photos"
+    mine.mkdir()
+    (mine / "keep.jpg").write_bytes(b"x")
+    result = cli_subprocess("export", str(reference), "--format", "tum", "--out", str(mine))
+    assert result.returncode == 1
+    _one_line_error(result, str(mine), "not an earlier ghost-pipe export")
+    assert sorted(p.name for p in mine.iterdir()) == ["keep.jpg"]

@@ -159,3 +159,23 @@ def test_resume_removes_what_killed_writers_left(job_file, reference, tmp_path):
     removed = _events(run_dir, "leftovers_removed")[0]["paths"]
     assert len(removed) == 4 and f".frames.tmp-{dead}" in removed
     assert_same_outputs(reference, run_dir)
+
+
+def test_an_output_rewritten_at_the_same_size_reruns_its_stage(reference, tmp_path):
+    """A byte of fused.ply flipped (the file's size unchanged): `plan` names it, `run` re-runs fuse and what
+    reads it, and the cloud is the reference's again; the other stages stay done."""
+    run_dir = tmp_path / "outputs" / "building"
+    shutil.copytree(reference, run_dir)
+    fused = run_dir / "fused.ply"
+    data = bytearray(fused.read_bytes())
+    data[-5] ^= 0xFF
+    fused.write_bytes(bytes(data))
+    job = write_job(tmp_path / "building.toml", job_dict("building", BUILDING))
+    planned = cli("plan", str(job), "--root", str(tmp_path / "outputs"))
+    assert planned.exit_code == 0, planned.output
+    assert "output fused.ply changed (its SHA-256 is not the one the stage wrote)" in planned.output
+    run_job(tmp_path / "outputs", load_job(job))
+    latest = read_events(run_dir)
+    latest = latest[max(i for i, e in enumerate(latest) if e["event"] == "job_start"):]
+    assert [e["stage"] for e in latest if e["event"] == "stage_start"] == ["fuse"]
+    assert fused.read_bytes() == (reference / "fused.ply").read_bytes()

@@ -2,7 +2,8 @@
 stage skipped when done.
 
 A stage is done when `manifests/<stage>.json` exists, its key matches, and the outputs it lists are there
-with the sizes it lists. The key hashes the stage's parameters and the keys of the stages it reads (decode:
+with the sizes and (files up to HASH_LIMIT) the SHA-256 it lists: a file rewritten at the same size re-runs
+its stage and the ones that read it. The key hashes the stage's parameters and the keys of the stages it reads (decode:
 the input's fingerprint), so changing a parameter re-runs that stage and the ones that read it, directly or
 through others, nothing else. Before a stage runs, its manifest and the outputs of the stages that read it
 are removed: a folder never holds an output that looks complete but belongs to other parameters. The stream
@@ -28,8 +29,9 @@ from typing import Any
 
 from ghost_pipe.datasets.calibration import CalibrationError, PerFrameIntrinsics
 from ghost_pipe.datasets.frame import DatasetError
-from ghost_pipe.io.atomic import remove, sha256_file, sha256_json, write_json_atomic, write_text_atomic
+from ghost_pipe.io.atomic import remove, sha256_json, write_json_atomic, write_text_atomic
 from ghost_pipe.io.file_hashes import known_sha256, sha256_remembered
+from ghost_pipe.io.output_check import changed_output, verified_sha256
 from ghost_pipe.io.events import EventLog
 from ghost_pipe.jobs.executor import Executor, StageCall
 from ghost_pipe.jobs.lock import JobLock
@@ -83,7 +85,7 @@ def _list_outputs(run_dir: Path, names: Iterable[str]) -> dict[str, dict[str, An
             size = f.stat().st_size
             entry: dict[str, Any] = {"size": size}
             if size <= HASH_LIMIT:
-                entry["sha256"] = sha256_file(f)
+                entry["sha256"] = verified_sha256(f)
             out[str(f.relative_to(run_dir))] = entry
     return out
 
@@ -332,11 +334,8 @@ class Runner:
             return False, "not run yet"
         if manifest.get("key") != key:
             return False, "inputs or parameters changed"
-        for rel, entry in manifest.get("outputs", {}).items():
-            path = self.run_dir / rel
-            if not path.is_file() or path.stat().st_size != entry["size"]:
-                return False, f"output {rel} is missing or changed"
-        return True, "up to date"
+        changed = changed_output(self.run_dir, manifest)
+        return (False, changed) if changed else (True, "up to date")
 
     def plan(self, record: bool = True) -> list[dict[str, Any]]:
         """What `run` will do with each stage, in order: `action` run | skip | after-until, `reason`, and for

@@ -3,8 +3,8 @@
 The formats, what each needs and the writers are the records of stages/export_formats.py; this module is
 what they share: the run's frames and cameras read once, and the frames no tool can use left out.
 
-The cameras are the refine stage's poses where it corrected the run (else the stream's) with the job's known
-intrinsics where it gave them (else the predicted ones), at the resolution of the images written: the source
+The cameras are the track and refine stages' poses where they made them (else the stream's) with the job's
+known intrinsics where it gave them (else tracking's self-calibrated ones, else the predicted), at the resolution of the images written: the source
 frames' (COLMAP's default: the model-grid camera taken back through the crop and resize, the known camera
 exactly as given; stages/source_frames.py writes the images) or the model's (the decoded frames; nerfstudio,
 with the source-resolution camera in its source_* keys).
@@ -14,15 +14,24 @@ focal length or principal point, or a field of view outside MIN_FOV_DEG..MAX_FOV
 prediction collapsing) refuses the export, with every such frame and its reason (the value) in the message;
 `skip_bad_frames` leaves those frames out of every file of the export instead, naming them with their
 reasons in `skipped_frames.txt` and in the returned summary. An export with no usable frame at all is refused
-either way. A format whose input a stage has not produced yet (no fused cloud, no mesh) is refused with the stage to run."""
+either way. A format whose input a stage has not produced yet (no fused cloud, no mesh) is refused with the stage to run.
+
+Before it reads, every finished stage's outputs are checked against their manifest (sizes and SHA-256s:
+io/output_check.py). The export is written to a temporary folder and renamed over the previous one
+(`ghost-pipe-export.json` in it says what it is); a failure leaves the previous export or none."""
 
 from __future__ import annotations
 
+import json
+import os
+import shutil
 from pathlib import Path
 
 import numpy as np
 
-from ghost_pipe.io.run_folder import EXPORT_DIR, PARTS_DIR, manifest_file
+from ghost_pipe.io.atomic import commit_dir
+from ghost_pipe.io.output_check import changed_output, read_manifest
+from ghost_pipe.io.run_folder import EXPORT_DIR, MANIFEST_DIR, PARTS_DIR, manifest_file
 from ghost_pipe.stages import refine_outputs
 from ghost_pipe.stages.context import StageError
 from ghost_pipe.stages.export_formats import EXPORT_FORMATS, FORMAT_NAMES, MAX_FACES, MAX_POINTS
@@ -85,6 +94,9 @@ def _write_skipped(out: Path, fmt: str, skipped: dict[int, str]) -> None:
     write_text_atomic(path, "\n".join(lines) + "\n", durable=False)
 
 
+EXPORT_RECORD = "ghost-pipe-export.json"     # what the folder is: its format, run, frames, resolution
+
+
 def run_export(run_dir: str | Path, fmt: str, out_dir: str | Path | None = None,
                max_points: int = MAX_POINTS, max_faces: int = MAX_FACES,
                skip_bad_frames: bool = False, resolution: str | None = None) -> tuple[Path, dict[int, str], int]:
@@ -100,15 +112,17 @@ def run_export(run_dir: str | Path, fmt: str, out_dir: str | Path | None = None,
         raise ValueError(f"--resolution {resolution} does not apply to {fmt} ({offered})")
     resolution = resolution or next(iter(export_format.resolutions), None)
     if not (run_dir / PARTS_DIR).is_dir() or not (run_dir / manifest_file("stream")).is_file():
-        raise StageError(f"{run_dir}: the stream stage has not finished; nothing to export yet")
+        raise StageError(f"{run_dir}: the stream stage has not finished; nothing to export yet (a queued job: "
+                         f"`ghost-pipe worker`; an interrupted one: `ghost-pipe resume {run_dir.name}`)")
     for needed in export_format.needs:
         if not (run_dir / needed.path).is_file():
             raise StageError(f"{run_dir}: no {needed.path} to export as {fmt}: run the {needed.stage} stage first "
                              f"(ghost-pipe run JOB_FILE, or resume the job)")
+    _check_outputs(run_dir)
     table = read_stream_table(run_dir)
     frames = image_paths(run_dir)
     idx = table.column("frame_index").to_pylist()
-    # The refine stage's cameras when it corrected the run (refine_outputs.py), else the stream's.
+    # The track or refine stage's cameras where they made them (refine_outputs.py), else the stream's.
     refined = refine_outputs.load(run_dir) is not None
     cam_from_world, world_from_cam = refine_outputs.cameras(run_dir, table)
     # The job's known intrinsics where it has them, else the predicted (stages/intrinsics.py).
@@ -135,10 +149,47 @@ def run_export(run_dir: str | Path, fmt: str, out_dir: str | Path | None = None,
         sizes = [z for z, k in zip(sizes, keep) if k]
         src_sizes = [z for z, k in zip(src_sizes, keep) if k]
     out = Path(out_dir) if out_dir else run_dir / EXPORT_DIR / fmt
-    out.mkdir(parents=True, exist_ok=True)
-    export_format.write(ExportSource(
-        run_dir=run_dir, table=table, frame_indices=idx, images=[frames[i] for i in idx], refined=refined,
-        cam_from_world=cam_from_world, world_from_cam=world_from_cam, K=K, sizes=sizes, K_src=K_src,
-        src_sizes=src_sizes, max_points=max_points, max_faces=max_faces, resolution=resolution), out)
-    _write_skipped(out, fmt, skipped)
+    _check_destination(out, fmt)
+    # Written under a temporary name and renamed (io/atomic.commit_dir): a full disk or a kill leaves the
+    # previous export or none, never a truncated file under its final name.
+    tmp = out.parent / f".{out.name}.tmp-{os.getpid()}"
+    try:
+        out.parent.mkdir(parents=True, exist_ok=True)
+        shutil.rmtree(tmp, ignore_errors=True)
+        tmp.mkdir()
+        export_format.write(ExportSource(
+            run_dir=run_dir, table=table, frame_indices=idx, images=[frames[i] for i in idx], refined=refined,
+            cam_from_world=cam_from_world, world_from_cam=world_from_cam, K=K, sizes=sizes, K_src=K_src,
+            src_sizes=src_sizes, max_points=max_points, max_faces=max_faces, resolution=resolution), tmp)
+        _write_skipped(tmp, fmt, skipped)
+        (tmp / EXPORT_RECORD).write_text(json.dumps({"format": fmt, "run": str(run_dir), "frames": len(idx),
+                                                     "resolution": resolution}, indent=1) + "\n")
+        commit_dir(tmp, out, durable=False)
+    except OSError as exc:
+        shutil.rmtree(tmp, ignore_errors=True)
+        kept = "the previous export is kept" if (out / EXPORT_RECORD).is_file() else "nothing was written"
+        raise StageError(f"{out}: the {fmt} export failed ({exc.strerror or exc}); {kept}. Free space or choose "
+                         f"another folder with --out, then export again") from None
     return out, skipped, len(idx)
+
+
+def _check_outputs(run_dir: Path) -> None:
+    """Every finished stage's outputs as its manifest lists them (io/output_check.py): an export of a file
+    changed since its stage wrote it would carry the change into another tool."""
+    for path in sorted((run_dir / MANIFEST_DIR).glob("*.json")):
+        manifest = read_manifest(run_dir, path.stem)
+        if manifest is None or "outputs" not in manifest:
+            continue
+        changed = changed_output(run_dir, manifest)
+        if changed:
+            raise StageError(f"{run_dir}: {changed} since the {path.stem} stage wrote it; "
+                             f"`ghost-pipe resume {run_dir.name}` re-runs that stage, then export again")
+
+
+def _check_destination(out: Path, fmt: str) -> None:
+    """`out` absent, empty, or an earlier export (its EXPORT_RECORD): an export replaces its folder whole."""
+    if out.exists() and not out.is_dir():
+        raise StageError(f"{out}: exists and is not a folder; choose another --out")
+    if out.is_dir() and any(out.iterdir()) and not (out / EXPORT_RECORD).is_file():
+        raise StageError(f"{out}: a folder that is not an earlier ghost-pipe export (no {EXPORT_RECORD}); the "
+                         f"{fmt} export replaces its folder whole: choose an empty or new one with --out")
