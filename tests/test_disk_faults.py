@@ -165,3 +165,28 @@ def test_an_export_will_not_replace_a_folder_it_did_not_write(tmp_path, referenc
     assert result.returncode == 1
     _one_line_error(result, str(mine), "not an earlier ghost-pipe export")
     assert sorted(p.name for p in mine.iterdir()) == ["keep.jpg"]
+
+
+@pytest.mark.slow        # real faults in real processes: CI's slow run
+@pytest.mark.parametrize("stage", ["track", "refine"])
+def test_disk_full_in_a_later_stage_is_one_line_with_the_state_recorded(tmp_path, mount_point, stage):
+    """The disk fills between the stream and `stage` (refine forced on the short run): one line, the state
+    `failed` naming the stage, no temporary folder left; with room, the run finishes."""
+    import os
+    data = job_dict("disk", BUILDING, decode={"max_frames": 6}, refine={"min_frames": 2})
+    job = write_job(tmp_path / "disk.toml", data)
+    _mount(mount_point, "64m")
+    before = "stream" if stage == "track" else "track"
+    assert cli_subprocess("run", str(job), "--root", str(mount_point), "--until", before).returncode == 0
+    st = os.statvfs(mount_point)
+    used = (st.f_blocks - st.f_bfree) * st.f_frsize
+    _remount(mount_point, f"size={used + 16384}")
+    result = cli_subprocess("run", str(job), "--root", str(mount_point))
+    assert result.returncode == 1
+    _one_line_error(result, "No space left on device")
+    run_dir = mount_point / "disk"
+    state = json.loads((run_dir / "state.json").read_text())
+    assert state["state"] == "failed" and state.get("stage") == stage, state
+    assert not _leftovers(run_dir)
+    _remount(mount_point, "size=64m")
+    assert cli_subprocess("run", str(job), "--root", str(mount_point)).returncode == 0

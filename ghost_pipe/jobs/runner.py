@@ -424,6 +424,13 @@ class Runner:
         previous = self._catch_checkpoint_signal()
         try:
             return self._run_locked(lock)
+        except OSError as exc:
+            # Outside a stage (the job's own files: its state, events, manifests): one line naming the run
+            # folder, not the working directory (a write() error carries no file name).
+            if exc.errno not in DISK_ERRNOS:
+                raise
+            remove_leftovers(self.run_dir)
+            raise JobFailed(f"job {self.spec.name}: {disk_error_message(exc, self.run_dir)}") from None
         finally:
             if previous is not None:
                 signal.signal(signal.SIGUSR1, previous)

@@ -26,6 +26,7 @@ SIGUSR1 once it reports N frames done (a checkpoint request at an exact frame).
 
 from __future__ import annotations
 
+import errno
 import os
 import signal
 import sys
@@ -205,7 +206,8 @@ def _child_main(call, conn, env: dict[str, str], cwd: str, show_progress: bool |
     except (StageError, JobSpecError) as exc:
         send(("error", "stage" if isinstance(exc, StageError) else "spec", str(exc)))
     except OSError as exc:
-        send(("oserror", exc.errno, exc.strerror, exc.filename, str(exc)))
+        send(("oserror", _errno_of(exc), exc.strerror or ("No space left on device" if _short_write(exc) else None),
+              exc.filename, str(exc)))
     except Exception as exc:  # noqa: BLE001 - reported to the parent, which records it
         from ghost_pipe.datasets.frame import DatasetError
         if isinstance(exc, DatasetError):
@@ -217,6 +219,16 @@ def _child_main(call, conn, env: dict[str, str], cwd: str, show_progress: bool |
         peak = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss * (1 if sys.platform == "darwin" else 1024)
         send(("done", summary, peak))
     conn.close()
+
+
+def _short_write(exc: OSError) -> bool:
+    """numpy's np.save on a full disk raises OSError("N requested and M written") with no errno (its tofile
+    checks fwrite's count, not errno): a short write, which on a local disk is a full one."""
+    return exc.errno is None and " requested and " in str(exc) and str(exc).endswith(" written")
+
+
+def _errno_of(exc: OSError) -> int | None:
+    return errno.ENOSPC if _short_write(exc) else exc.errno
 
 
 # ---- the parent ----------------------------------------------------------------------------------------------

@@ -501,12 +501,17 @@ def _write(ctx: StageContext, corrections: np.ndarray, cameras: np.ndarray, keyf
     tmp = final.with_name(f".{final.name}.tmp-{os.getpid()}")
     shutil.rmtree(tmp, ignore_errors=True)
     tmp.mkdir()
-    np.save(tmp / "corrections.npy", corrections)
-    np.save(tmp / "cam_from_world.npy", cameras)
-    meta = {"stage": "refine", "scene_scale": scale}
-    pq.write_table(make_table(_frame_columns(corrections, cameras, keyframes), REFINE_FRAMES_SCHEMA, meta),
-                   tmp / "frames.parquet", compression="zstd")
-    pq.write_table(make_table(_loop_columns(loops, scale), REFINE_LOOPS_SCHEMA, meta),
-                   tmp / "loops.parquet", compression="zstd")
-    (tmp / "refine.json").write_text(json.dumps(summary, indent=2, sort_keys=True) + "\n")
-    commit_dir(tmp, final)
+    try:
+        np.save(tmp / "corrections.npy", corrections)
+        np.save(tmp / "cam_from_world.npy", cameras)
+        meta = {"stage": "refine", "scene_scale": scale}
+        pq.write_table(make_table(_frame_columns(corrections, cameras, keyframes), REFINE_FRAMES_SCHEMA, meta),
+                       tmp / "frames.parquet", compression="zstd")
+        pq.write_table(make_table(_loop_columns(loops, scale), REFINE_LOOPS_SCHEMA, meta),
+                       tmp / "loops.parquet", compression="zstd")
+        (tmp / "refine.json").write_text(json.dumps(summary, indent=2, sort_keys=True) + "\n")
+        commit_dir(tmp, final)
+    except BaseException:
+        # A full disk or an interrupt: no half-written folder left beside the run (the runner reports it).
+        shutil.rmtree(tmp, ignore_errors=True)
+        raise

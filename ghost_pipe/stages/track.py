@@ -384,11 +384,16 @@ def _write(ctx: StageContext, edges: list[Edge], poses: np.ndarray, sigmas: np.n
     tmp = final.with_name(f".{final.name}.tmp-{os.getpid()}")
     shutil.rmtree(tmp, ignore_errors=True)
     tmp.mkdir()
-    if corrections is not None:
-        np.save(tmp / "corrections.npy", corrections)
-        np.save(tmp / "cam_from_world.npy", poses)
-    meta = {"stage": "track", "source": summary["source"]}
-    pq.write_table(make_table(_frame_columns(edges, poses, sigmas), TRACK_FRAMES_SCHEMA, meta),
-                   tmp / "frames.parquet", compression="zstd")
-    (tmp / "track.json").write_text(json.dumps(_finite(summary), indent=2, sort_keys=True, allow_nan=False) + "\n")
-    commit_dir(tmp, final)
+    try:
+        if corrections is not None:
+            np.save(tmp / "corrections.npy", corrections)
+            np.save(tmp / "cam_from_world.npy", poses)
+        meta = {"stage": "track", "source": summary["source"]}
+        pq.write_table(make_table(_frame_columns(edges, poses, sigmas), TRACK_FRAMES_SCHEMA, meta),
+                       tmp / "frames.parquet", compression="zstd")
+        (tmp / "track.json").write_text(json.dumps(_finite(summary), indent=2, sort_keys=True, allow_nan=False) + "\n")
+        commit_dir(tmp, final)
+    except BaseException:
+        # A full disk or an interrupt: no half-written folder left beside the run (the runner reports it).
+        shutil.rmtree(tmp, ignore_errors=True)
+        raise
