@@ -138,6 +138,7 @@ def test_exit_codes_tell_checkpointed_from_stopped(job_file, reference, tmp_path
     _, stderr = proc.communicate(timeout=120)
     assert proc.returncode == 143, stderr
     assert job_status(run_dir)["state"] == "interrupted" and "Traceback" not in stderr
+    assert "`ghost-pipe resume ckpt` continues" in stderr, stderr        # the job's name, not "JOB"
     done = cli_subprocess("resume", "ckpt", "--root", str(root))
     assert done.returncode == 0, done.stderr
     assert_same_outputs(reference, run_dir)

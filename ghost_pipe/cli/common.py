@@ -3,6 +3,7 @@ targets, and the one place expected errors become one-line messages and exit cod
 
 from __future__ import annotations
 
+import sys
 from pathlib import Path
 
 import click
@@ -114,6 +115,15 @@ class Terminated(KeyboardInterrupt):
     """SIGTERM, raised where Ctrl-C would be, so that the same clean stop runs; exits EXIT_TERMINATED."""
 
 
+def _named(message: str) -> str:
+    """The interruption message with the job's real name where a runner of this process stopped one."""
+    runner = sys.modules.get("ghost_pipe.jobs.runner")
+    names = list(dict.fromkeys(getattr(runner, "INTERRUPTED_JOBS", []) if runner else []))
+    if "resume JOB" not in message or not names:
+        return message
+    return message.replace("`ghost-pipe resume JOB`", " / ".join(f"`ghost-pipe resume {n}`" for n in names))
+
+
 def job_errors(func):
     """Map the jobs layer's expected errors onto one-line click errors and the exit codes above."""
     import functools
@@ -131,7 +141,7 @@ def job_errors(func):
         try:
             return func(*args, **kwargs)
         except KeyboardInterrupt as exc:
-            click.echo(interrupted, err=True)
+            click.echo(_named(interrupted), err=True)
             raise SystemExit(EXIT_TERMINATED if isinstance(exc, Terminated) else EXIT_INTERRUPTED) from None
         except Exception as exc:
             _raise_for_user(exc)

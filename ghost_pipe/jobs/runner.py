@@ -90,6 +90,9 @@ def _list_outputs(run_dir: Path, names: Iterable[str]) -> dict[str, dict[str, An
     return out
 
 
+# Jobs this process stopped on SIGINT / SIGTERM, in order: the CLI's message names them (`resume NAME`).
+INTERRUPTED_JOBS: list[str] = []
+
 DISK_ERRNOS = (errno.ENOSPC, errno.EROFS, errno.EACCES, errno.EPERM, errno.EDQUOT)
 
 
@@ -524,6 +527,7 @@ class Runner:
         except KeyboardInterrupt:
             write_state(self.run_dir, state="interrupted", stage=stage, error="interrupted (SIGINT/SIGTERM)")
             self._emit("job_interrupted", stage=stage)
+            INTERRUPTED_JOBS.append(self.spec.name)
             raise
         except JobSpecError as exc:
             write_state(self.run_dir, state="failed", stage=stage, error=str(exc))
