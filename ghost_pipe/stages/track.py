@@ -215,6 +215,14 @@ def _velocity(poses: np.ndarray, t: int) -> np.ndarray:
     return poses[t - 1] @ np.linalg.inv(poses[t - 2]) if t >= 2 else np.eye(4)
 
 
+def _align_checked(kf: AlignFrame, frame: AlignFrame, K: np.ndarray, p: TrackParams,
+                   start: np.ndarray) -> tuple[np.ndarray, odometry.EdgeCheck, str]:
+    """Align `frame` to `kf` from `start`: (motion, its check, "" or why it fails the checks)."""
+    motion, _info = odometry.align(kf, frame, K, start)
+    e = odometry.check(kf, frame, K, motion)
+    return motion, e, edge_verdict(kf, frame, e, p)
+
+
 def track_frames(frames: Iterable[AlignFrame], K: np.ndarray, head: np.ndarray, head_K: np.ndarray, p: TrackParams,
                  on_frame: Callable[[int], None] = lambda t: None) -> tuple[np.ndarray, np.ndarray, list[Edge]]:
     """Frame-to-keyframe tracking (module docstring, steps 2-4) of `frames` (AlignFrames 0..n-1 in order, read
@@ -228,17 +236,34 @@ def track_frames(frames: Iterable[AlignFrame], K: np.ndarray, head: np.ndarray, 
     edges: list[Edge] = []
     kf: AlignFrame | None = None
     kf_pose, kf_sigma, guess = np.eye(4), 1.0, np.eye(4)
-    last_good = 0
+    last_good, good_motion = 0, np.eye(4)     # the last frame that aligned, and its motion from the keyframe
+    previous: AlignFrame | None = None
     for current in frames:
         t = current.index
         if kf is None:
-            poses[t], sigmas[t], kf = np.eye(4), 1.0, current
+            poses[t], sigmas[t], kf, previous = np.eye(4), 1.0, current, current
             edges.append(Edge(t, t, True, "first frame", None))
             on_frame(t)
             continue
-        motion, _info = odometry.align(kf, current, K, guess)
-        e = odometry.check(kf, current, K, motion)
-        why = edge_verdict(kf, current, e, p)
+        motion, e, why = _align_checked(kf, current, K, p, guess)
+        if why:
+            # A guess from a failed frame's fallback (a weak head's pose) can throw every later frame off:
+            # try again from the last frame that aligned, then from the keyframe itself.
+            for start in (good_motion, np.eye(4)):
+                if not np.allclose(start, guess):
+                    retry = _align_checked(kf, current, K, p, start)
+                    if not retry[2] or retry[1].residual < e.residual:
+                        motion, e, why = retry
+                    if not why:
+                        break
+        if why and previous is not None and previous.index != kf.index and edges[-1].ok:
+            # The view moved on too far from the keyframe (a fast turn): the previous frame, which aligned,
+            # becomes the keyframe, and this frame is aligned to it from the last frame-to-frame motion.
+            step = _scaled(poses[t - 1] @ np.linalg.inv(poses[t - 2]), 1.0 / sigmas[t - 1]) if t >= 2 else np.eye(4)
+            rekeyed = _align_checked(previous, current, K, p, step)
+            if not rekeyed[2]:
+                kf, kf_pose, kf_sigma = previous, poses[t - 1], sigmas[t - 1]
+                motion, e, why = rekeyed
         edge = Edge(t, kf.index, not why, why or "ok", e)
         head_motion = _head_motion(head, kf.index, t)
         if edge.ok:
@@ -246,7 +271,7 @@ def track_frames(frames: Iterable[AlignFrame], K: np.ndarray, head: np.ndarray, 
             sigmas[t] = kf_sigma / e.depth_ratio
             if head_motion is not None:
                 edge.head_residual = odometry.check(kf, current, head_K[kf.index], head_motion).residual
-            last_good = t
+            last_good, good_motion = t, motion
         else:
             if head_motion is not None:
                 # The head's relative pose, in its world's units (about frame 0's depth units, as the world).
@@ -255,18 +280,24 @@ def track_frames(frames: Iterable[AlignFrame], K: np.ndarray, head: np.ndarray, 
                 poses[t], edge.fallback = _velocity(poses, t) @ poses[t - 1], "constant velocity"
             sigmas[t] = sigmas[t - 1]
         edges.append(edge)
-        # The next frame's guess from the keyframe: this frame's pose then the last frame-to-frame motion.
-        step = poses[t] @ np.linalg.inv(poses[t - 1])
-        relative = poses[t] @ np.linalg.inv(kf_pose)
         turned = odometry.rotation_deg(motion) >= p.keyframe_rotation_deg
         if edge.ok and (t - kf.index >= p.keyframe_frames or turned):
-            kf, kf_pose, kf_sigma, guess = current, poses[t], sigmas[t], _scaled(step, 1.0 / sigmas[t])
+            # The next frame's guess from the new keyframe: the last frame-to-frame motion.
+            step = poses[t] @ np.linalg.inv(poses[t - 1])
+            kf, kf_pose, kf_sigma = current, poses[t], sigmas[t]
+            guess = _scaled(step, 1.0 / sigmas[t]) if edges[-2].ok else np.eye(4)
+            good_motion = np.eye(4)
         elif not edge.ok and t - last_good >= 2 * p.keyframe_frames:
             # Lost: re-anchor on this frame at its fallback pose rather than align to a keyframe long gone.
-            kf, kf_pose, kf_sigma, guess = current, poses[t], sigmas[t], np.eye(4)
+            kf, kf_pose, kf_sigma, guess, good_motion = current, poses[t], sigmas[t], np.eye(4), np.eye(4)
             last_good = t
+        elif edge.ok:
+            # This frame's motion from the keyframe, then the last frame-to-frame motion once more.
+            step = poses[t] @ np.linalg.inv(poses[t - 1]) if edges[-2].ok else np.eye(4)
+            guess = _scaled(step @ poses[t] @ np.linalg.inv(kf_pose), 1.0 / kf_sigma)
         else:
-            guess = _scaled(step @ relative, 1.0 / kf_sigma)
+            guess = good_motion
+        previous = current
         on_frame(t)
     return poses, sigmas, edges
 

@@ -247,7 +247,13 @@ def outlook_section(card: dict) -> dict:
     demo = next(s for s in card["sections"] if s["key"] == "demo")["figures"]
     phases = [card[key] for key in sorted(k for k in card if k.startswith("phase") and k[5:].isdigit())]
     steps = sum(p["steps_done"] for p in phases) + card["training"]["steps_done"]
-    hours = (sum(p["wall_s"] for p in phases) + card["training"]["wall_time_s"]) / 3600
+    if all("wall_s" in p for p in phases):
+        hours = (sum(p["wall_s"] for p in phases) + card["training"]["wall_time_s"]) / 3600
+    else:       # a card shipped before the phases carried their time: the hours its outlook said
+        import re
+        old = next((s for s in card["sections"] if s["key"] == "outlook"), {"lines": []})
+        said = [re.search(r"about ([0-9.]+) hours", line) for line in old["lines"]]
+        hours = next((float(m.group(1)) for m in said if m), float("nan"))
     lengths = [str(n) for n in sorted({p["config"]["frames"] for p in phases} | {card["training_data"]["frames"]})]
     lengths = " and ".join([", ".join(lengths[:-1]), lengths[-1]] if len(lengths) > 1 else lengths)
     lines = [
@@ -288,13 +294,14 @@ def main() -> None:
     if args.remeasure:
         card = json.loads((WEIGHTS_DIR / "model_card.json").read_text())
         kept = [s for s in card["sections"] if s["key"].startswith("phase")]
-        old_demo = [s for s in card["sections"] if s["key"] == "demo"]
-        card["sections"] = kept + old_demo          # demo_baselines reads the old demo's baselines
+        old = {s["key"]: s for s in card["sections"]}
+        card["sections"] = kept + [old["demo"]]     # demo_baselines reads the old demo's baselines
         demo = demo_section(REPO / "outputs" / "ship" / "demo", card)
         card["sections"] = kept + [demo]
         if not args.skip_bench:
             card["sections"].append(bench_section())
-        card["sections"].append(outlook_section(card))
+        card["sections"].append(old["outlook"])     # its training hours, read by outlook_section
+        card["sections"][-1] = outlook_section(card)
         write_json_atomic(WEIGHTS_DIR / "model_card.json", card)
         write_text_atomic(WEIGHTS_DIR / "MODEL_CARD.md", render_markdown(card))
         print(render_markdown(card))
