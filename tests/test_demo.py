@@ -105,19 +105,38 @@ TOLERANCE = {"abs_rel": 0.03, "rre_deg": 0.03, "nc": 0.05, "acc": 0.08, "comp": 
 
 def fused_cloud_a_second_way(run_dir) -> tuple[np.ndarray, float]:
     """fused.ply as the fuse stage's contract defines it (FuseParams' comments), computed independently of
-    its code: per frame, the point head's points whose confidence is at least the frame's 20th percentile;
-    voxels of voxel_fraction x the median of the frames' median depths on the grid floor(x / voxel); one
-    point per occupied voxel, the mean of its points. Returns the voxel means [V, 3] and the voxel size."""
+    its code: per frame, the points (with the track stage's cameras, `source = "auto"` means the depth map
+    unprojected with the self-calibrated K in the tracked camera, the depth scaled by the frame's Sim(3)
+    correction; else the point head's points) whose confidence is at least the frame's 20th percentile; voxels
+    of voxel_fraction x the median of the frames' median depths on the grid floor(x / voxel); one point per
+    occupied voxel, the mean of its points. Returns the voxel means [V, 3] and the voxel size."""
     from ghost_pipe.stages.stream_outputs import iter_frames, read_stream_table
     job = tomllib.loads((run_dir / "job.toml").read_text())["fuse"]
-    assert job.get("source", "points") == "points" and job.get("conf_filter", "percentile") == "percentile"
+    assert job.get("conf_filter", "percentile") == "percentile"
+    tracked = (run_dir / "track" / "corrections.npy").is_file()
+    depth_source = job.get("source", "auto") == "depth" or (job.get("source", "auto") == "auto" and tracked)
     percentile = job.get("conf_percentile", 20.0)
     voxel = job["voxel_fraction"] * float(np.median(read_stream_table(run_dir, ["depth_median"])
                                                     .column("depth_median").to_numpy()))
+    if depth_source:
+        K = np.array(json.loads((run_dir / "track" / "track.json").read_text())["intrinsics"]["K"])
+        corrections = np.load(run_dir / "track" / "corrections.npy")
+        cameras = np.load(run_dir / "track" / "cam_from_world.npy")
     kept = []
-    for frame in iter_frames(run_dir, ("points", "points_conf")):
-        points = np.asarray(frame.arrays["points"], np.float64).reshape(-1, 3)
-        conf = np.asarray(frame.arrays["points_conf"], np.float64).reshape(-1)
+    for frame in iter_frames(run_dir, ("points", "points_conf", "depth", "depth_conf")):
+        t = frame.frame_index
+        if depth_source:
+            scale = float(np.cbrt(np.linalg.det(corrections[t][:3, :3])))
+            # Stored as the reader hands it on: scaled in float64, kept in float32 (the maps' dtype).
+            depth = (np.asarray(frame.arrays["depth"], np.float64) * scale).astype(np.float32).astype(np.float64)
+            v, u = np.mgrid[0:depth.shape[0], 0:depth.shape[1]].astype(np.float64)
+            cam = np.stack([(u - K[0, 2]) / K[0, 0] * depth, (v - K[1, 2]) / K[1, 1] * depth, depth], -1)
+            R, tr = cameras[t][:3, :3], cameras[t][:3, 3]
+            points = ((cam.reshape(-1, 3) - tr) @ R)
+            conf = np.asarray(frame.arrays["depth_conf"], np.float64).reshape(-1)
+        else:
+            points = np.asarray(frame.arrays["points"], np.float64).reshape(-1, 3)
+            conf = np.asarray(frame.arrays["points_conf"], np.float64).reshape(-1)
         keep = (conf >= np.percentile(conf, percentile)) & np.isfinite(points).all(axis=1)
         kept.append(points[keep])
     points = np.concatenate(kept)

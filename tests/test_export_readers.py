@@ -5,7 +5,9 @@ from __future__ import annotations
 
 import json
 import shutil
+from pathlib import Path
 
+import cv2
 import numpy as np
 import open3d as o3d
 import pyarrow as pa
@@ -229,12 +231,22 @@ def test_exports_leave_out_frames_with_unusable_cameras_and_refuse_missing_input
 
 
 def test_exports_carry_the_source_resolution_cameras(tmp_path):
-    """Frames rendered at 252 x 196, decoded to 126 x 98: nerfstudio's source_* keys and COLMAP's sparse model
-    (by default) give the scene's own camera (COLMAP / nerfstudio pixel centres at +0.5)."""
+    """Frames rendered at 252 x 196, decoded to 126 x 98: nerfstudio's and COLMAP's cameras (by default, at the
+    source resolution, with the source frames) are the scene's own (pixel centres at +0.5); nerfstudio at
+    --resolution model keeps the source camera in its source_* keys."""
     run_dir, scene = oracle_run(tmp_path, frames=3, scene_size=(252, 196), until="fuse")
     K = np.asarray(json.loads((scene / "scene.json").read_text())["intrinsic"])
     ns = export(run_dir, tmp_path / "out", "nerfstudio")
-    frame = json.loads((ns / "transforms.json").read_text())["frames"][1]
+    data = json.loads((ns / "transforms.json").read_text())
+    frame = data["frames"][1]
+    assert (frame["w"], frame["h"], data["w"], data["h"]) == (252, 196, 252, 196) and "source_w" not in frame
+    np.testing.assert_allclose([frame["fl_x"], frame["cx"], frame["cy"]], [K[0, 0], K[0, 2] + 0.5, K[1, 2] + 0.5],
+                               atol=1e-3)
+    names = sorted(p.name for p in (ns / "images").iterdir())
+    assert names == sorted(Path(f["file_path"]).name for f in data["frames"])
+    assert all(cv2.imread(str(ns / "images" / n)).shape == (196, 252, 3) for n in names)
+    model = export(run_dir, tmp_path / "out", "nerfstudio", "--resolution", "model")
+    frame = json.loads((model / "transforms.json").read_text())["frames"][1]
     assert (frame["source_w"], frame["source_h"], frame["w"]) == (252, 196, 126)
     np.testing.assert_allclose([frame["source_fl_x"], frame["source_cx"], frame["source_cy"]],
                                [K[0, 0], K[0, 2] + 0.5, K[1, 2] + 0.5], atol=1e-3)

@@ -225,12 +225,14 @@ def test_the_known_camera_on_the_model_grid_is_the_evaluators_gt_transform(tmp_p
 @pytest.fixture(scope="module")
 def known_run(scene, tmp_path_factory):
     """The tiny random model (its predicted intrinsics are far off) on the synthetic video, with the scene's
-    true camera given as known intrinsics at the source resolution; fuse unprojects the depth."""
+    true camera given as known intrinsics at the source resolution; fuse unprojects the depth. The camera
+    head's poses (`[track] source = "head"`): what these tests check is the known camera in the model's pose
+    (tests/test_track.py tracks with a known camera's K)."""
     video, camera = scene
     root = tmp_path_factory.mktemp("known-run")
     job = write_job(root / "known.toml", job_dict(
         "known", video, kind="video", input={"intrinsics": list(camera)},
-        fuse={"source": "depth", "conf_percentile": 0.0}))
+        fuse={"source": "depth", "conf_percentile": 0.0}, track={"source": "head"}))
     result = cli("run", str(job), "--root", str(root / "out"))
     assert result.exit_code == 0, result.output
     return root / "out" / "known", root / "out", camera
@@ -269,7 +271,7 @@ def test_colmap_and_nerfstudio_exports_carry_exactly_the_known_intrinsics(known_
             for name, frame in zip(names, source_frames):
                 png = cv2.imread(str(colmap / "images" / name))
                 assert png.shape == (SRC_H, SRC_W, 3) and np.abs(png.astype(int) - frame.astype(int)).mean() < 1.0
-    data = json.loads((_export(out_root, "nerfstudio") / "transforms.json").read_text())
+    data = json.loads((_export(out_root, "nerfstudio", "--resolution", "model") / "transforms.json").read_text())
     np.testing.assert_allclose([data["fl_x"], data["fl_y"], data["cx"], data["cy"]], [fx, fy, cx + 0.5, cy + 0.5],
                                atol=1e-6)
     for f in data["frames"]:

@@ -189,7 +189,7 @@ def test_colmap_and_nerfstudio_exports_carry_each_frames_own_camera(zoom_run):
                     m = _model_camera(fx, fy, cx, cy)
                     assert (cam.width, cam.height) == (126, 126)
                     np.testing.assert_allclose(cam.params, [m[0], m[1], m[2] + 0.5, m[3] + 0.5], rtol=0, atol=1e-6)
-    result = cli("export", str(run_dir), "--format", "nerfstudio")
+    result = cli("export", str(run_dir), "--format", "nerfstudio", "--resolution", "model")
     assert result.exit_code == 0, result.output
     data = json.loads((run_dir / "export" / "nerfstudio" / "transforms.json").read_text())
     assert len({f["fl_x"] for f in data["frames"]}) == FRAMES

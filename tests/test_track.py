@@ -197,3 +197,16 @@ def test_kill_during_track_resumes_to_the_same_bytes(room, tmp_path):
     assert_same_outputs(reference, run)
     for name in ("track.json", "frames.parquet", "corrections.npy", "cam_from_world.npy"):
         assert (run / "track" / name).read_bytes() == (reference / "track" / name).read_bytes(), name
+
+
+def test_a_known_camera_is_used_as_it_is(room, tmp_path):
+    """[input] intrinsics given: no self-calibration; the alignment and every later stage use that camera."""
+    K = np.loadtxt(room / "seq-01" / "intrinsics.txt")
+    known = [float(K[0, 0]), float(K[1, 1]), float(K[0, 2]), float(K[1, 2])]
+    run = _run(tmp_path, _job("known", room, oracle=NOISE, input={"intrinsics": known}))
+    summary = json.loads((run / "track" / "track.json").read_text())
+    assert summary["intrinsics"]["method"] == "known" and "curve" not in summary["intrinsics"]
+    assert summary["source"] == "odometry"
+    np.testing.assert_allclose(summary["intrinsics"]["K"], K, atol=1e-9)    # decode only resized: the same grid
+    metrics = json.loads((run / "metrics.json").read_text())
+    assert metrics["trajectory"]["ate_rmse"] <= metrics["trajectory_head"]["ate_rmse"] / 3

@@ -40,8 +40,8 @@ def schema_cmd(table: str | None, fmt: str) -> None:
               help="Leave out the frames whose camera is unusable (listed in skipped_frames.txt) instead of "
                    "refusing the export.")
 @click.option("--resolution", type=click.Choice(RESOLUTIONS), default=None,
-              help="colmap: the images and cameras at the SOURCE resolution (the input's own frames under "
-                   "their own names; the default) or the MODEL's (the decoded frames the model saw).")
+              help="colmap, nerfstudio: the images and cameras at the SOURCE resolution (the input's own frames "
+                   "under their own names; the default) or the MODEL's (the decoded frames the model saw).")
 @root_option
 @job_errors
 def export_cmd(job: str, fmt: str, max_points: int, max_faces: int, out_dir: str | None, root: str | None,

@@ -154,14 +154,23 @@ def export_colmap(source: ExportSource, out: Path) -> None:
 
 
 def export_nerfstudio(source: ExportSource, out: Path) -> None:
-    names = _copy_images(source.run_dir, source.images, out / "images")
+    """transforms.json + images/ at the source resolution (the default, as COLMAP's: the input's own frames
+    under their own names and the camera taken back through the crop and resize), or the model's (the
+    decoded frames, with the source camera in source_* keys nerfstudio ignores)."""
+    if source.resolution == "model":
+        names = _copy_images(source.run_dir, source.images, out / "images")
+        K, sizes, extra = source.K, source.sizes, (source.K_src, source.src_sizes)
+    else:
+        from ghost_pipe.stages.source_frames import write_source_frames
+        names = _fresh_folder(out / "images",
+                              lambda dest: write_source_frames(source.run_dir, source.frame_indices, dest))
+        K, sizes, extra = source.K_src, source.src_sizes, None
     ply_name = None
     if (source.run_dir / FUSED_PLY).is_file():
         shutil.copyfile(source.run_dir / FUSED_PLY, out / "sparse_pc.ply")
         ply_name = "sparse_pc.ply"
-    write_transforms(out / "transforms.json", [f"images/{n}" for n in names], [w for w, _ in source.sizes],
-                     [h for _, h in source.sizes], source.K, source.world_from_cam, ply_name,
-                     source=(source.K_src, source.src_sizes))
+    write_transforms(out / "transforms.json", [f"images/{n}" for n in names], [w for w, _ in sizes],
+                     [h for _, h in sizes], K, source.world_from_cam, ply_name, source=extra)
 
 
 def export_tum(source: ExportSource, out: Path) -> None:

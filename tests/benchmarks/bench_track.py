@@ -3,8 +3,11 @@ self-calibrated against the truth, the trajectory of the tracked cameras and of 
 cloud against the scene's GT cloud.
 
     .venv/bin/python tests/benchmarks/bench_track.py [--run outputs/bench-track] [--frames 240]
+    .venv/bin/python tests/benchmarks/bench_track.py --video SCENE [--run outputs/bench-track-video]
 
-Runs `ghost-pipe demo` into --run (or reads the run already there) and prints one Markdown table. The fused
+Runs `ghost-pipe demo` into --run (or reads the run already there) and prints one Markdown table. --video: a
+scene made by `ghost-pipe make-scene ... --video` run as a user's video (`ghost-pipe run SCENE/video.mp4`: no
+intrinsics, no ground truth for the pipeline), its cameras then compared with the scene's GT poses here. The fused
 cloud is compared as a user would check it by hand: the tracked camera centres Sim(3)-aligned to the GT's
 (Umeyama), one point-to-point ICP (Open3D, 2 % of the diagonal), then the mean nearest-neighbour distance both
 ways (accuracy: fused -> GT, completeness: GT -> fused), as a share of the GT cloud's bounding-box diagonal.
@@ -69,16 +72,26 @@ def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--run", default="outputs/bench-track")
     ap.add_argument("--frames", type=int, default=240)
+    ap.add_argument("--video", type=Path, default=None, help="a make-scene folder with video.mp4 (module docstring)")
     args = ap.parse_args()
     out = Path(args.run)
-    if not (out / "demo" / "demo_summary.json").is_file():
-        subprocess.run([str(Path(sys.executable).with_name("ghost-pipe")), "demo", "--out", str(out), "--frames",
-                        str(args.frames), "--no-progress"], check=True)
-    run, scene = out / "demo", out / "scene"
+    cli = str(Path(sys.executable).with_name("ghost-pipe"))
+    if args.video is not None:
+        scene, run = args.video, out / "video"
+        if not (run / "fused.ply").is_file():
+            subprocess.run([cli, "run", str(scene / "video.mp4"), "--name", "video", "--root", str(out),
+                            "--no-progress"], check=True)
+    else:
+        if not (out / "demo" / "demo_summary.json").is_file():
+            subprocess.run([cli, "demo", "--out", str(out), "--frames", str(args.frames), "--no-progress"],
+                           check=True)
+        run, scene = out / "demo", out / "scene"
     seconds = stage_seconds(run)
     track = json.loads((run / "track" / "track.json").read_text())
-    metrics = json.loads((run / "metrics.json").read_text())
-    true_focal = json.loads((scene / "scene.json").read_text())["intrinsic"][0][0]
+    if not (run / "track" / "cam_from_world.npy").is_file():
+        raise SystemExit(f"the track stage kept the camera head's cameras: {track['source_reason']}")
+    metrics = json.loads((run / "metrics.json").read_text()) if (run / "metrics.json").is_file() else {}
+    true_focal = json.loads((scene / "scene.json").read_text())["intrinsic"][0][0]     # source pixels
     cams = np.load(run / "track" / "cam_from_world.npy")
     gt = gt_poses(scene, len(cams))
     extent = float(np.linalg.norm(np.ptp(gt[:, :3, 3], axis=0)))
@@ -105,11 +118,12 @@ def main() -> None:
     for r in rows:
         print(f"| {r[0]} | {r[1]:.4f} | {r[2]:.2f} | {r[3]:.2f} | {r[4]:.3f} | {r[5]} |")
     rec = metrics.get("reconstruction", {})
-    print(f"\nevaluate ({metrics.get('frames_evaluated')} frames, source {metrics.get('source')}): "
-          f"Acc {rec.get('acc', float('nan')):.4f} m ({100 * rec.get('acc', float('nan')) / cloud['diagonal']:.2f} %)"
-          f", Comp {rec.get('comp', float('nan')):.4f} m ({100 * rec.get('comp', float('nan')) / cloud['diagonal']:.2f} %)"
-          f" of the {cloud['diagonal']:.2f} m diagonal")
-    print(f"fused cloud vs GT cloud: Acc {cloud['acc']:.4f} m ({cloud['acc_pct']:.2f} %), Comp {cloud['comp']:.4f} m "
+    if rec:
+        diag = cloud["diagonal"]
+        print(f"\nevaluate ({metrics.get('frames_evaluated')} frames, source {metrics.get('source')}): "
+              f"Acc {rec['acc']:.4f} m ({100 * rec['acc'] / diag:.2f} %), Comp {rec['comp']:.4f} m "
+              f"({100 * rec['comp'] / diag:.2f} %) of the {diag:.2f} m diagonal")
+    print(f"\nfused cloud vs GT cloud: Acc {cloud['acc']:.4f} m ({cloud['acc_pct']:.2f} %), Comp {cloud['comp']:.4f} m "
           f"({cloud['comp_pct']:.2f} %), ICP fitness {cloud['icp_fitness']:.3f}")
 
 
