@@ -84,15 +84,28 @@ def _references(report: Path) -> list[str]:
     return parser.refs
 
 
+# The track stage's figures: drawn where it ran (and, for the cloud, where the input has a GT cloud); the plain
+# run stops after the stream, on photographs.
+TRACK_FIGURES = ("calibration", "cloud_top_down")
+
+
+def _figures_of(which: str) -> list[str]:
+    return [n for n in FIGURE_NAMES if which == "ghost_run" or n not in TRACK_FIGURES]
+
+
 @pytest.mark.parametrize("which", ["ghost_run", "plain_run"])
 def test_every_figure_is_written_and_not_blank(which, request):
     report = request.getfixturevalue(which) / REPORT_DIR
-    for name in FIGURE_NAMES:
+    for name in _figures_of(which):
         _assert_non_blank_png(report / f"{name}.png")
-    assert sorted(p.name for p in report.iterdir()) == sorted([INDEX] + [f"{n}.png" for n in FIGURE_NAMES])
+    assert sorted(p.name for p in report.iterdir()) == sorted([INDEX] + [f"{n}.png" for n in _figures_of(which)])
     assert not list(report.parent.glob(".report.tmp-*"))
     text = (report / INDEX).read_text(encoding="utf-8")
-    assert "could not be drawn" not in text and "Not shown" not in text
+    assert "could not be drawn" not in text
+    shown = text.count("Not shown")
+    assert shown == (0 if which == "ghost_run" else len(TRACK_FIGURES)), text
+    if which == "plain_run":
+        assert "Not shown: the track stage has not run" in text
 
 
 @pytest.mark.parametrize("which", ["ghost_run", "plain_run"])
@@ -100,7 +113,7 @@ def test_index_references_only_files_that_exist(which, request):
     report = request.getfixturevalue(which) / REPORT_DIR
     refs = _references(report)
     files = [r for r in refs if not r.startswith("#")]
-    assert sorted(files) == sorted(f"{n}.png" for n in FIGURE_NAMES)   # each figure once, nothing else
+    assert sorted(files) == sorted(f"{n}.png" for n in _figures_of(which))   # each figure once, nothing else
     for ref in files:
         assert "/" not in ref and ":" not in ref and (report / ref).is_file(), ref
     anchors = {r[1:] for r in refs if r.startswith("#")}
@@ -189,7 +202,8 @@ def test_retention_record_and_signals_equal_a_direct_run(ghost_run):
     """Stream the same frames with the same model and policy outside the pipeline; at every chunk end the
     recorded shares are the layers' frame_index counts, and every frame's stored signals are the state's."""
     from ghost_pipe.stages.decode import load_frame
-    from ghost_pipe.stages.stream import ModelParams, StreamParams, load_model, stream_state
+    from ghost_pipe.stages.predictor import ModelParams, load_model
+    from ghost_pipe.stages.stream import StreamParams, stream_state
     from ghost_pipe.stages.stream_outputs import read_stream_table
 
     retention = ds.dataset(ghost_run / "stream" / "retention").to_table().to_pylist()

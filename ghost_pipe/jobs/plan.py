@@ -58,7 +58,8 @@ def calibrate(spec: JobSpec, steps: int) -> dict[str, Any] | None:
     if steps < 2 or spec.data["model"]["predictor"] == "oracle":
         return None
     from ghost_pipe.stages.decode import iter_selected, open_source, preprocess
-    from ghost_pipe.stages.stream import load_model, stream_state
+    from ghost_pipe.stages.predictor import load_model
+    from ghost_pipe.stages.stream import stream_state
     model = load_model(spec.params("model"))
     source, _ = open_source(spec.input_path, spec.input_kind)
     frames = []

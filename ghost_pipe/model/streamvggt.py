@@ -36,6 +36,8 @@ class StepOutput:
 
 
 class StreamVGGT(nn.Module):
+    has_kv_cache = True         # the stages' Predictor interface (stages/predictor.py); the oracle has none
+
     def __init__(self, cfg: ModelConfig) -> None:
         super().__init__()
         self.cfg = cfg

@@ -193,23 +193,18 @@ class _WindowRunner:
         self.ctx = ctx
         rows = pq.read_table(ctx.path(FRAMES_TABLE), columns=["frame_index", "image_path"]).to_pylist()
         self.paths = {row["frame_index"]: row["image_path"] for row in rows}
-        if model_params.predictor == "oracle":
-            from ghost_pipe.stages.oracle import OraclePredictor
-            if oracle_input is None:
-                raise StageError("[model] predictor = \"oracle\" needs the job's input (its ground truth)")
-            # Its window runs answer without drift: the [oracle] drift (the 4th item) is left out.
-            self.oracle, self.model = OraclePredictor(ctx.run_dir, *oracle_input[:3]), None
-        else:
-            from ghost_pipe.stages.stream import load_model
-            self.oracle, self.model = None, load_model(model_params)
+        from ghost_pipe.stages.predictor import load_predictor
+        # Its window runs answer as a fresh run does: the oracle without the [oracle] drift.
+        predictor = load_predictor(ctx.run_dir, model_params, oracle_input, drift=False)
+        self.oracle, self.model = (predictor, None) if not predictor.has_kv_cache else (None, predictor)
 
     def run(self, frames: list[int]) -> list[dict]:
         if self.oracle is not None:
             return self.oracle.window_outputs(frames)
         import torch
         from ghost_pipe.stages.decode import load_frame
-        from ghost_pipe.stages.stream import StreamParams, stream_state
-        state = stream_state(self.model, StreamParams(camera_frames=0))      # empty, no eviction: a fresh run
+        from ghost_pipe.eviction import policy_state
+        state = policy_state(self.model)        # empty, the full cache, no eviction: a fresh run
         out = []
         with torch.no_grad():
             for f in frames:

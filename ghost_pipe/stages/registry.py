@@ -33,7 +33,8 @@ from ghost_pipe.stages.fuse import FuseParams
 from ghost_pipe.stages.mesh import MeshParams
 from ghost_pipe.stages.oracle import OracleParams
 from ghost_pipe.stages.refine import RefineParams
-from ghost_pipe.stages.stream import ModelParams, StreamParams
+from ghost_pipe.stages.predictor import ModelParams
+from ghost_pipe.stages.stream import StreamParams
 from ghost_pipe.stages.track import TrackParams
 
 # Job-file sections with a parameter class (its defaults are the spec's defaults, its validate() the checks).

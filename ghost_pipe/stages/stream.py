@@ -62,6 +62,7 @@ from ghost_pipe.stages.decode import load_frame
 from ghost_pipe.stages.host_frames import HostFrame, HostFrames, StepTimer
 from ghost_pipe.stages.intrinsics import known_camera
 from ghost_pipe.stages.params import check_choices, param
+from ghost_pipe.stages.predictor import ModelParams, load_predictor
 from ghost_pipe.stages.retrieval import DESCRIPTOR_DIM, token_descriptor
 from ghost_pipe.stages.stream_outputs import DESCRIPTOR_ARRAY, FRAME_ARRAYS, POSE_ARRAYS, nonfinite_camera_frames
 from ghost_pipe.stages.stream_partial import (PartialChunk, discard_partials, load_partial, partial_name, save_partial,
@@ -69,41 +70,6 @@ from ghost_pipe.stages.stream_partial import (PartialChunk, discard_partials, lo
 
 RETENTION_BINS = 64
 MIN_RECORDED_FRAMES = 8     # sessions shorter than this leave no step-time record (one-off costs dominate)
-
-
-@dataclass(frozen=True)
-class ModelParams:
-    preset: str = param("vggt-1b", "the model's architecture preset (model/config.py PRESETS, e.g. vggt-1b, demo)")
-    predictor: Literal["model", "oracle"] = param(
-        "model", "model: the preset's network; oracle: the input's ground truth (stages/oracle.py)")
-    checkpoint: str = param(
-        "", "official checkpoints.pth / model.pt / .safetensors, or hf://OWNER/REPO/FILE; \"\" = the preset's "
-            "shipped weights, or fixed random weights")
-    device: str = param("auto", "torch device; auto = cuda, then mps, then cpu")
-    seed: int = param(0, "random-weight seed (only without a checkpoint)")
-    # Not part of the stage key: bit-identical resume on a CPU also needs the same thread count (0: the count
-    # chosen is remembered per machine and shape, stages/cpu_threads.py, so a resume here gets the same one).
-    threads: int = param(0, "CPU threads for torch; 0 = the faster of 1 and torch's default here, measured once")
-    dtype: Literal["fp32", "bf16", "auto"] = param(
-        "fp32", "CPU compute: fp32, bf16 (autocast, heads fp32), auto (bf16 where the CPU has AMX / AVX512-BF16); "
-                "CUDA runs the official autocast")
-
-    def validate(self) -> None:
-        from ghost_pipe.model import get_config
-        try:
-            get_config(self.preset)
-        except ValueError as exc:
-            raise ValueError(f"[model] {exc}") from None
-        check_choices(self, "model")
-        if self.threads < 0:
-            raise ValueError(f"[model] threads must be >= 0 (0: chosen by measuring), got {self.threads}")
-
-    def cpu_dtype(self) -> str:
-        """fp32 or bf16: what a CPU step computes in ("auto": bf16 where the CPU multiplies it natively)."""
-        if self.dtype != "auto":
-            return self.dtype
-        from ghost_pipe.model.checkpoint import cpu_has_bf16
-        return "bf16" if cpu_has_bf16() else "fp32"
 
 
 @dataclass(frozen=True)
@@ -141,19 +107,6 @@ class StreamParams:
             raise ValueError("[stream] chunk_size and keep_snapshots must be >= 1")
 
 
-def load_model(m: ModelParams):
-    """The model of a job; CheckpointError (wrong keys, unreadable file) becomes a one-line StageError."""
-    from ghost_pipe.model import CheckpointError, load_streamvggt
-    from ghost_pipe.model.builtin import builtin_weights
-    from ghost_pipe.io.hub import HubError, resolve_checkpoint
-    try:
-        path = resolve_checkpoint(m.checkpoint) if m.checkpoint else builtin_weights(m.preset)
-        dtype = torch.bfloat16 if m.cpu_dtype() == "bf16" else None
-        return load_streamvggt(path, preset=m.preset, device=resolve_device(m.device), seed=m.seed, dtype=dtype)
-    except (CheckpointError, HubError) as exc:
-        raise StageError(str(exc)) from None
-
-
 def state_kwargs(p: StreamParams, image_size: tuple[int, int] | None = None) -> dict:
     """`ghost_pipe.eviction.policy_state` keyword arguments for the job's eviction settings (none: the full cache)."""
     kwargs: dict[str, Any] = {}
@@ -168,7 +121,7 @@ def state_kwargs(p: StreamParams, image_size: tuple[int, int] | None = None) -> 
 
 def stream_state(model, p: StreamParams, image_size: tuple[int, int] | None = None):
     """A fresh streaming state with the job's eviction settings."""
-    if not getattr(model, "has_kv_cache", True):
+    if not model.has_kv_cache:
         return model.new_state()          # the oracle: no cache, nothing to bind (its spec requires "full")
     kwargs = state_kwargs(p, image_size)
     try:
@@ -326,15 +279,6 @@ def default_write_queue(device) -> int:
     return 4 if torch.get_num_threads() < cores else 0
 
 
-def _predictor(ctx: StageContext, m: ModelParams, oracle_input: tuple | None):
-    if m.predictor == "oracle":
-        from ghost_pipe.stages.oracle import OraclePredictor
-        if oracle_input is None:
-            raise StageError("[model] predictor = \"oracle\" needs the job's input (its ground truth)")
-        return OraclePredictor(ctx.run_dir, *oracle_input)
-    return load_model(m)
-
-
 class _StreamRun:
     """One session of the stream stage: resume (`_resume`), then per chunk the frames through the model
     (`_stream_chunk`), with the chunk's arrays, its Parquet parts (`_write_parts`) and its snapshot written by
@@ -351,7 +295,7 @@ class _StreamRun:
         self.n_chunks = math.ceil(self.n / p.chunk_size)
         self.size = (frames[0]["height_px"], frames[0]["width_px"])
         self.stream_dir, self.snap_dir = ctx.path(STREAM_DIR), ctx.path(SNAPSHOT_DIR)
-        self.model = _predictor(ctx, m, oracle_input)
+        self.model = load_predictor(ctx.run_dir, m, oracle_input)
         self.state = stream_state(self.model, p, self.size)
         self.prev_pose_enc: torch.Tensor | None = None
         self.partial: PartialChunk | None = None      # the first chunk's frames a partial snapshot holds
