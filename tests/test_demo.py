@@ -99,7 +99,10 @@ def test_demo_with_the_oracle_says_the_oracle_ran_and_no_kv_cache(tmp_path):
 # AMD EPYC: tests/benchmarks/README.md, "The demo's figures under perturbation". The retention profile moves
 # more between machines than under those perturbations (another AMD EPYC: mean age +2.7 %, recent share -18.7 %)
 # and far less than when the scoring breaks (GHOST keeping its lowest-scored tokens: +128 % and -62 %).
-TOLERANCE = {"abs_rel": 0.03, "rre_deg": 0.03, "nc": 0.05, "acc": 0.08, "comp": 0.08,
+# The rotation error is the track stage's cameras' since issue 40 (1.49 deg, not the head's 71): three
+# perturbations moved it by -2 % to +6.6 % (its alignments see the perturbed depth), hence 15 %; Acc and
+# Comp moved under 2 %.
+TOLERANCE = {"abs_rel": 0.03, "rre_deg": 0.15, "nc": 0.05, "acc": 0.08, "comp": 0.08,
              "retained_mean_age_frames": 0.10, "retained_recent_share": 0.30}
 
 
