@@ -62,6 +62,19 @@ def uninterrupted_run(root: Path, data: dict, timeout: float = 120) -> Path:
     return root / "out" / name
 
 
+def record_as_written(run_dir: Path, stage: str, *paths: Path) -> None:
+    """Re-record rewritten outputs in the stage's manifest, as if the stage itself had written them (a test that
+    poisons an output to stand for a bad model's; the runner and export otherwise refuse the changed file)."""
+    from ghost_pipe.io.atomic import sha256_file
+    manifest_path = run_dir / "manifests" / f"{stage}.json"
+    manifest = json.loads(manifest_path.read_text())
+    for path in paths:
+        rel = path.relative_to(run_dir).as_posix()
+        assert rel in manifest["outputs"], f"{rel} is not an output of {stage}"
+        manifest["outputs"][rel] = {"size": path.stat().st_size, "sha256": sha256_file(path)}
+    manifest_path.write_text(json.dumps(manifest))
+
+
 def output_files(run_dir: Path) -> list[str]:
     """Every product of a run (not its bookkeeping: events, state, lock, manifests, job.toml)."""
     names = []

@@ -45,6 +45,7 @@ def _checkpointed_run(job_file, root, frame: int):
     return root / "ckpt"
 
 
+@pytest.mark.slow     # 15-50 s on two cores; CI runs it in its slow pass
 def test_sigusr1_mid_chunk_saves_a_partial_snapshot_and_resume_loses_nothing(job_file, reference, tmp_path):
     run_dir = _checkpointed_run(job_file, tmp_path / "out", 6)
     assert sorted(p.name for p in (run_dir / "snapshots").iterdir()) == ["partial-00001", "snap-00000"]

@@ -5,6 +5,7 @@ from __future__ import annotations
 
 import json
 
+import pytest
 import torch
 
 from ghost_pipe.stages import cpu_threads
@@ -61,6 +62,7 @@ def test_a_compute_bound_step_keeps_the_default_after_one_probe(tmp_path, monkey
         torch.set_num_threads(previous)
 
 
+@pytest.mark.slow     # 15-50 s on two cores; CI runs it in its slow pass
 def test_a_stream_that_chose_its_threads_equals_one_told_the_count(tmp_path):
     """Two cores for torch (OMP_NUM_THREADS=2), `threads = 0`: the stream measures, says what it chose in a
     `cpu_threads` event, and its outputs are those of the same job with that count given."""

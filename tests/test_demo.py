@@ -17,6 +17,7 @@ from ghost_pipe.cli import main
 from ghost_pipe.model import get_config
 
 
+@pytest.mark.slow     # 15-50 s on two cores; CI runs it in its slow pass
 def test_demo_end_to_end(tmp_path):
     out = tmp_path / "demo"
     result = CliRunner().invoke(main, ["demo", "--out", str(out), "--frames", "16", "--width", "126",
@@ -48,6 +49,7 @@ def test_demo_end_to_end(tmp_path):
 
 
 
+@pytest.mark.slow     # 15-50 s on two cores; CI runs it in its slow pass
 def test_demo_names_the_weights_a_set_override_gave_it(tmp_path):
     """`--set model.checkpoint=FILE` runs FILE's weights: the summary says so, not "the built-in" model."""
     from ghost_pipe.model.builtin import builtin_weights
@@ -83,9 +85,11 @@ def test_demo_with_the_oracle_says_the_oracle_ran_and_no_kv_cache(tmp_path):
     assert re.fullmatch(r"frames    6 at 126x98: oracle \d+\.\d\d frames/s, whole pipeline \d+\.\d\d frames/s "
                         r"\(\d+ s\)", summary[1]), summary[1]
     assert summary[2] == "KV cache  none: the oracle runs no model, so nothing is cached"
-    assert summary[3].startswith("metrics   Acc 0.0000  Comp 0.0000") and summary[3].endswith(
+    # The oracle's cameras are the ground truth, so the track stage keeps them (its alignment only agrees).
+    assert summary[3].startswith("cameras   the camera head's (auto: "), summary[3]
+    assert summary[4].startswith("metrics   Acc 0.0000  Comp 0.0000") and summary[4].endswith(
         "  (the input's ground truth: a check of the stages after the model)")
-    assert [line[:10] for line in summary[4:]] == ["outputs   ", "report    "]
+    assert [line[:10] for line in summary[5:]] == ["outputs   ", "report    "]
     text = result.output
     assert "built-in" not in text and "MiB" not in text and "warning" not in text
     saved = json.loads((out / "demo" / "demo_summary.json").read_text())

@@ -17,7 +17,7 @@ import pytest
 import trimesh
 from plyfile import PlyData
 
-from tests.pipeline_support import cli, oracle_run
+from tests.pipeline_support import cli, oracle_run, record_as_written
 
 FRAMES = 12
 
@@ -190,11 +190,7 @@ def test_exports_leave_out_frames_with_unusable_cameras_and_refuse_missing_input
         table = table.set_column(i, field, pa.array(values, type=field.type))
     pq.write_table(table.replace_schema_metadata(meta), part)
     # As if the stream had written them: its manifest lists the new file (an export checks every output).
-    from ghost_pipe.io.atomic import sha256_file
-    manifest_path = bad / "manifests" / "stream.json"
-    manifest = json.loads(manifest_path.read_text())
-    manifest["outputs"]["stream/parts/part-00000.parquet"] = {"size": part.stat().st_size, "sha256": sha256_file(part)}
-    manifest_path.write_text(json.dumps(manifest))
+    record_as_written(bad, "stream", part)
 
     # Refused by default, each frame named with its reason; nothing written.
     refused = cli("export", bad.name, "--format", "colmap", "--root", str(copy_root))

@@ -136,7 +136,7 @@ def test_changing_a_fuse_parameter_reruns_fuse_only(job_file, reference, tmp_pat
     # A third run with the same parameters does nothing.
     run_job(tmp_path / "outputs", load_job(tmp_path / "building.toml"))
     again = read_events(run_dir)
-    assert [e["event"] for e in again[len(events):]].count("stage_skip") == 6
+    assert [e["event"] for e in again[len(events):]].count("stage_skip") == 7    # all seven stages
 
 
 def test_resume_removes_what_killed_writers_left(job_file, reference, tmp_path):

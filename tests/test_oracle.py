@@ -5,6 +5,7 @@ from __future__ import annotations
 
 import html
 import json
+import re
 
 import numpy as np
 import open3d as o3d
@@ -102,14 +103,17 @@ def test_report_of_an_oracle_run_skips_the_cache_figures_with_a_note(oracle, tmp
     assert result.output.splitlines() == [
         f"note: not drawn: retained_tokens: {no_cache}, so no positions per layer",
         f"note: not drawn: retention_map: {no_cache}, so nothing retained to map",
-        f"report: {out / 'index.html'} (7 figures)"]
+        f"report: {out / 'index.html'} (9 figures)"]
     page = html.unescape((out / "index.html").read_text())
     assert f"Not shown: {no_cache}, so no positions per layer" in page
     assert f"Not shown: {no_cache}, so nothing retained to map" in page
     assert "could not be drawn" not in page and "random weights" not in page.lower()
     assert "An oracle run: the input's ground truth" in page
     assert "<tr><th>KV cache</th><td>none (no model ran)</td></tr>" in page
-    assert "path length" in page and "metres. GT (black, dashed)" in page and "ATE RMSE" in page
+    # One ATE: the caption quotes the evaluate stage's (metrics.json), the one the metrics table lists.
+    assert "path length" in page and "metres. GT (black, dashed)" in page
+    assert re.search(r"ATE 0\.0000 m over \d+ frames \(metrics\.json\)", page)
+    assert "<tr><th>ate_rmse</th>" in page
 
 
 def test_plan_of_an_oracle_job_predicts_no_kv_cache(oracle, tmp_path):

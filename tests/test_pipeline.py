@@ -124,13 +124,16 @@ def test_stream_parquet_schema_and_pose_conventions(run):
 def test_fused_cloud_matches_an_independent_voxelisation(run):
     run_dir, summaries = run
     voxel = summaries["fuse"]["voxel_size"]
+    # Each frame's points as the later stages see them (the tracked cameras' depth unprojection when the run is
+    # tracked: fuse's "auto" source), voxelised here by floor division, not by the fuse stage's code.
+    from ghost_pipe.stages.refine_outputs import iter_frames
+    source = summaries["fuse"]["source"]
+    assert source == "depth"                    # the track stage ran, so "auto" fused the tracked depth
     expected_keys = []
-    for c in range(3):
-        points = np.load(run_dir / f"stream/chunk-{c:05d}/points.npy").astype(np.float64)
-        conf = np.load(run_dir / f"stream/chunk-{c:05d}/points_conf.npy").astype(np.float64)
-        for p, w in zip(points, conf):
-            keep = w.reshape(-1) >= np.percentile(w, 20.0)
-            expected_keys.append(np.floor(p.reshape(-1, 3)[keep] / voxel).astype(np.int64))
+    for frame in iter_frames(run_dir):
+        p, w = (a.astype(np.float64) for a in frame.world_points(source))
+        keep = w.reshape(-1) >= np.percentile(w, 20.0)
+        expected_keys.append(np.floor(p.reshape(-1, 3)[keep] / voxel).astype(np.int64))
     cells = np.unique(np.concatenate(expected_keys), axis=0)
     cloud = o3d.t.io.read_point_cloud(str(run_dir / "fused.ply"))
     assert len(cloud.point.positions) == len(cells) == summaries["fuse"]["points"]

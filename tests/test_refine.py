@@ -182,7 +182,7 @@ def test_refined_reader_moves_points_cameras_and_depth_consistently(short_scene,
         assert np.allclose(frame.arrays["cam_from_world"][:3, :3] @ frame.arrays["cam_from_world"][:3, :3].T,
                            np.eye(3), atol=1e-12)
     assert math.isclose(refinement.scale(0), 1.0, abs_tol=1e-6)
-    # The report's trajectory: the refined path, the stream's beside it, every loop drawn and counted.
+    # The report's trajectory: the refined path, the camera head's beside it, every loop drawn and counted.
     from ghost_pipe.report.data import load_run
     from ghost_pipe.report.geometry import trajectory
     loops = refine_outputs.read_loops(run_dir)
@@ -190,7 +190,7 @@ def test_refined_reader_moves_points_cameras_and_depth_consistently(short_scene,
     accepted = sum(lp["accepted"] for lp in loops)
     assert f"{accepted} loops accepted" in plot.caption and f"{len(loops) - accepted} rejected" in plot.caption
     labels = {line.get_label() for ax in plot.figure.axes for line in ax.get_lines()}
-    assert "stream (before refine)" in labels and ("loop accepted" in labels or "loop rejected" in labels)
+    assert "camera head" in labels and ("loop accepted" in labels or "loop rejected" in labels)
 
 
 def test_refine_with_the_model_runs_fresh_windows_and_records_its_verdicts(tmp_path):

@@ -94,6 +94,7 @@ def test_a_template_gives_every_setting_but_the_input_and_the_name(tmp_path):
     assert spec.data["job"]["root"] == str((tmp_path / "runs").resolve())
 
 
+@pytest.mark.slow     # 15-50 s on two cores; CI runs it in its slow pass
 def test_a_folder_of_three_videos_submitted_in_one_command_runs_with_one_worker(tmp_path):
     videos = tmp_path / "videos"
     videos.mkdir()

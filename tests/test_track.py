@@ -149,6 +149,7 @@ def test_a_noisy_head_is_replaced_by_the_tracked_cameras(room, tmp_path):
     assert all(abs(r["depth_scale"] - 1.0) < 0.03 for r in rows)       # the oracle's depth has one scale
 
 
+@pytest.mark.slow     # 15-50 s on two cores; CI runs it in its slow pass
 def test_frames_without_texture_fall_back_to_the_head_and_are_named(room, tmp_path):
     import shutil
     scene = tmp_path / "scene"
@@ -170,6 +171,7 @@ def test_frames_without_texture_fall_back_to_the_head_and_are_named(room, tmp_pa
     assert rows[23]["edge_ok"] and rows[19]["edge_ok"]
 
 
+@pytest.mark.slow     # 15-50 s on two cores; CI runs it in its slow pass
 def test_kill_during_track_resumes_to_the_same_bytes(room, tmp_path):
     data = _job("killed", room, oracle=NOISE)
     reference = uninterrupted_run(tmp_path / "ref", data)

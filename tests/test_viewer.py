@@ -30,7 +30,7 @@ viser = pytest.importorskip("viser", reason="the [view] extra (viser) is not ins
 from ghost_pipe.datasets.synthetic import write_scene  # noqa: E402
 from ghost_pipe.report import viewer  # noqa: E402
 from ghost_pipe.report.viewer import build_scene  # noqa: E402
-from tests.pipeline_support import cli, cli_subprocess, job_dict, oracle_run, write_job  # noqa: E402
+from tests.pipeline_support import cli, cli_subprocess, job_dict, oracle_run, record_as_written, write_job  # noqa: E402
 
 CHROMIUM = shutil.which("chromium") or "/usr/bin/chromium"
 FRAMES = 16
@@ -362,6 +362,7 @@ def test_the_viewer_leaves_out_the_frames_the_exports_leave_out_and_says_so(orac
     i = table.schema.get_field_index("fx_px")
     table = table.set_column(i, table.schema.field(i), pa.array(fx, type=table.schema.field(i).type))
     pq.write_table(table.replace_schema_metadata(pq.read_schema(part).metadata), part)
+    record_as_written(run, "stream", arrays, part)        # as if the stream had written them
 
     lines: list[str] = []
     scene = build_scene(run, port=free_port(), max_frustums=ORACLE_FRAMES, log=lines.append)
