@@ -174,3 +174,20 @@ def test_input_errors_are_one_line(tmp_path):
     assert template.exit_code == 2 and "no such job file" in template.output
     both = cli("run", str(tmp_path / "a.toml"), "--job", str(tmp_path / "none.toml"))
     assert both.exit_code == 2 and "--job" in both.output
+
+
+def test_a_folder_with_one_corrupt_video_runs_the_others_and_exits_3(tmp_path):
+    """One unreadable video in a folder of three: the other two run to the end, the command names the bad one
+    and exits 3 (some finished, some failed; docs/operations.md), not 2 ("nothing ran")."""
+    videos = tmp_path / "videos"
+    videos.mkdir()
+    write_video(videos / "alpha.avi", 3, 0)
+    (videos / "broken.avi").write_bytes(b"RIFF" + bytes(range(256)) * 40)     # a header and no frames
+    write_video(videos / "gamma.avi", 3, 2)
+    root = tmp_path / "out"
+    result = cli("run", str(videos), "--root", str(root), "--no-progress", *TINY)
+    assert result.exit_code == 3, result.output
+    assert result.output.strip().splitlines()[-1] == ("Error: 1 of 3 jobs failed: broken (`ghost-pipe status` says "
+                                                      "why)")
+    states = {r["job"]: r["state"] for r in json.loads(cli("status", "--json", "--root", str(root)).output)}
+    assert states["alpha"] == states["gamma"] == "done" and states.get("broken") != "done"

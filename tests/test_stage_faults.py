@@ -144,7 +144,7 @@ def test_worker_goes_on_after_a_native_crash_and_retries_it_once(tmp_path, refer
         time.sleep(0.05 * (i + 1))          # distinct submission times: the queue's order
     result = cli_subprocess("worker", "--root", str(root), env={"GHOST_PIPE_STAGE_FAULT": "faults/mesh:segv"},
                             timeout=600)
-    assert result.returncode == 0, result.stderr
+    assert result.returncode == 1, result.stderr        # it went on past the failed job, and says it failed
     assert "worker: 2 done, 1 failed, 0 cancelled" in result.stdout, result.stdout   # three jobs, each once
     for name in ("second", "third"):      # the same input and parameters as the reference, another name
         assert _state(root / name)["state"] == "done", name

@@ -17,6 +17,13 @@ class ConfigError(click.ClickException):
     exit_code = 2
 
 
+class PartialBatch(click.ClickException):
+    """Several jobs in one command, some done and some failed: one line naming the failed, EXIT_PARTIAL (a
+    script can tell "requeue these" from "nothing worked")."""
+
+    exit_code = 3
+
+
 def root_option(func):
     return click.option("--root", type=click.Path(file_okay=False, path_type=str), default=None,
                         help="Run root holding one folder per job [default: a job file's [job] root, else "
@@ -102,6 +109,9 @@ EXIT_FAILED = 1            # a stage failed or the job was refused (click's erro
 EXIT_CONFIG = 2            # the job file or the command line is wrong (click's usage exit)
 
 
+EXIT_PARTIAL = 3           # several jobs in one command: some finished, some failed (each named)
+
+
 EXIT_CHECKPOINTED = 75     # SIGUSR1: progress saved on request, `resume` continues (sysexits' EX_TEMPFAIL)
 
 
@@ -157,6 +167,7 @@ def _raise_for_user(exc: Exception) -> None:
     Its error classes are imported only here, once one was raised: importing them loads torch, which a
     command that runs stages does only after starting its fork server (start_stage_server)."""
     from ghost_pipe.jobs.lock import JobLockedError
+    from ghost_pipe.io.path_errors import PATH_ERRNOS, path_error_message
     from ghost_pipe.jobs.runner import DISK_ERRNOS, JobCancelled, JobCheckpointed, JobFailed, disk_error_message
     from ghost_pipe.jobs.spec import JobSpecError
     from ghost_pipe.stages.context import StageError
@@ -166,6 +177,8 @@ def _raise_for_user(exc: Exception) -> None:
         raise click.ClickException(str(exc)) from None
     if isinstance(exc, OSError) and exc.errno in DISK_ERRNOS:
         raise click.ClickException(disk_error_message(exc, Path.cwd())) from None
+    if isinstance(exc, OSError) and exc.errno in PATH_ERRNOS and exc.filename:
+        raise click.ClickException(path_error_message(exc)) from None
     if isinstance(exc, JobCheckpointed):
         click.echo(str(exc), err=True)
         raise SystemExit(EXIT_CHECKPOINTED) from None

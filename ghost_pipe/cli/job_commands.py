@@ -6,9 +6,9 @@ from pathlib import Path
 
 import click
 
-from ghost_pipe.cli.common import (backend_options, job_errors, log_line, print_plan, print_summary, root_option,
-                                   run_root, slurm_options, slurm_overrides, spec_override_options, specs_from,
-                                   start_stage_server, target_options)
+from ghost_pipe.cli.common import (EXIT_FAILED, PartialBatch, backend_options, job_errors, log_line, print_plan,
+                                   print_summary, root_option, run_root, slurm_options, slurm_overrides,
+                                   spec_override_options, specs_from, start_stage_server, target_options)
 from ghost_pipe.cli.group import main
 from ghost_pipe.jobs.backends.registry import DEFAULT_BACKEND, RESUME_BACKENDS
 
@@ -37,7 +37,9 @@ def run_cmd(targets: tuple[str, ...], root: str | None, force: tuple[str, ...], 
     if not dry_run:
         start_stage_server()
     from ghost_pipe.jobs.queue import run_job
+    from ghost_pipe.jobs.lock import JobLockedError
     from ghost_pipe.jobs.runner import JobFailed
+    from ghost_pipe.jobs.spec import JobSpecError
     from ghost_pipe.stages.context import StageError
     specs = specs_from(targets, spec_options, root)
     if dry_run:
@@ -55,14 +57,15 @@ def run_cmd(targets: tuple[str, ...], root: str | None, force: tuple[str, ...], 
         try:
             run_dir, summaries = run_job(run_root(root, spec), spec, show_progress=progress, log=log_line,
                                          force=force, until=until)
-        except (JobFailed, StageError) as exc:
+        except (JobFailed, StageError, JobSpecError, JobLockedError) as exc:
+            # One job's bad input (a corrupt video of a folder), lock or failure does not stop the others.
             failed.append(spec.name)
             log_line(f"{spec.name}: failed: {exc}")
             continue
         print_summary(run_dir, summaries)
     if failed:
-        raise click.ClickException(f"{len(failed)} of {len(specs)} jobs failed: {', '.join(failed)} "
-                                   "(`ghost-pipe status` says why)")
+        message = f"{len(failed)} of {len(specs)} jobs failed: {', '.join(failed)} (`ghost-pipe status` says why)"
+        raise (PartialBatch if len(failed) < len(specs) else click.ClickException)(message)
 
 
 @main.command("submit")
@@ -164,6 +167,9 @@ def worker_cmd(root: str | None, watch: bool, poll_s: float, max_jobs: int | Non
         counts = run_worker(run_root(root), watch=watch, poll_s=poll_s, log=log_line, show_progress=progress,
                             max_jobs=max_jobs, executor=executor, parallel=parallel or executor.default_parallel())
     click.echo(f"worker: {counts['done']} done, {counts['failed']} failed, {counts['cancelled']} cancelled")
+    if counts["failed"]:
+        # It went on past them (overnight mode), but a script that runs it must see that a job failed.
+        raise SystemExit(EXIT_FAILED)
 
 
 @main.command("status")

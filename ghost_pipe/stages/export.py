@@ -22,6 +22,7 @@ io/output_check.py). The export is written to a temporary folder and renamed ove
 
 from __future__ import annotations
 
+import errno
 import json
 import os
 import shutil
@@ -31,6 +32,7 @@ import numpy as np
 
 from ghost_pipe.io.atomic import commit_dir
 from ghost_pipe.io.output_check import changed_output, read_manifest
+from ghost_pipe.io.path_errors import PATH_ERRNOS, path_hint, short_path
 from ghost_pipe.io.run_folder import EXPORT_DIR, MANIFEST_DIR, PARTS_DIR, manifest_file
 from ghost_pipe.stages import refine_outputs
 from ghost_pipe.stages.context import StageError
@@ -149,11 +151,11 @@ def run_export(run_dir: str | Path, fmt: str, out_dir: str | Path | None = None,
         sizes = [z for z, k in zip(sizes, keep) if k]
         src_sizes = [z for z, k in zip(src_sizes, keep) if k]
     out = Path(out_dir) if out_dir else run_dir / EXPORT_DIR / fmt
-    _check_destination(out, fmt)
     # Written under a temporary name and renamed (io/atomic.commit_dir): a full disk or a kill leaves the
     # previous export or none, never a truncated file under its final name.
     tmp = out.parent / f".{out.name}.tmp-{os.getpid()}"
     try:
+        _check_destination(out, fmt)
         out.parent.mkdir(parents=True, exist_ok=True)
         shutil.rmtree(tmp, ignore_errors=True)
         tmp.mkdir()
@@ -167,9 +169,18 @@ def run_export(run_dir: str | Path, fmt: str, out_dir: str | Path | None = None,
         commit_dir(tmp, out, durable=False)
     except OSError as exc:
         shutil.rmtree(tmp, ignore_errors=True)
-        kept = "the previous export is kept" if (out / EXPORT_RECORD).is_file() else "nothing was written"
-        raise StageError(f"{out}: the {fmt} export failed ({exc.strerror or exc}); {kept}. Free space or choose "
-                         f"another folder with --out, then export again") from None
+        try:
+            earlier = (out / EXPORT_RECORD).is_file()
+        except OSError:                     # a path too long even to look at
+            earlier = False
+        kept = "the previous export is kept" if earlier else "nothing was written"
+        code = exc.errno
+        if code == errno.EEXIST and exc.filename and not Path(exc.filename).is_dir():
+            code = errno.ENOTDIR            # mkdir(parents=True) met a file where a folder must be
+        what = path_hint(code, "--out") if code in PATH_ERRNOS else "free space or choose another folder with --out"
+        cause = "Not a directory" if code != exc.errno else exc.strerror or exc
+        raise StageError(f"{short_path(out)}: the {fmt} export failed ({cause}); {kept}; {what}, then export "
+                         "again") from None
     return out, skipped, len(idx)
 
 
