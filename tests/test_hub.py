@@ -157,3 +157,13 @@ def test_an_unreachable_hub_falls_back_to_the_cache(tmp_path, tiny_checkpoint):
         "HF_HUB_CACHE": str(cache), "HF_ENDPOINT": f"http://127.0.0.1:{port}", "HF_HUB_ETAG_TIMEOUT": "2"})
     assert done.returncode == 0, done.stderr
     assert "out of reach" in done.stdout and "loaded strictly as preset tiny" in done.stdout
+
+
+def test_a_missing_local_checkpoint_says_how_to_get_one(tmp_path):
+    """Not only "file not found": the error points at fetch-checkpoint (and at hf:// names)."""
+    from tests.pipeline_support import BUILDING, cli
+    result = cli("submit", str(BUILDING), "--root", str(tmp_path / "out"), "--checkpoint", str(tmp_path / "x.pt"))
+    assert result.exit_code == 2, result.output
+    last = result.output.strip().splitlines()[-1]
+    assert f"checkpoint {tmp_path / 'x.pt'}: file not found; `ghost-pipe fetch-checkpoint` downloads" in last
+    assert "hf://OWNER/REPO/FILE" in last and not (tmp_path / "out").exists()

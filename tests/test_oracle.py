@@ -137,3 +137,19 @@ def test_plan_of_an_oracle_job_predicts_no_kv_cache(oracle, tmp_path):
     arrays = frames * height * width * 6 * 4             # depth, points (3), two confidences: float32
     assert arrays <= plan["disk_bytes"]["stream"] == predicted_bytes("stream", spec, height, width, frames)
     assert plan["disk_bytes"]["stream"] < arrays * 1.2    # the rows' share, no snapshot of a cache
+
+
+def test_every_output_of_an_oracle_run_states_metres(oracle):
+    """The oracle's world is in metres; every table and PLY in that world says so (the frames table holds no
+    world quantity and says that), not the model's "normalized" of the schema's default."""
+    import pyarrow.parquet as pq
+    run, _ = oracle
+    units = {}
+    for path in sorted(run.rglob("*.parquet")):
+        units[path.relative_to(run).parts[0] + "/" + path.name] = (pq.read_schema(path).metadata or {}).get(
+            b"scale_units", b"").decode()
+    assert units.pop("frames/frames.parquet") == "none (no world quantities in this table)"
+    assert units and set(units.values()) == {"metres"}, units
+    for ply in ("fused.ply", "mesh.ply"):
+        header = (run / ply).read_bytes()[:400].decode("latin-1")
+        assert "comment scale_units metres\n" in header, (ply, header)

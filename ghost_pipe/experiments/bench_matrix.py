@@ -372,7 +372,8 @@ def validate_cells(matrix: Matrix, out: Path) -> None:
     except HubError as exc:
         raise MatrixError(f"{origin}: [model] checkpoint {exc}") from None
     if checkpoint and not Path(checkpoint).is_file():
-        raise MatrixError(f"{origin}: [model] checkpoint {checkpoint}: file not found")
+        from ghost_pipe.model.checkpoint import MISSING_CHECKPOINT_HINT
+        raise MatrixError(f"{origin}: [model] checkpoint {checkpoint}: file not found; {MISSING_CHECKPOINT_HINT}")
     sizes: dict[str, dict] = {}
     for cell in matrix.cells:
         if cell.sequence not in sizes:

@@ -213,7 +213,9 @@ class Runner:
                 raise intrinsics_error(self.spec, exc) from None
         checkpoint = self._checkpoint_path()
         if checkpoint and not Path(checkpoint).is_file():
-            raise JobSpecError(f"{self.spec.origin}: [model] checkpoint {checkpoint}: file not found")
+            from ghost_pipe.model.checkpoint import MISSING_CHECKPOINT_HINT
+            raise JobSpecError(f"{self.spec.origin}: [model] checkpoint {checkpoint}: file not found; "
+                               f"{MISSING_CHECKPOINT_HINT}")
         if checkpoint and not self._checkpoint_checked():
             from ghost_pipe.model import CheckpointError
             from ghost_pipe.model.checkpoint import check_schema

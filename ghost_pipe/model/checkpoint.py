@@ -13,6 +13,11 @@ from ghost_pipe.model.config import ModelConfig, get_config
 from ghost_pipe.model.heap_reuse import keep_freed_memory
 from ghost_pipe.model.streamvggt import StreamVGGT
 
+
+# What a missing checkpoint's error says to do (here, in the job check and in bench's).
+MISSING_CHECKPOINT_HINT = ("`ghost-pipe fetch-checkpoint` downloads the official StreamVGGT one (`--from FILE` checks "
+                           "one downloaded by hand), or name one on the Hub as hf://OWNER/REPO/FILE")
+
 DROPPED_PREFIXES = ("track_head.",)   # accepted in a checkpoint, not built: streaming never uses it (MODEL.md s.7)
 
 
@@ -69,7 +74,7 @@ def read_state_dict(path: str | Path) -> dict[str, torch.Tensor]:
     """A flat state dict from .pth/.pt (flat, or nested under "model"/"state_dict") or .safetensors."""
     path = Path(path)
     if not path.is_file():
-        raise CheckpointError(f"{path}: checkpoint file not found")
+        raise CheckpointError(f"{path}: checkpoint file not found; {MISSING_CHECKPOINT_HINT}")
     try:
         if path.suffix == ".safetensors":
             from safetensors.torch import load_file

@@ -120,8 +120,8 @@ def retained_tokens(run: RunData) -> Plot:
     frame_axis(bottom if per_layer is not None else top, len(f))
     if per_layer is not None:
         held = per_layer[-1]
-        caption = (f"after the last frame the layers hold {held.min():,}-{held.max():,} positions"
-                   + (f" of budgets {budgets.min():,}-{budgets.max():,}" if budgets is not None else " (no budget)"))
+        caption = (f"after the last frame {_each(held, 'the layers hold', 'every layer holds')} positions"
+                   + (f" of {_each(budgets, 'budgets', 'a budget of')}" if budgets is not None else " (no budget)"))
     else:
         caption = "positions per layer at chunk ends (per-frame counts were not recorded by this run)"
     return Plot(fig, caption + ".")
@@ -175,3 +175,9 @@ def camera_cache(run: RunData) -> Plot:
     elif bound:
         caption += f" This run ({len(f):,} frames) never reached the bound: its poses are the unbounded ones."
     return Plot(fig, caption)
+
+
+def _each(values: np.ndarray, ranged: str, same: str) -> str:
+    """"the layers hold 3,002-3,084" across layers, "every layer holds 3,084" when they are all the same."""
+    low, high = int(np.min(values)), int(np.max(values))
+    return f"{same} {low:,}" if low == high else f"{ranged} {low:,}-{high:,}"

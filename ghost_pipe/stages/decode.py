@@ -408,7 +408,8 @@ def run_decode(ctx: StageContext, input_path: str | Path, kind: str, p: DecodePa
         ctx.emit("input_truncated", declared=len(source), selected=total, decoded=n, last_source_frame=last)
     meta = {"source_path": str(Path(input_path).resolve()), "source_kind": kind,
             "source_frames": len(source), "fps": getattr(source, "fps", None),
-            "preprocess_mode": p.mode, "target_width": p.width}
+            "preprocess_mode": p.mode, "target_width": p.width,
+            "scale_units": "none (no world quantities in this table)"}
     summary_known = None
     if per_frame:
         meta[KNOWN_INTRINSICS_META] = {"per_frame": cameras, "width": fits[0], "height": fits[1],

@@ -24,7 +24,7 @@ from ghost_pipe.io.run_folder import FUSED_PLY
 from ghost_pipe.stages.decode import load_rgb
 from ghost_pipe.stages.intrinsics import known_camera
 from ghost_pipe.stages.refine_outputs import iter_frames, points_source
-from ghost_pipe.stages.stream_outputs import arrays_for, read_stream_table, scene_scale
+from ghost_pipe.stages.stream_outputs import arrays_for, read_stream_table, scale_units, scene_scale
 POINTS_IGNORE_KNOWN = ("[fuse] source = \"points\": the point head's world points do not use the job's known "
                        "intrinsics; [fuse] source = \"depth\" unprojects the depth with them in the predicted poses")
 _BITS = 21                 # per axis in the packed voxel key: +-2^20 voxels
@@ -202,7 +202,7 @@ def run_fuse(ctx: StageContext, p: FuseParams) -> dict:
             f"the cloud passed max_points = {p.max_points:,} occupied voxels"), strict=p.strict))
     xyz, rgb, confidence = acc.mean()
     write_point_cloud(ctx.path(FUSED_PLY), xyz, rgb, confidence,
-                      comments=["ghost-pipe fused cloud", "scale_units normalized",
+                      comments=["ghost-pipe fused cloud", f"scale_units {scale_units(ctx.run_dir)}",
                                 "world_frame camera of frame 0 (OpenCV axes)", f"voxel_size {voxel_now[0]!r}"])
     return {"points": int(len(acc)), "points_in": int(seen), "points_kept": int(kept), "points_outside_grid": outside,
             "voxel_size": voxel_now[0], "voxel_size_requested": voxel, "scene_scale": scale,

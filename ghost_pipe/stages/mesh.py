@@ -27,7 +27,7 @@ from ghost_pipe.stages.fuse import FuseParams, frame_mask
 from ghost_pipe.stages.intrinsics import known_camera
 from ghost_pipe.stages.params import check_choices, param
 from ghost_pipe.stages.refine_outputs import cameras, iter_frames
-from ghost_pipe.stages.stream_outputs import read_stream_table, scene_scale
+from ghost_pipe.stages.stream_outputs import read_stream_table, scale_units, scene_scale
 from ghost_pipe.stages.substitution import Substitution, substitute
 
 
@@ -278,7 +278,7 @@ def run_mesh(ctx: StageContext, p: MeshParams) -> dict:
     if len(f) == 0:
         raise StageError("mesh is empty after removing degenerate faces")
     write_mesh(ctx.path(MESH_PLY), v, _to_u8(c), f, normals=n,
-               comments=["ghost-pipe mesh", f"method {p.method}", "scale_units normalized",
+               comments=["ghost-pipe mesh", f"method {p.method}", f"scale_units {scale_units(ctx.run_dir)}",
                          "world_frame camera of frame 0 (OpenCV axes)"])
     counts = {"frames": info["frames_integrated"]} if p.method == "tsdf" else {"points": info["input_points"]}
     return {"method": p.method, "vertices": int(len(v)), "faces": int(len(f)), "scene_scale": scale, **info,

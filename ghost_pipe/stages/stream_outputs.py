@@ -17,6 +17,7 @@ from pathlib import Path
 
 import numpy as np
 
+from ghost_pipe.io.parquet_schemas import SCALE_UNITS
 from ghost_pipe.io.run_folder import FRAMES_TABLE, PARTS_DIR, RETENTION_DIR, STREAM_DIR, chunk_name
 
 FRAME_ARRAYS = ("depth", "depth_conf", "points", "points_conf")    # [n, H, W(, 3)] float32 or float16
@@ -32,6 +33,15 @@ def read_stream_table(run_dir: str | Path, columns: Iterable[str] | None = None)
     table = ds.dataset(Path(run_dir) / PARTS_DIR, format="parquet").to_table(
         columns=None if columns is None else sorted(set(columns) | {"frame_index"}))
     return table.sort_by("frame_index")
+
+
+def scale_units(run_dir: str | Path) -> str:
+    """The world units of the run's stream (its parts' `scale_units` metadata: the model's normalised units, or
+    metres for an oracle run), which every later output in that world (track, fuse, mesh) states alike."""
+    import pyarrow.parquet as pq
+    parts = sorted((Path(run_dir) / PARTS_DIR).glob("*.parquet"))
+    meta = pq.read_schema(parts[0]).metadata or {} if parts else {}
+    return meta.get(b"scale_units", SCALE_UNITS.encode()).decode()
 
 
 def open_chunk(run_dir: str | Path, chunk: int, names: Iterable[str] = ARRAYS,

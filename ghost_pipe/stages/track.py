@@ -58,7 +58,7 @@ from ghost_pipe.stages.context import StageContext, StageError, throughput
 from ghost_pipe.stages.decode import load_rgb
 from ghost_pipe.stages.odometry import AlignFrame
 from ghost_pipe.stages.params import check_choices, param
-from ghost_pipe.stages.stream_outputs import ROW_COLUMNS, iter_frames, read_stream_table
+from ghost_pipe.stages.stream_outputs import ROW_COLUMNS, iter_frames, read_stream_table, scale_units
 
 SOURCES = ("auto", "odometry", "head")
 
@@ -419,7 +419,7 @@ def _write(ctx: StageContext, edges: list[Edge], poses: np.ndarray, sigmas: np.n
         if corrections is not None:
             np.save(tmp / "corrections.npy", corrections)
             np.save(tmp / "cam_from_world.npy", poses)
-        meta = {"stage": "track", "source": summary["source"]}
+        meta = {"stage": "track", "source": summary["source"], "scale_units": scale_units(ctx.run_dir)}
         pq.write_table(make_table(_frame_columns(edges, poses, sigmas), TRACK_FRAMES_SCHEMA, meta),
                        tmp / "frames.parquet", compression="zstd")
         (tmp / "track.json").write_text(json.dumps(_finite(summary), indent=2, sort_keys=True, allow_nan=False) + "\n")
