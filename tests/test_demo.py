@@ -87,9 +87,10 @@ def test_demo_with_the_oracle_says_the_oracle_ran_and_no_kv_cache(tmp_path):
     assert summary[2] == "KV cache  none: the oracle runs no model, so nothing is cached"
     # The oracle's cameras are the ground truth, so the track stage keeps them (its alignment only agrees).
     assert summary[3].startswith("cameras   the camera head's (auto: "), summary[3]
-    assert summary[4].startswith("metrics   Acc 0.0000  Comp 0.0000") and summary[4].endswith(
+    assert summary[4] == "refine    skipped: 6 frames, fewer than [refine] min_frames = 300"
+    assert summary[5].startswith("metrics   Acc 0.0000  Comp 0.0000") and summary[5].endswith(
         "  (the input's ground truth: a check of the stages after the model)")
-    assert [line[:10] for line in summary[5:]] == ["outputs   ", "report    "]
+    assert [line[:10] for line in summary[6:]] == ["outputs   ", "report    "]
     text = result.output
     assert "built-in" not in text and "MiB" not in text and "warning" not in text
     saved = json.loads((out / "demo" / "demo_summary.json").read_text())

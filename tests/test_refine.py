@@ -191,6 +191,16 @@ def test_refined_reader_moves_points_cameras_and_depth_consistently(short_scene,
     assert f"{accepted} loops accepted" in plot.caption and f"{len(loops) - accepted} rejected" in plot.caption
     labels = {line.get_label() for ax in plot.figure.axes for line in ax.get_lines()}
     assert "camera head" in labels and ("loop accepted" in labels or "loop rejected" in labels)
+    # The report's summary says what refine did: the loops counted as loops.parquet has them, the ATE before
+    # and after as metrics.json has them.
+    from ghost_pipe.report.html import _summary
+    run = load_run(run_dir)
+    outcome = dict(_summary(run))["refine"]
+    assert outcome.startswith(f"{len(loops)} loop candidates: {accepted} accepted"), outcome
+    if len(loops) > accepted:
+        assert f", {len(loops) - accepted} rejected (" in outcome
+    before, after = run.metrics["trajectory_before_refine"], run.metrics["trajectory"]
+    assert f"ATE {before['ate_rmse']:.4f} -> {after['ate_rmse']:.4f} m" in outcome
 
 
 def test_refine_with_the_model_runs_fresh_windows_and_records_its_verdicts(tmp_path):

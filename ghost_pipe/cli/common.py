@@ -291,6 +291,13 @@ def print_summary(run_dir, summaries: dict) -> None:
         parts.append(f"fused.ply {f['points']:,} points")
     if m.get("faces"):
         parts.append(f"mesh.ply {m['faces']:,} faces")
+    t, r = summaries.get("track") or {}, summaries.get("refine") or {}
+    if t.get("source"):
+        parts.append("cameras tracked" if t["source"] == "odometry" else "cameras from the camera head")
+    if r.get("skipped"):
+        parts.append(f"refine skipped ({r['skipped']})")
+    elif "loops_accepted" in r:
+        parts.append(f"refine {r['loops_accepted']} of {r['candidates']} loops accepted")
     if e.get("reconstruction"):
         parts.append("metrics.json acc {acc:.4f} comp {comp:.4f} nc {nc:.3f}".format(**e["reconstruction"]))
     elif e.get("depth"):

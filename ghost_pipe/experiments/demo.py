@@ -20,6 +20,7 @@ from ghost_pipe.io.toml_writer import dumps
 from ghost_pipe.jobs.model_settings import BUDGET_FRAMES_PER_LAYER, model_sections
 from ghost_pipe.jobs.queue import run_job
 from ghost_pipe.jobs.spec import apply_overrides, load_job
+from ghost_pipe.stages.camera_outcomes import refine_outcome, track_outcome
 
 DEMO_FRAMES = 240
 SCENE_SIZE = (378, 294)         # rendered frames: 3x the 126 x 98 model input, so decode only scales
@@ -194,23 +195,12 @@ def summary_lines(s: dict) -> list[str]:
         lines.append(f"KV cache  {s['policy']} at {s['budget']:,} tokens: peak {s['kv_bytes_peak'] / mib:.1f} MiB held; "
                      f"a full cache would hold {s['kv_bytes_full_cache'] / mib:.1f} MiB "
                      f"({s['kv_bytes_full_cache'] / max(s['kv_bytes_peak'], 1):.1f}x)")
-    track = s.get("track")
-    if track:
-        whose = "tracked from the model's depth" if track["source"] == "odometry" else "the camera head's"
-        ratio = track.get("head_residual_ratio")
-        why = (f"{track['requested']}: the camera head's residual {ratio:.2f}x the alignment's"
-               if track["requested"] == "auto" and ratio is not None else track["reason"])
-        line = f"cameras   {whose} ({why})"
-        if track.get("focal_px"):
-            line += f"; focal {track['focal_px']:.1f} px self-calibrated"
-            if track.get("true_focal_px"):
-                error = 100.0 * (track["focal_px"] / track["true_focal_px"] - 1.0)
-                line += f" (true {track['true_focal_px']:.1f} px: {error:+.1f} %)"
-        failed = track["failed_frames"]
-        line += (f"; {len(failed)} of {track['frames']} frames' edges fell back to the camera head "
-                 f"(frames {', '.join(map(str, failed[:8]))}{', ...' if len(failed) > 8 else ''})" if failed
-                 else f"; every one of {track['frames'] - 1} edges passed its checks")
-        lines.append(line)
+    cameras = track_outcome(s["run_dir"], (s.get("track") or {}).get("true_focal_px"))
+    if cameras:
+        lines.append(f"cameras   {cameras}")
+    refine = refine_outcome(s["run_dir"], s["metrics"])
+    if refine:
+        lines.append(f"refine    {refine}")
     rec = (s["metrics"] or {}).get("reconstruction")
     if rec:
         tag = ("  (the input's ground truth: a check of the stages after the model)" if oracle

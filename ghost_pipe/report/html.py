@@ -14,6 +14,8 @@ import numpy as np
 from ghost_pipe.io.parquet_schemas import KNOWN_INTRINSICS_META
 from ghost_pipe.model.builtin import describe_weights
 from ghost_pipe.report.data import RunData
+from ghost_pipe.report.tracking import true_focal
+from ghost_pipe.stages.camera_outcomes import refine_outcome, track_outcome
 from ghost_pipe.stages.metrics.catalog import describe as describe_metric
 
 CSS = """
@@ -109,6 +111,13 @@ def _summary(run: RunData) -> list[tuple[str, Any]]:
         ]
     if s.get("model_fps"):
         rows.append((f"{'oracle' if run.oracle else 'model'} frames/s (last session)", s["model_fps"]))
+    # What track and refine made of the cameras (the same sentences as the run's and the demo's summary).
+    cameras = track_outcome(run.run_dir, true_focal(run))
+    if cameras:
+        rows.append(("cameras", cameras))
+    refine = refine_outcome(run.run_dir, run.metrics)
+    if refine:
+        rows.append(("refine", refine))
     if run.state.get("state"):
         rows.append(("job state", run.state["state"]))
     return rows

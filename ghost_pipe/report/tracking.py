@@ -30,7 +30,7 @@ def track_summary(run: RunData) -> dict:
     return json.loads(path.read_text())
 
 
-def _true_focal(run: RunData) -> float | None:
+def true_focal(run: RunData) -> float | None:
     """The input's own focal at the source resolution where it says (a synthetic scene's scene.json)."""
     source = Path(run.frames_meta.get("source_path", ""))
     for folder in (source, source.parent):
@@ -58,7 +58,7 @@ def calibration(run: RunData) -> Plot:
     model = camera.get("model_median_focal_px")
     if model:
         ax.axvline(model, color="tab:red", ls=":", lw=1.2, label=f"camera head (median) {model:.1f} px")
-    truth = _true_focal(run)
+    truth = true_focal(run)
     if truth:
         ax.axvline(truth, color="k", ls="--", lw=1, label=f"true {truth:.1f} px")
     ax.set_xlabel("focal length (source pixels)")
