@@ -12,7 +12,8 @@ from PIL import Image
 
 from ghost_pipe.datasets.synthetic import write_scene
 from ghost_pipe.stages.context import StageContext, StageError
-from ghost_pipe.stages.decode import DecodeParams, run_decode
+from ghost_pipe.stages.decode import run_decode
+from ghost_pipe.stages.inputs import DecodeParams
 from ghost_pipe.stages.source_frames import write_source_frames
 from tests.pipeline_support import cli, oracle_run
 

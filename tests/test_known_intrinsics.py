@@ -16,7 +16,8 @@ import pytest
 from ghost_pipe.datasets.calibration import CalibrationError, KnownIntrinsics, from_values, read_intrinsics_file
 from ghost_pipe.datasets.synthetic import write_scene
 from ghost_pipe.stages.context import StageContext
-from ghost_pipe.stages.decode import DecodeParams, run_decode
+from ghost_pipe.stages.decode import run_decode
+from ghost_pipe.stages.inputs import DecodeParams
 
 from tests.pipeline_support import cli, job_dict, write_job
 
@@ -192,7 +193,7 @@ def test_the_known_camera_on_the_model_grid_is_the_evaluators_gt_transform(tmp_p
     camera given, none recorded; a camera's warnings are said."""
     from ghost_pipe.datasets.crop_resize import crop_resize_frame
     from ghost_pipe.io.parquet_schemas import KNOWN_INTRINSICS_META, read_metadata
-    from ghost_pipe.stages.decode import model_size, open_source
+    from ghost_pipe.stages.inputs import model_size, open_source
     from ghost_pipe.stages.evaluate import gt_at_model_resolution
     from ghost_pipe.stages.intrinsics import known_model_intrinsics
     write_scene(tmp_path / "scene", 1, seed=5, width=200, height=150)

@@ -171,3 +171,16 @@ def test_the_circle_check_sees_a_circle_through_a_function(tmp_path):
     assert graph["ghost_pipe.jobs.sub"] == {"ghost_pipe.jobs.base": 1}  # `from jobs import base`: the module
     assert graph["ghost_pipe.jobs.leaf"] == {"ghost_pipe.jobs.base": 1}  # `from jobs.base import make`: a name
     assert circles(graph) == [["ghost_pipe.jobs.base", "ghost_pipe.jobs.sub"]]
+
+
+def test_no_stage_module_imports_another_stage_module():
+    """A stage (stages/<stage>.py of the registry, and export) reads what earlier stages wrote through the
+    readers beside them (stream_outputs, refine_outputs, inputs, decoded_frames, ...), never by importing
+    another stage's module: adding or changing a stage touches its module and its record, nothing in the
+    others."""
+    from ghost_pipe.stages.registry import STAGE_NAMES
+    stage_modules = {f"ghost_pipe.stages.{name}" for name in (*STAGE_NAMES, "export")}
+    graph = import_graph()
+    assert stage_modules <= set(graph), sorted(stage_modules - set(graph))
+    crossing = {module: sorted(set(graph[module]) & stage_modules) for module in sorted(stage_modules)}
+    assert not {m: others for m, others in crossing.items() if others}, crossing

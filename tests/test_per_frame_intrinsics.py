@@ -15,7 +15,8 @@ import pytest
 from ghost_pipe.datasets.calibration import CalibrationError, PerFrameIntrinsics, read_intrinsics_file
 from ghost_pipe.datasets.synthetic import write_scene
 from ghost_pipe.stages.context import StageContext, StageError
-from ghost_pipe.stages.decode import DecodeParams, run_decode
+from ghost_pipe.stages.decode import run_decode
+from ghost_pipe.stages.inputs import DecodeParams
 
 from tests.pipeline_support import cli, job_dict, write_job
 

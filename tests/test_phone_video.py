@@ -17,7 +17,7 @@ import pytest
 from ghost_pipe.datasets.frame import DatasetError
 from ghost_pipe.datasets.sampling import nearest_to_grid
 from ghost_pipe.datasets.video import VideoFile
-from ghost_pipe.stages.decode import DecodeParams, select_indices
+from ghost_pipe.stages.inputs import DecodeParams, select_indices
 
 from pipeline_support import BUILDING, cli
 

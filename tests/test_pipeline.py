@@ -169,7 +169,8 @@ def test_metrics_json(run):
 
 def test_video_input_with_stride_and_timestamps(scene, tmp_path):
     from ghost_pipe.stages.context import StageContext
-    from ghost_pipe.stages.decode import DecodeParams, run_decode
+    from ghost_pipe.stages.decode import run_decode
+    from ghost_pipe.stages.inputs import DecodeParams
     summary = run_decode(StageContext(tmp_path), scene.video, "auto", DecodeParams(width=126, stride=3, start=1))
     table = pq.read_table(tmp_path / "frames/frames.parquet")
     assert summary["kind"] == "video"

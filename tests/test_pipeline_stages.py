@@ -10,7 +10,7 @@ import numpy as np
 import pytest
 
 from ghost_pipe.stages.context import StageContext, StageError
-from ghost_pipe.stages.decode import DecodeParams, select_indices
+from ghost_pipe.stages.inputs import DecodeParams, select_indices
 from ghost_pipe.stages.fuse import FuseParams, VoxelAccumulator, run_fuse, voxel_keys
 from ghost_pipe.stages.mesh import MeshParams, canonical_mesh, integrate_tsdf, run_mesh
 

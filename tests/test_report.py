@@ -201,7 +201,7 @@ def test_page_content_follows_the_run(ghost_run, plain_run):
 def test_retention_record_and_signals_equal_a_direct_run(ghost_run):
     """Stream the same frames with the same model and policy outside the pipeline; at every chunk end the
     recorded shares are the layers' frame_index counts, and every frame's stored signals are the state's."""
-    from ghost_pipe.stages.decode import load_frame
+    from ghost_pipe.stages.decoded_frames import load_frame
     from ghost_pipe.stages.predictor import ModelParams, load_model
     from ghost_pipe.stages.stream import StreamParams, stream_state
     from ghost_pipe.stages.stream_outputs import read_stream_table

@@ -12,7 +12,7 @@ import pytest
 
 from ghost_pipe.datasets.crop_resize import crop_resize_frame
 from ghost_pipe.datasets.synthetic import write_scene
-from ghost_pipe.stages.decode import DecodeParams, model_size, open_source, source_to_model
+from ghost_pipe.stages.inputs import DecodeParams, model_size, open_source, source_to_model
 from ghost_pipe.stages.evaluate import gt_at_model_resolution
 from tests.pipeline_support import oracle_run
 

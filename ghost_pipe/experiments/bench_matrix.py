@@ -363,7 +363,7 @@ def validate_cells(matrix: Matrix, out: Path) -> None:
     frame size (B_l >= 2P), the checkpoint exists, and no cell's folder belongs to another job."""
     from ghost_pipe.datasets.frame import DatasetError
     from ghost_pipe.jobs.queue import check_run_dir
-    from ghost_pipe.stages.decode import probe
+    from ghost_pipe.stages.inputs import probe
     origin = str(matrix.path)
     from ghost_pipe.io.hub import HubError, resolve_checkpoint
     checkpoint = matrix.cells[0].spec.data["model"]["checkpoint"] if matrix.cells else ""

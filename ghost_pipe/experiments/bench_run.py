@@ -11,7 +11,7 @@ from pathlib import Path
 from typing import Any
 
 from ghost_pipe.experiments.bench_matrix import Matrix, default_out, validate_cells, value_tag
-from ghost_pipe.experiments.bench_results import collect_results, markdown, write_results
+from ghost_pipe.experiments.bench_results import collect_results, write_results
 
 
 BENCH_JSON = "bench.json"

@@ -48,7 +48,7 @@ def resolve_gt(run_dir: Path, spec: JobSpec, dataset: str | None, root: str | Pa
     """(GT input path, its dataset kind): the named sequence, else the run's own input."""
     from ghost_pipe.datasets.frame import DatasetError
     from ghost_pipe.datasets.registry import list_sequences
-    from ghost_pipe.stages.decode import GT_KINDS, detect_kind
+    from ghost_pipe.stages.inputs import GT_KINDS, detect_kind
     if (root is None) != (sequence is None):
         raise EvalInputError("give --root and --sequence together (the sequence is a folder under the root)")
     recorded = _frames_meta(run_dir).get("source_kind") or spec.input_kind
@@ -86,7 +86,8 @@ def check_same_frames(run_dir: Path, spec: JobSpec, source, gt_path: Path) -> No
     middle and last decoded frames against the sequence's frames under the run's preprocessing."""
     import pyarrow.parquet as pq
 
-    from ghost_pipe.stages.decode import load_frame, preprocess
+    from ghost_pipe.stages.inputs import preprocess
+    from ghost_pipe.stages.decoded_frames import load_frame
     rows = pq.read_table(run_dir / FRAMES_TABLE, columns=["source_frame_index", "image_path"]).to_pylist()
     if not rows:
         raise EvalInputError(f"{run_dir}: the run has no decoded frames")
@@ -119,7 +120,7 @@ def evaluate_run(run_dir: str | Path, dataset: str | None = None, root: str | Pa
     from ghost_pipe.io.events import EventLog
     from ghost_pipe.jobs.lock import JobLock
     from ghost_pipe.stages.context import StageContext
-    from ghost_pipe.stages.decode import open_source
+    from ghost_pipe.stages.inputs import open_source
     from ghost_pipe.stages.evaluate import run_evaluate
 
     run_dir = Path(run_dir)

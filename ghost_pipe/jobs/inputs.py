@@ -21,7 +21,7 @@ from ghost_pipe.io.run_folder import JOB_FILE, NAME_PATTERN, NAME_RULE
 from ghost_pipe.jobs.model_settings import model_sections
 from ghost_pipe.jobs.spec import (JobSpec, JobSpecError, apply_overrides, load_job, merge_tables, parse,
                                   parse_override, read_toml_with_includes)
-from ghost_pipe.stages.decode import VIDEO_SUFFIXES, detect_kind
+from ghost_pipe.stages.inputs import VIDEO_SUFFIXES, detect_kind
 
 JOB_FILE_SUFFIX = ".toml"
 BUILTIN_NOTE = ("no checkpoint given: the built-in demo model (5.7 M parameters, trained on synthetic rooms) at "

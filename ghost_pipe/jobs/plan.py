@@ -57,7 +57,7 @@ def calibrate(spec: JobSpec, steps: int) -> dict[str, Any] | None:
     (the first step, with its one-off costs, not counted)."""
     if steps < 2 or spec.data["model"]["predictor"] == "oracle":
         return None
-    from ghost_pipe.stages.decode import iter_selected, open_source, preprocess
+    from ghost_pipe.stages.inputs import iter_selected, open_source, preprocess
     from ghost_pipe.stages.predictor import load_model
     from ghost_pipe.stages.stream import stream_state
     model = load_model(spec.params("model"))

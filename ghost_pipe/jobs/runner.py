@@ -190,7 +190,7 @@ class Runner:
         budget fits the frame size, the checkpoint exists. JobSpecError otherwise."""
         if self._probe is not None:
             return self._probe
-        from ghost_pipe.stages.decode import probe
+        from ghost_pipe.stages.inputs import probe
         from ghost_pipe.stages.evaluate import GT_KINDS
         try:
             info = probe(self.spec.input_path, self.spec.input_kind, self.spec.params("decode"))

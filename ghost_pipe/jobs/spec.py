@@ -30,7 +30,7 @@ from ghost_pipe.datasets.calibration import (CalibrationError, KnownIntrinsics, 
                                               from_values, read_intrinsics_file)
 from ghost_pipe.io.run_folder import NAME_PATTERN, NAME_RULE
 from ghost_pipe.io.toml_writer import dumps
-from ghost_pipe.stages.decode import INPUT_KINDS
+from ghost_pipe.stages.inputs import INPUT_KINDS
 from ghost_pipe.jobs.limits import LimitsParams
 from ghost_pipe.jobs.slurm_params import SlurmParams
 from ghost_pipe.stages.params import check_section, param

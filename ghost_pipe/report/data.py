@@ -140,7 +140,7 @@ def gt_camera_centres(run: RunData) -> tuple[np.ndarray, np.ndarray] | str:
     """(processed frame indices, GT camera centres [n, 3] in the dataset's world) for up to MAX_GT_FRAMES frames
     spread over the run, or the reason there are none."""
     from ghost_pipe.datasets.frame import DatasetError, IndexedFrameSource
-    from ghost_pipe.stages.decode import open_source
+    from ghost_pipe.stages.inputs import open_source
 
     kind = run.frames_meta.get("source_kind", "")
     if kind not in GT_POSE_KINDS:

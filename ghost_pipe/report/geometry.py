@@ -11,7 +11,7 @@ from matplotlib.colors import Normalize
 
 from ghost_pipe.report.data import RunData, gt_camera_centres
 from ghost_pipe.report.plotting import Plot, new_figure, pick_frames, styled
-from ghost_pipe.stages.decode import load_rgb
+from ghost_pipe.stages.decoded_frames import load_rgb
 from ghost_pipe.stages import refine_outputs
 from ghost_pipe.stages.stream_outputs import iter_frames
 

@@ -19,7 +19,7 @@ from ghost_pipe.eviction.ghost import GhostWeights, ghost_scores
 from ghost_pipe.eviction.signals import SignalTable
 from ghost_pipe.report.data import RunData
 from ghost_pipe.report.plotting import Plot, Skipped, frame_axis, new_figure, pick_frames, styled
-from ghost_pipe.stages.decode import load_rgb
+from ghost_pipe.stages.decoded_frames import load_rgb
 
 FRAMES_SHOWN = 4
 PATCH_START = 5   # token 0 camera, 1..4 registers, patches from 5 (the model's patch_start_idx)

@@ -35,7 +35,7 @@ from ghost_pipe.io.run_folder import FUSED_PLY, MESH_PLY
 from ghost_pipe.report.data import ReportError, load_run
 from ghost_pipe.report.retention import share_matrix
 from ghost_pipe.stages.context import StageError
-from ghost_pipe.stages.decode import load_rgb
+from ghost_pipe.stages.decoded_frames import load_rgb
 from ghost_pipe.stages.export import describe_frames, unusable_frames
 from ghost_pipe.stages.refine_outputs import iter_frames
 from ghost_pipe.stages.stream_outputs import open_chunk

@@ -42,7 +42,7 @@ from ghost_pipe.io.scratch import ScratchRows
 from ghost_pipe.model.preprocess import target_size
 from ghost_pipe.stages.context import StageContext, StageError, throughput
 from ghost_pipe.io.run_folder import FRAMES_TABLE, METRICS_JSON
-from ghost_pipe.stages.decode import GT_KINDS, DecodeParams, open_source
+from ghost_pipe.stages.inputs import GT_KINDS, DecodeParams, open_source
 from ghost_pipe.stages.intrinsics import known_camera
 from ghost_pipe.stages.params import check_choices, param
 from ghost_pipe.stages import refine_outputs

@@ -21,7 +21,8 @@ from ghost_pipe.stages.context import StageContext, StageError, throughput
 from ghost_pipe.stages.params import check_choices, param
 from ghost_pipe.stages.substitution import Substitution, substitute
 from ghost_pipe.io.run_folder import FUSED_PLY
-from ghost_pipe.stages.decode import load_rgb
+from ghost_pipe.stages.confidence import confidence_mask
+from ghost_pipe.stages.decoded_frames import load_rgb
 from ghost_pipe.stages.intrinsics import known_camera
 from ghost_pipe.stages.refine_outputs import iter_frames, points_source
 from ghost_pipe.stages.stream_outputs import arrays_for, read_stream_table, scale_units, scene_scale
@@ -68,12 +69,8 @@ class FuseParams:
 
 
 def frame_mask(conf: np.ndarray, p: FuseParams) -> tuple[np.ndarray, float]:
-    """Pixels kept by the confidence filter, and the threshold used."""
-    if p.conf_filter == "percentile":
-        threshold = float(np.percentile(conf, p.conf_percentile)) if p.conf_percentile > 0 else -np.inf
-    else:
-        threshold = p.conf_threshold
-    return conf >= threshold, threshold
+    """Pixels kept by the job's confidence filter, and the threshold used."""
+    return confidence_mask(conf, p.conf_filter, p.conf_percentile, p.conf_threshold)
 
 
 def voxel_keys(points: np.ndarray, voxel: float) -> tuple[np.ndarray, np.ndarray]:

@@ -21,9 +21,9 @@ import numpy as np
 
 from ghost_pipe.io.ply import write_mesh
 from ghost_pipe.stages.context import StageContext, StageError, throughput
-from ghost_pipe.stages.decode import load_rgb
+from ghost_pipe.stages.confidence import confidence_mask
+from ghost_pipe.stages.decoded_frames import load_rgb
 from ghost_pipe.io.run_folder import FUSED_PLY, MESH_PLY
-from ghost_pipe.stages.fuse import FuseParams, frame_mask
 from ghost_pipe.stages.intrinsics import known_camera
 from ghost_pipe.stages.params import check_choices, param
 from ghost_pipe.stages.refine_outputs import cameras, iter_frames
@@ -180,7 +180,6 @@ def _tsdf(ctx: StageContext, p: MeshParams, scale: float) -> tuple[np.ndarray, n
     depth_max = p.depth_max or p.depth_max_factor * scale
     table = read_stream_table(ctx.run_dir)
     n = len(table)
-    conf_filter = FuseParams(conf_filter="percentile", conf_percentile=p.conf_percentile)
     bar = ctx.progress(total=n, desc="mesh")
 
     def depths():
@@ -189,7 +188,8 @@ def _tsdf(ctx: StageContext, p: MeshParams, scale: float) -> tuple[np.ndarray, n
             ctx.check_stop()
             a = frame.arrays
             depth = np.array(a["depth"], dtype=np.float32)
-            mask, _ = frame_mask(np.asarray(a["depth_conf"], dtype=np.float64), conf_filter)
+            mask, _ = confidence_mask(np.asarray(a["depth_conf"], dtype=np.float64), "percentile",
+                                      p.conf_percentile, 0.0)
             depth[~mask | ~np.isfinite(depth)] = 0.0
             yield frame.row, depth, a["intrinsic"], a["cam_from_world"]
 

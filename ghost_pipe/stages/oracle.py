@@ -44,7 +44,7 @@ from ghost_pipe.model.pose_encoding import rotation_to_quat
 from ghost_pipe.stages import sim3
 from ghost_pipe.stages.context import StageError
 from ghost_pipe.io.run_folder import FRAMES_TABLE
-from ghost_pipe.stages.decode import DecodeParams, open_source
+from ghost_pipe.stages.inputs import DecodeParams, open_source
 from ghost_pipe.stages.evaluate import gt_at_model_resolution
 from ghost_pipe.stages.params import param
 

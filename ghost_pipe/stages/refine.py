@@ -202,7 +202,7 @@ class _WindowRunner:
         if self.oracle is not None:
             return self.oracle.window_outputs(frames)
         import torch
-        from ghost_pipe.stages.decode import load_frame
+        from ghost_pipe.stages.decoded_frames import load_frame
         from ghost_pipe.eviction import policy_state
         state = policy_state(self.model)        # empty, the full cache, no eviction: a fresh run
         out = []

@@ -27,7 +27,7 @@ from ghost_pipe.datasets.calibration import KnownIntrinsics, PerFrameIntrinsics
 from ghost_pipe.io.run_folder import (FRAMES_DIR, FUSED_PLY, MESH_PLY, METRICS_JSON, REFINE_DIR, SNAPSHOT_DIR,
                                       STREAM_DIR, TRACK_DIR)
 from ghost_pipe.stages.context import StageContext
-from ghost_pipe.stages.decode import DecodeParams
+from ghost_pipe.stages.inputs import DecodeParams
 from ghost_pipe.stages.evaluate import EvaluateParams
 from ghost_pipe.stages.fuse import FuseParams
 from ghost_pipe.stages.mesh import MeshParams

@@ -3,7 +3,7 @@ export's default: the images a 3DGS trainer reads beside cameras at their resolu
 
 Decode records where each frame came from: frames.parquet's file metadata names the input (`source_path`,
 `source_kind`), each row the frame's position in it (`source_frame_index`) and its size (`orig_width_px`,
-`orig_height_px`). The input is opened again with the reader decode used (stages/decode.open_source), so a
+`orig_height_px`). The input is opened again with the reader decode used (stages/inputs.open_source), so a
 frame here holds the pixels decode preprocessed, before the crop and resize: 8-bit RGB, upright.
 
     write_source_frames(run_dir, frame_indices, dest)    the frames as files in `dest`; their names, in order
@@ -37,7 +37,8 @@ from ghost_pipe.datasets.frame import DatasetError, Frame, IndexedFrameSource
 from ghost_pipe.io.parquet_schemas import read_metadata
 from ghost_pipe.io.run_folder import FRAMES_TABLE
 from ghost_pipe.stages.context import StageError
-from ghost_pipe.stages.decode import DecodeParams, load_rgb, open_source, preprocess, quantise
+from ghost_pipe.stages.inputs import DecodeParams, open_source, preprocess, quantise
+from ghost_pipe.stages.decoded_frames import load_rgb
 
 VIDEO_FRAME_NAME = "frame_{:06d}.png"
 # The first frame, preprocessed again, against its decoded PNG: mean absolute difference in grey levels. The

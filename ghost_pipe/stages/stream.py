@@ -47,7 +47,6 @@ from ghost_pipe.eviction import policy_state
 from ghost_pipe.eviction.signals import SignalTable, compute_frame_signals
 from ghost_pipe.io.atomic import commit_dir
 from ghost_pipe.io.background_writer import new_writer
-from ghost_pipe.model.device import resolve_device
 from ghost_pipe.io import step_times
 from ghost_pipe.io.npy_rows import NpyRowWriter
 from ghost_pipe.io.resident_memory import resident_bytes
@@ -58,7 +57,7 @@ from ghost_pipe.model.pose_encoding import rotation_to_quat
 from ghost_pipe.stages.context import CheckpointStop, StageContext, StageError
 from ghost_pipe.io.run_folder import (FRAMES_TABLE, PART_DIRS, PARTS_DIR, RETENTION_DIR, SIGNALS_DIR, SNAPSHOT_DIR,
                                       STREAM_DIR, chunk_dir, chunk_name, is_temporary, part_name)
-from ghost_pipe.stages.decode import load_frame
+from ghost_pipe.stages.decoded_frames import load_frame
 from ghost_pipe.stages.host_frames import HostFrame, HostFrames, StepTimer
 from ghost_pipe.stages.intrinsics import known_camera
 from ghost_pipe.stages.params import check_choices, param

@@ -55,7 +55,7 @@ from ghost_pipe.io.parquet_schemas import TRACK_FRAMES_SCHEMA, make_table
 from ghost_pipe.io.run_folder import FRAMES_TABLE, TRACK_DIR
 from ghost_pipe.stages import intrinsics, odometry, self_calibration, sim3
 from ghost_pipe.stages.context import StageContext, StageError, throughput
-from ghost_pipe.stages.decode import load_rgb
+from ghost_pipe.stages.decoded_frames import load_rgb
 from ghost_pipe.stages.odometry import AlignFrame
 from ghost_pipe.stages.params import check_choices, param
 from ghost_pipe.stages.stream_outputs import ROW_COLUMNS, iter_frames, read_stream_table, scale_units

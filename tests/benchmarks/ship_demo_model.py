@@ -106,7 +106,7 @@ def demo_baselines(out: Path, card: dict) -> dict:
     source = ClipSource(cfg, Path(card["training_data"]["pool_dir"]), torch.device("cpu"), progress=False)
     mean_depth = source.mean_depth(0)[0].numpy()
     frames = pq.read_table(run / "stream" / "parts").sort_by("frame_index").column("source_frame_index").to_pylist()
-    from ghost_pipe.stages.decode import open_source
+    from ghost_pipe.stages.inputs import open_source
     scene, _ = open_source(out / "scene" / "seq-01", "7scenes")
     # The frames the depth metric used (evaluate max_frames, spread evenly) and those the rotation error used.
     n_depth = metrics["frames_evaluated"]
