@@ -588,8 +588,11 @@ class _StreamRun:
             cause = ("the built-in demo model's field of view collapses on some frames"
                      if builtin_weights_run(m.preset, m.checkpoint) is not None
                      else "wrong checkpoint, or untrained weights?")
-            ctx.warn(f"{len(bad)} of {n} frames have a non-finite predicted camera (first: frame {bad[0]}); "
-                     f"exports with cameras refuse them unless --skip-bad-frames ({cause})")
+            # The track stage next puts its own cameras and intrinsics in their place when it tracks (the
+            # default); only a run that keeps the camera head's carries them into the exports.
+            ctx.warn(f"{len(bad)} of {n} frames have a non-finite camera-head camera (first: frame {bad[0]}; "
+                     f"{cause}): the track stage's cameras replace them; where it keeps the head's, exports with "
+                     "cameras refuse them unless --skip-bad-frames")
             ctx.emit("nonfinite_cameras", frames=len(bad), first_frames=bad[:10], cause=cause)
         return {"frames": n, "chunks": self.n_chunks, "resumed_from_chunk": start_chunk if start_chunk else None,
                 "nonfinite_camera_frames": len(bad),

@@ -58,7 +58,8 @@ from ghost_pipe.stages.context import StageContext, StageError, throughput
 from ghost_pipe.stages.decoded_frames import load_rgb
 from ghost_pipe.stages.odometry import AlignFrame
 from ghost_pipe.stages.params import check_choices, param
-from ghost_pipe.stages.stream_outputs import ROW_COLUMNS, iter_frames, read_stream_table, scale_units
+from ghost_pipe.stages.stream_outputs import (ROW_COLUMNS, iter_frames, nonfinite_camera_frames, read_stream_table,
+                                             scale_units)
 
 SOURCES = ("auto", "odometry", "head")
 
@@ -355,6 +356,11 @@ def run_track(ctx: StageContext, p: TrackParams) -> dict:
                "depth_scale_range": [float(sigmas.min()), float(sigmas.max())]}
     _write(ctx, edges, poses, sigmas, corrections, summary)
     ctx.emit("track_done", source=source, edges_failed=len(failed), focal_px=camera.get("focal_px"))
+    if source == "head":
+        bad = nonfinite_camera_frames(ctx.run_dir, intrinsics=intrinsics.known_camera(ctx.run_dir) is None)
+        if bad:
+            ctx.warn(f"track: the camera head's cameras are kept ({why}), {len(bad)} of them non-finite (first: "
+                     f"frame {bad[0]}): exports with cameras refuse those frames unless --skip-bad-frames")
     if failed:
         ctx.warn(f"track: {len(failed)} of {run.n} frames' edges failed their checks and took "
                  f"{'the camera head' if source == 'odometry' else 'no tracked'} pose (first: frame {failed[0]}; "
