@@ -201,6 +201,21 @@ def test_refined_reader_moves_points_cameras_and_depth_consistently(short_scene,
         assert f", {len(loops) - accepted} rejected (" in outcome
     before, after = run.metrics["trajectory_before_refine"], run.metrics["trajectory"]
     assert f"ATE {before['ate_rmse']:.4f} -> {after['ate_rmse']:.4f} m" in outcome
+    # The graph it optimised is on disk: its keyframes those of refine/frames.parquet, one odometry edge between
+    # consecutive ones and one loop edge per accepted loop; optimised again from the file alone (no window
+    # runs), it gives the nodes the stage wrote.
+    import pyarrow.parquet as pq
+    from ghost_pipe.stages.pose_graph import optimise, read_graph
+    data = json.loads((run_dir / "refine" / "pose_graph.json").read_text())
+    keyframes, initial, edges, iterations = read_graph(data)
+    frames = pq.read_table(run_dir / "refine" / "frames.parquet").to_pydict()
+    assert keyframes == [f for f, k in zip(frames["frame_index"], frames["keyframe"]) if k]
+    kinds = [e["kind"] for e in data["edges"]]
+    assert kinds == ["odometry"] * (len(keyframes) - 1) + ["loop"] * accepted
+    assert all(e["kernel"] == {"name": "huber", "k": 1.345} for e in data["edges"] if e["kind"] == "loop")
+    again, record = optimise(initial, edges, iterations)
+    np.testing.assert_allclose(again, np.array([n["optimised"] for n in data["nodes"]]), atol=1e-9)
+    assert record["error_final"] == pytest.approx(data["optimiser"]["error_final"], rel=1e-9, abs=1e-12)
 
 
 def test_refine_with_the_model_runs_fresh_windows_and_records_its_verdicts(tmp_path):

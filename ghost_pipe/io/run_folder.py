@@ -57,6 +57,7 @@ REFINE_CAMERAS = "refine/cam_from_world.npy"      # [n, 4, 4] float64 refined ca
 REFINE_FRAMES = "refine/frames.parquet"           # one row per frame: its correction and refined camera
 REFINE_LOOPS = "refine/loops.parquet"             # every loop candidate tried: accepted or why not
 REFINE_SUMMARY = "refine/refine.json"
+REFINE_POSE_GRAPH = "refine/pose_graph.json"        # the graph optimised: nodes, edges, sigmas, kernel (pose_graph.py)
 FUSED_PLY = "fused.ply"
 MESH_PLY = "mesh.ply"
 METRICS_JSON = "metrics.json"

@@ -13,6 +13,11 @@ is then C_k = Q_k P_k^-1.
 
 gtsam's Similarity3(R, t, s) maps p -> s (R p + t); `to_gtsam`/`from_gtsam` convert from the project's
 [[s R, t], [0, 1]] (stages/sim3.py). Its tangent order is rotation (3), translation (3), log-scale (1).
+
+The refine stage writes the graph it optimised to refine/pose_graph.json (`graph_record`): nodes (keyframe,
+initial and optimised pose), edges (kind, measurement, sigmas, kernel), the gauge and the optimiser's record,
+so that it can be inspected, and re-optimised without the window runs (`read_graph` + `optimise`), as
+Open3D's reconstruction system keeps its pose graphs.
 """
 
 from __future__ import annotations
@@ -84,3 +89,32 @@ def optimise(initial_nodes: np.ndarray, edges: list[Edge], max_iterations: int =
     nodes = np.stack([from_gtsam(result.atSimilarity3(k)) for k in range(num_nodes)])
     return nodes, {"error_initial": float(graph.error(initial)), "error_final": float(graph.error(result)),
                    "iterations": int(optimizer.iterations())}
+
+
+GRAPH_FORMAT = "ghost-pipe-pose-graph/1"
+
+
+def graph_record(keyframes: list[int], initial_nodes: np.ndarray, edges: list[Edge], nodes: np.ndarray,
+                 record: dict, max_iterations: int) -> dict:
+    """The optimised graph as JSON-ready data (4 x 4 matrices as nested lists, row-major)."""
+    def mat(m: np.ndarray) -> list[list[float]]:
+        return np.asarray(m, dtype=np.float64).tolist()
+    return {"format": GRAPH_FORMAT, "tangent_order": ["rx", "ry", "rz", "tx", "ty", "tz", "log_s"],
+            "gauge": {"node": 0, "sigma": GAUGE_SIGMA}, "max_iterations": max_iterations,
+            "optimiser": {"method": "gtsam Levenberg-Marquardt", **record},
+            "nodes": [{"node": k, "frame": int(f), "initial": mat(initial_nodes[k]), "optimised": mat(nodes[k])}
+                      for k, f in enumerate(keyframes)],
+            "edges": [{"a": e.a, "b": e.b, "kind": "loop" if e.robust else "odometry",
+                       "measurement": mat(e.measurement), "sigmas": [float(x) for x in e.sigmas],
+                       "kernel": {"name": "huber", "k": HUBER_K} if e.robust else None} for e in edges]}
+
+
+def read_graph(data: dict) -> tuple[list[int], np.ndarray, list[Edge], int]:
+    """A `graph_record` back as (keyframes, initial nodes, edges, max_iterations), ready for `optimise`."""
+    if data.get("format") != GRAPH_FORMAT:
+        raise ValueError(f"not a {GRAPH_FORMAT} record (format {data.get('format')!r})")
+    keyframes = [int(n["frame"]) for n in data["nodes"]]
+    initial = np.array([n["initial"] for n in data["nodes"]], dtype=np.float64)
+    edges = [Edge(int(e["a"]), int(e["b"]), np.array(e["measurement"], dtype=np.float64),
+                  np.array(e["sigmas"], dtype=np.float64), e["kernel"] is not None) for e in data["edges"]]
+    return keyframes, initial, edges, int(data["max_iterations"])

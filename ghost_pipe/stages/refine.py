@@ -60,7 +60,7 @@ from ghost_pipe.io.run_folder import FRAMES_TABLE, REFINE_DIR, TRACK_FRAMES
 from ghost_pipe.stages import sim3
 from ghost_pipe.stages.context import StageContext, StageError, throughput
 from ghost_pipe.stages.params import param
-from ghost_pipe.stages.pose_graph import Edge, Sigmas, optimise
+from ghost_pipe.stages.pose_graph import Edge, Sigmas, graph_record, optimise
 from ghost_pipe.stages.refine_outputs import iter_frames, load, points_source, tracked
 from ghost_pipe.stages.stream_outputs import arrays_for, read_descriptors, read_stream_table, scene_scale
 
@@ -464,7 +464,9 @@ def _refine(ctx: StageContext, p: RefineParams, model_params, oracle_input, tabl
     poses = np.stack([sim3.inverse(sim3.matrix(1.0, sim3.orthonormalize(c[:3, :3]), c[:3, 3]))
                       for c in base_cams[keyframes]])
     fallback = _fallback_frames(ctx.run_dir)
-    refined, record = optimise(poses, _edges(keyframes, poses, loops, p, scale, fallback), p.max_iterations)
+    edges = _edges(keyframes, poses, loops, p, scale, fallback)
+    refined, record = optimise(poses, edges, p.max_iterations)
+    graph = graph_record(keyframes, poses, edges, refined, record, p.max_iterations)
     nodes = np.stack([q @ sim3.inverse(pose) for q, pose in zip(refined, poses)])
     corrections = frame_corrections(keyframes, nodes, n)
     cameras = np.stack([sim3.correct_camera(cam, c) for cam, c in zip(base_cams, corrections)])
@@ -480,7 +482,7 @@ def _refine(ctx: StageContext, p: RefineParams, model_params, oracle_input, tabl
                "max_correction_rotation_deg": max(math.degrees(float(np.linalg.norm(sim3.so3_log(sim3.parts(c)[1]))))
                                                   for c in corrections),
                "max_correction_log_scale": max(abs(math.log(sim3.parts(c)[0])) for c in corrections)}
-    _write(ctx, corrections, cameras, keyframes, loops, scale, summary)
+    _write(ctx, corrections, cameras, keyframes, loops, scale, summary, graph)
     return {**summary, "window_steps": window_steps, "throughput": throughput(started, frames=n)}
 
 
@@ -491,7 +493,7 @@ def _camera_files(run_dir: Path) -> list[Path]:
 
 
 def _write(ctx: StageContext, corrections: np.ndarray, cameras: np.ndarray, keyframes: list[int],
-           loops: list[Loop], scale: float, summary: dict) -> None:
+           loops: list[Loop], scale: float, summary: dict, graph: dict) -> None:
     final = ctx.path(REFINE_DIR)
     tmp = final.with_name(f".{final.name}.tmp-{os.getpid()}")
     shutil.rmtree(tmp, ignore_errors=True)
@@ -505,6 +507,7 @@ def _write(ctx: StageContext, corrections: np.ndarray, cameras: np.ndarray, keyf
         pq.write_table(make_table(_loop_columns(loops, scale), REFINE_LOOPS_SCHEMA, meta),
                        tmp / "loops.parquet", compression="zstd")
         (tmp / "refine.json").write_text(json.dumps(summary, indent=2, sort_keys=True) + "\n")
+        (tmp / "pose_graph.json").write_text(json.dumps(graph, indent=1, allow_nan=False) + "\n")
         commit_dir(tmp, final)
     except BaseException:
         # A full disk or an interrupt: no half-written folder left beside the run (the runner reports it).
