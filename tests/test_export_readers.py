@@ -164,6 +164,21 @@ def test_glb_is_a_binary_gltf_in_y_up_axes_that_open3d_and_trimesh_open(run):
     want = triangle_soup(expected, np.asarray(source.triangles))
     np.testing.assert_allclose(triangle_soup(np.asarray(read.vertices), np.asarray(read.triangles)), want, atol=1e-5)
     np.testing.assert_allclose(triangle_soup(np.asarray(tri.vertices), np.asarray(tri.faces)), want, atol=1e-5)
+    # The colours: trimesh keeps a material's mesh as TextureVisuals, so they are read as docs/outputs.md says:
+    # `skip_materials=True` gives visual.vertex_colors (uint8 of the linear values glTF stores); Open3D's reader
+    # gives the same linear values as floats. Both against the source mesh's sRGB colours, linearised here.
+    plain = trimesh.load(str(out / "mesh.glb"), force="mesh", skip_materials=True)
+    assert plain.visual.kind == "vertex"
+    linear = np.asarray(source.vertex_colors)
+    linear = np.where(linear <= 0.04045, linear / 12.92, ((linear + 0.055) / 1.055) ** 2.4)
+
+    def colour_of(vertices: np.ndarray) -> np.ndarray:      # each read vertex's source colour, by position
+        nearest = np.argmin(((vertices[:, None, :] - expected[None, :, :]) ** 2).sum(-1), axis=1)
+        assert np.abs(expected[nearest] - vertices).max() < 1e-5
+        return linear[nearest]
+    from_trimesh = colour_of(np.asarray(plain.vertices))
+    assert np.abs(plain.visual.vertex_colors[:, :3] / 255.0 - from_trimesh).max() <= 1.0 / 255 + 1e-6
+    np.testing.assert_allclose(np.asarray(read.vertex_colors), colour_of(np.asarray(read.vertices)), atol=1e-6)
     got = np.asarray(read.vertices)
     # The soups are compared with each triangle's corners in cyclic order: half a turn about x kept the winding.
     # The ground (the scene's lowest surface in OpenCV's y-down axes: the largest y) is now the lowest y.
