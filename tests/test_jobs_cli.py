@@ -149,7 +149,7 @@ def test_worker_runs_the_queue_and_survives_a_failing_job(tmp_path):
         image.unlink()
     assert "cancelled" in cli("cancel", "dropped", "--root", str(root)).output
     result = cli("worker", "--root", str(root))
-    assert result.exit_code == 0, result.output
+    assert result.exit_code == 1, result.output          # it went on past the failed job, and says it failed
     assert "1 done, 1 failed, 0 cancelled" in result.output
     rows = {r["job"]: r for r in json.loads(cli("status", "--json", "--root", str(root)).output)}
     assert rows["good"]["state"] == "done" and rows["good"]["frames_done"] == 4

@@ -8,6 +8,7 @@ from pathlib import Path
 
 from ghost_pipe.io.events import read_events
 from ghost_pipe.model import get_config
+from ghost_pipe.stages.registry import STAGE_NAMES
 from tests.pipeline_support import BUILDING, cli, job_dict, write_job
 
 JOB = job_dict("plan", BUILDING, decode={"max_frames": 5})
@@ -22,7 +23,7 @@ def _stage_lines(output: str) -> dict[str, tuple[str, str]]:
     out = {}
     for line in output.splitlines():
         parts = line.split(None, 2)
-        if line.startswith("  ") and len(parts) == 3 and parts[0] in ("decode", "stream", "refine", "fuse", "mesh", "evaluate"):
+        if line.startswith("  ") and len(parts) == 3 and parts[0] in STAGE_NAMES:
             out[parts[0]] = (parts[1], parts[2])
     return out
 
@@ -73,6 +74,10 @@ def test_plan_of_a_new_eviction_run_budgets_memory_and_eta(tmp_path):
     assert f"{kv / 2**20:,.1f} MiB" in memory and f"{full / 2**20:,.1f} MiB after 5 frames" in memory
     assert "ETA: stream about" in result.output and "measured over 2 steps" in result.output
     assert "5 frames to decode at 126x98" in result.output
+    # The stages that will run and do nothing say so (an image folder: no ground truth; 5 frames: no refine).
+    assert stages["refine"][1].endswith("; it will do nothing: 5 frames, fewer than [refine] min_frames = 300")
+    assert stages["evaluate"][1].endswith("; it will do nothing: the input (images) has no ground truth")
+    assert "do nothing" not in stages["fuse"][1] + stages["track"][1]
 
 
 def test_set_is_typed_and_checked_before_any_work(tmp_path):
@@ -131,8 +136,13 @@ def test_forcing_a_stage_re_runs_the_stages_that_read_it(tmp_path):
     plan = _stage_lines(cli("plan", str(job), "--root", str(root), "--force", "refine", "--calibrate", "0",
                             "--no-spec").output)
     reads = ("run", "the refine stage it reads re-runs")
+    # Refine (5 frames) and evaluate (an image folder) run and do nothing, and say so.
     assert plan == {"decode": ("skip", "up to date"), "stream": ("skip", "up to date"),
-                    "refine": ("run", "forced (--force)"), "fuse": reads, "mesh": reads, "evaluate": reads}
+                    "track": ("skip", "up to date"),
+                    "refine": ("run", "forced (--force); it will do nothing: 5 frames, fewer than [refine] "
+                                      "min_frames = 300"),
+                    "fuse": reads, "mesh": reads,
+                    "evaluate": ("run", f"{reads[1]}; it will do nothing: the input (images) has no ground truth")}
     assert cli("run", str(job), "--root", str(root), "--force", "refine").exit_code == 0
     starts = [e["stage"] for e in read_events(root / "plan") if e["event"] == "stage_start"]
     assert starts[-4:] == ["refine", "fuse", "mesh", "evaluate"]
@@ -142,7 +152,7 @@ def test_forcing_a_stage_re_runs_the_stages_that_read_it(tmp_path):
     plan = _stage_lines(cli("plan", str(job), "--root", str(root), "--force", "fuse", "--calibrate", "0",
                             "--no-spec", *poisson).output)
     assert plan == {"decode": ("skip", "up to date"), "stream": ("skip", "up to date"),
-                    "refine": ("skip", "up to date"), "fuse": ("run", "forced (--force)"),
+                    "track": ("skip", "up to date"), "refine": ("skip", "up to date"), "fuse": ("run", "forced (--force)"),
                     "mesh": ("run", "the fuse stage it reads re-runs"), "evaluate": ("skip", "up to date")}
     assert cli("run", str(job), "--root", str(root), "--force", "fuse", *poisson).exit_code == 0
     starts = [e["stage"] for e in read_events(root / "plan") if e["event"] == "stage_start"]

@@ -201,6 +201,12 @@ def test_refined_reader_moves_points_cameras_and_depth_consistently(short_scene,
         assert f", {len(loops) - accepted} rejected (" in outcome
     before, after = run.metrics["trajectory_before_refine"], run.metrics["trajectory"]
     assert f"ATE {before['ate_rmse']:.4f} -> {after['ate_rmse']:.4f} m" in outcome
+    # Every trajectory table of the report has its units (the before-refine one had none).
+    import re
+    from ghost_pipe.report.html import _metrics
+    groups = [g for g in run.metrics if g.startswith("trajectory")]
+    assert "trajectory_before_refine" in groups
+    assert len(re.findall(r"<tr><th>ate_rmse</th><td[^>]*>[^<]*</td><td>m</td>", _metrics(run))) == len(groups)
     # The graph it optimised is on disk: its keyframes those of refine/frames.parquet, one odometry edge between
     # consecutive ones and one loop edge per accepted loop; optimised again from the file alone (no window
     # runs), it gives the nodes the stage wrote.

@@ -152,6 +152,17 @@ def kv_element_size(spec: JobSpec, device: str) -> int:
     return 2 if dtype == "bf16" else 4
 
 
+def _say_what_does_nothing(stages: list[dict], spec: JobSpec, frames: int, kind: str) -> list[dict]:
+    """A stage planned to run that will only record that it had nothing to do (refine on a run shorter than
+    its min_frames, evaluate on an input without ground truth) says so beside its reason."""
+    from ghost_pipe.stages.evaluate import wants_evaluation
+    idle = {"refine": spec.params("refine").wants(frames),
+            "evaluate": None if wants_evaluation(spec.params("evaluate"), kind) else
+            f"the input ({kind}) has no ground truth"}
+    return [{**s, "reason": f"{s['reason']}; it will do nothing: {idle[s['stage']]}"}
+            if s["action"] == "run" and idle.get(s["stage"]) else s for s in stages]
+
+
 def make_plan(run_dir: Path, spec: JobSpec, *, force=(), until: str | None = None,
               calibrate_steps: int = 0, executor=None) -> dict[str, Any]:
     # No executor: the job as the local backend would run it here.
@@ -160,7 +171,7 @@ def make_plan(run_dir: Path, spec: JobSpec, *, force=(), until: str | None = Non
     info = runner.validate()
     height, width, frames = info["height"], info["width"], info["frames_estimate"]
     exists = (run_dir / JOB_FILE).is_file()
-    stages = runner.plan(record=False)
+    stages = _say_what_does_nothing(runner.plan(record=False), spec, frames, info["kind"])
     device = runner.stream_device()
     what, memory = device_memory(runner)
     element = kv_element_size(spec, device)

@@ -359,8 +359,8 @@ def run_track(ctx: StageContext, p: TrackParams) -> dict:
     if source == "head":
         bad = nonfinite_camera_frames(ctx.run_dir, intrinsics=intrinsics.known_camera(ctx.run_dir) is None)
         if bad:
-            ctx.warn(f"track: the camera head's cameras are kept ({why}), {len(bad)} of them non-finite (first: "
-                     f"frame {bad[0]}): exports with cameras refuse those frames unless --skip-bad-frames")
+            ctx.warn(f"track: {why}; {len(bad)} of them are non-finite (first: frame {bad[0]}): exports with "
+                     "cameras refuse those frames unless --skip-bad-frames")
     if failed:
         ctx.warn(f"track: {len(failed)} of {run.n} frames' edges failed their checks and took "
                  f"{'the camera head' if source == 'odometry' else 'no tracked'} pose (first: frame {failed[0]}; "

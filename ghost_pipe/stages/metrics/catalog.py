@@ -61,5 +61,10 @@ CATALOG: dict[tuple[str, str], MetricInfo] = {
 }
 
 
+# Groups measured the same way as another on other cameras (evaluate.py): the stream's before refine, the
+# camera head's own.
+SAME_AS = {"trajectory_before_refine": "trajectory", "trajectory_head": "trajectory"}
+
+
 def describe(group: str, key: str) -> MetricInfo | None:
-    return CATALOG.get((group, key))
+    return CATALOG.get((SAME_AS.get(group, group), key))
