@@ -158,3 +158,28 @@ def test_make_scene_command(tmp_path):
     assert "already exists" in again.output and "Traceback" not in again.output
     bad = runner.invoke(main, ["make-scene", "--frames", "0", str(tmp_path / "other")])
     assert bad.exit_code == 2
+
+
+@pytest.mark.parametrize("seed", [0, 2])
+def test_the_figure8_path_revisits_every_place_from_other_directions_clear_of_the_objects(seed):
+    """--path figure8 over 3,000 frames: the camera stays in the room and out of every object (the nearest
+    surface at least 0.3 m away: the analytic distance), moves smoothly, and every place it passes in the
+    first lap is passed again later, within 0.25 m, once looking at least 45 deg another way."""
+    scene = SyntheticScene(seed, width=32, height=24, path="figure8")
+    poses = scene.world_from_camera(np.arange(3000))
+    centres, gaze = poses[:, :3, 3], poses[:, :3, 2]
+    half = scene.room_size / 2
+    assert (np.abs(centres[:, [0, 2]]) < half[[0, 2]] - 0.3).all()
+    clearance = scene.surface_distance(torch.as_tensor(centres, dtype=torch.float32)).numpy()
+    assert clearance.min() > 0.3, clearance.min()
+    steps = np.linalg.norm(np.diff(centres, axis=0), axis=1)
+    assert steps.max() < 0.08 and steps.min() > 0.005
+    lap = int(round(2 * np.pi / scene.path["omega"]))
+    tree = cKDTree(centres[lap:])
+    for t in range(0, lap, 10):
+        near = tree.query_ball_point(centres[t], 0.25)
+        assert near, f"frame {t} is never passed again"
+        angles = np.degrees(np.arccos(np.clip(gaze[lap:][near] @ gaze[t], -1.0, 1.0)))
+        assert angles.max() >= 45.0, (t, angles.max())
+    with pytest.raises(ValueError, match="unknown camera path 'spiral'"):
+        SyntheticScene(seed, path="spiral")

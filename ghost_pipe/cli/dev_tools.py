@@ -149,9 +149,13 @@ def profile_layers_cmd(inputs, out_path, preset, checkpoint, total_budget, tau, 
 @click.option("--device", default="cpu", show_default=True, help="Torch device to ray-cast on.")
 @click.option("--hfov", type=click.FloatRange(min=1.0, max=179.0), default=None,
               help="Horizontal field of view, degrees [7-Scenes' Kinect: 62.7].")
+@click.option("--path", "path", type=click.Choice(["circle", "figure8"]), default="circle", show_default=True,
+              help="Camera path: circle (the room's middle, looking ahead at the walls) or figure8 (through the "
+                   "whole room, the gaze turning on its own period: every place passed again and again, seen "
+                   "from other directions; for long runs and loop closure).")
 @click.argument("out", type=click.Path(file_okay=False))
 def make_scene_cmd(frames: int, seed: int, width: int, height: int, video: bool, gt_stride: int, device: str,
-                   hfov: float | None, out: str) -> None:
+                   hfov: float | None, path: str, out: str) -> None:
     """Render a synthetic room with exact GT (RGB, depth, poses, intrinsics, GT cloud) into OUT/ in the
     7-Scenes layout, so that it reads back as a 7-Scenes scene."""
     import time
@@ -167,7 +171,7 @@ def make_scene_cmd(frames: int, seed: int, width: int, height: int, video: bool,
         try:
             written = write_scene(out, frames, seed=seed, width=width, height=height, video=video,
                                   gt_stride=gt_stride, device=device, on_frame=lambda _: bar.update(),
-                                  focal=focal)
+                                  focal=focal, path=path)
         except (FileExistsError, OSError, ValueError, RuntimeError) as exc:
             raise click.ClickException(str(exc)) from exc
     click.echo(f"wrote {written.num_frames} frames ({width}x{height}, seed {seed}) to {written.sequence_dir} "

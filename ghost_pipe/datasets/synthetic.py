@@ -5,7 +5,10 @@ cylinders. Every surface carries a solid procedural texture (a sum of random pla
 checker), evaluated at the 3D hit point, so a surface patch looks the same from every view and can be
 matched across frames; shading is Lambertian from two point lights plus ambient, without shadows.
 The camera moves on a smooth closed-form path defined for any frame index, so a trajectory has any
-length and any frame can be rendered on its own.
+length and any frame can be rendered on its own. Two paths (`PATHS`): "circle" (the default) circles the
+room's middle looking ahead along the loop at the walls, one loop every 300-500 frames; "figure8" walks a
+figure-eight through the whole room while the gaze turns on its own slow period, so that a long video passes
+every place again and again and sees it from other directions each time (the loop closures of a long run).
 
 Everything random is drawn once from `numpy.random.default_rng(seed)`: the same seed gives the same
 scene and path. Rendering is plain torch on whatever device is given (rays batched over pixels and
@@ -44,6 +47,7 @@ NUM_WAVES = 16  # plane waves per texture
 NEAR = 1e-4  # metres: hits closer than this along the ray are ignored
 PATH_CLEARANCE = 0.45  # metres between the camera path and any object
 CHECKER_CELL = 0.35  # metres, before each surface's texture scale (so 0.22 - 0.58 m)
+PATHS = ("circle", "figure8")
 
 
 @dataclass
@@ -70,10 +74,14 @@ class SyntheticScene:
         height: int = 392,
         focal: float | None = None,
         device: str | torch.device = "cpu",
+        path: str = "circle",
     ) -> None:
         if width < 2 or height < 2:
             raise ValueError(f"image size must be at least 2 x 2, got {width} x {height}")
+        if path not in PATHS:
+            raise ValueError(f"unknown camera path {path!r}; paths: {', '.join(PATHS)}")
         self.seed = seed
+        self.path_kind = path
         self.width, self.height = width, height
         self.device = torch.device(device)
         if self.device.type == "cuda" and not torch.cuda.is_available():
@@ -114,6 +122,15 @@ class SyntheticScene:
         }
         # The path's radius swings by 22 %, so it stays inside 1.22 x the ellipse axes.
         self._path_outer = 1.22 * np.array([self.path["axis_x"], self.path["axis_z"]])
+        self._path_samples = None
+        if self.path_kind == "figure8":
+            # The same draws as the circle's (one seed, one room and set of objects up to where they must
+            # clear the path); the figure-eight spans the room: its lobes reach 0.31 of its length from the
+            # centre, and the gaze turns once every 1.6-2.4 laps (incommensurate with the lap).
+            self.path.update(axis_x=0.31 * lx, axis_z=0.29 * lz,
+                             gaze_omega=self.path["omega"] / (1.6 + 0.8 * ((self.path["lead_phase"] / math.pi) % 1)))
+            laps = np.arange(0.0, 2 * math.pi / self.path["omega"] * 3, 2.0)
+            self._path_samples = self.world_from_camera(laps)[:, [0, 2], 3]
 
     def _free_footprint(
         self, rng: np.random.Generator, radius: float, placed: list[tuple[float, float, float]]
@@ -122,9 +139,14 @@ class SyntheticScene:
         half = self.room_size[[0, 2]] / 2 - radius - 0.02
         for _ in range(200):
             x, z = rng.uniform(-half, half)
-            reach = self._path_outer + radius + PATH_CLEARANCE
-            if (x / reach[0]) ** 2 + (z / reach[1]) ** 2 < 1.0:
-                continue
+            if self._path_samples is not None:
+                # Clear of every place the figure-eight passes (sampled over three laps, every 2 frames).
+                if np.min(np.hypot(self._path_samples[:, 0] - x, self._path_samples[:, 1] - z)) < radius + PATH_CLEARANCE:
+                    continue
+            else:
+                reach = self._path_outer + radius + PATH_CLEARANCE
+                if (x / reach[0]) ** 2 + (z / reach[1]) ** 2 < 1.0:
+                    continue
             if all(math.hypot(x - px, z - pz) > radius + pr + 0.1 for px, pz, pr in placed):
                 placed.append((x, z, radius))
                 return x, z
@@ -239,6 +261,8 @@ class SyntheticScene:
     def world_from_camera(self, frame_indices: np.ndarray | int) -> np.ndarray:
         """Camera-to-world poses (T x 4 x 4, float64) of the path at the given frame indices."""
         i = np.atleast_1d(np.asarray(frame_indices, dtype=np.float64))
+        if self.path_kind == "figure8":
+            return self._figure8(i)
         p = self.path
         omega = p["omega"]
         # Incommensurate slow sinusoids: smooth (C-infinity) and never exactly repeating.
@@ -256,12 +280,37 @@ class SyntheticScene:
             p["target_height"] + 0.3 * np.sin(0.29 * omega * i + p["target_phase"]),
             0.42 * lz * np.sin(look),
         ], -1)
+        return self._look_at(position, target)
+
+    def _figure8(self, i: np.ndarray) -> np.ndarray:
+        """The figure-eight (x = a cos u, z = b sin 2u: a lemniscate of Gerono) through the room, its size
+        breathing by 10 %, the camera's height as the circle's; the gaze yaws on its own slow
+        period, with a wobble, so each pass of a place looks another way."""
+        p = self.path
+        omega = p["omega"]
+        u = p["phase"] + p["direction"] * omega * i
+        size = 1.0 + 0.1 * np.sin(0.37 * omega * i + p["radius_phase"])
+        position = np.stack([
+            p["axis_x"] * size * np.cos(u),
+            p["height"] + 0.12 * np.sin(0.53 * omega * i + p["height_phase"]),
+            p["axis_z"] * size * np.sin(2 * u),
+        ], -1)
+        yaw = p["lead_phase"] + p["direction"] * p["gaze_omega"] * i + 0.4 * np.sin(0.71 * omega * i + p["lead_phase"])
+        target = position + np.stack([
+            2.0 * np.cos(yaw),
+            p["target_height"] - position[:, 1] + 0.3 * np.sin(0.29 * omega * i + p["target_phase"]),
+            2.0 * np.sin(yaw),
+        ], -1)
+        return self._look_at(position, target)
+
+    @staticmethod
+    def _look_at(position: np.ndarray, target: np.ndarray) -> np.ndarray:
         forward = target - position
         forward /= np.linalg.norm(forward, axis=-1, keepdims=True)
         right = np.cross(forward, np.array([0.0, 1.0, 0.0]))
         right /= np.linalg.norm(right, axis=-1, keepdims=True)
         down = np.cross(forward, right)  # right x down = forward: a right-handed OpenCV camera
-        poses = np.zeros((len(i), 4, 4))
+        poses = np.zeros((len(position), 4, 4))
         poses[:, :3, 0], poses[:, :3, 1], poses[:, :3, 2], poses[:, :3, 3] = right, down, forward, position
         poses[:, 3, 3] = 1.0
         return poses
@@ -520,6 +569,7 @@ class SyntheticScene:
         listed = lambda t: np.round(t.cpu().numpy().astype(np.float64), 6).tolist()  # noqa: E731
         return {
             "seed": self.seed,
+            **({"path": self.path_kind} if self.path_kind != "circle" else {}),
             "room_size_m": np.round(self.room_size, 6).tolist(),
             "boxes": {"centers": listed(self.box_centers), "half_sizes": listed(self.box_half)},
             "spheres": {"centers": listed(self.sphere_centers), "radii": listed(self.sphere_radii)},
@@ -578,6 +628,7 @@ def write_scene(
     device: str | torch.device = "cpu",
     on_frame: Callable[[int], None] | None = None,
     focal: float | None = None,
+    path: str = "circle",
 ) -> WrittenScene:
     """Render `num_frames` frames and write them as a 7-Scenes scene folder.
 
@@ -588,7 +639,8 @@ def write_scene(
     The GT cloud holds the exact surface point (float32, before any depth quantisation), its normal
     and its colour, seen through every `gt_stride`-th pixel row and column of every frame; 1 keeps all
     pixels (the section-3 GT of the evaluated frames), larger strides keep long scenes small. `focal`: the
-    camera's focal length in pixels (fx = fy; default 525 x width / 640, 7-Scenes' Kinect).
+    camera's focal length in pixels (fx = fy; default 525 x width / 640, 7-Scenes' Kinect); `path`: the camera
+path (PATHS).
     Everything is written under a temporary name and renamed at the end, so an interrupted run never
     leaves a folder that looks complete. Raises FileExistsError if OUT exists and is not empty.
     """
@@ -599,7 +651,7 @@ def write_scene(
         raise ValueError(f"gt_stride must be at least 1, got {gt_stride}")
     if out_dir.exists() and (not out_dir.is_dir() or any(out_dir.iterdir())):
         raise FileExistsError(f"{out_dir} already exists and is not empty")
-    scene = SyntheticScene(seed, width=width, height=height, device=device, focal=focal)
+    scene = SyntheticScene(seed, width=width, height=height, device=device, focal=focal, path=path)
     partial = out_dir.parent / f".{out_dir.name}.partial-{os.getpid()}"
     shutil.rmtree(partial, ignore_errors=True)
     sequence_dir = partial / "seq-01"
