@@ -183,7 +183,7 @@ def test_default_demo_reproduces_the_model_cards_figures(tmp_path):
     assert result.summary["kv_bytes_peak"] == pinned["kv_bytes_peak"]
     # Where this CPU's rounding collapses a field of view, the warning names the built-in model as the cause.
     events = [json.loads(line) for line in (result.run_dir / "events.jsonl").read_text().splitlines()]
-    for event in (e for e in events if e["event"] == "nonfinite_cameras"):
+    for event in (e for e in events if e["event"] == "unusable_cameras"):
         assert event["cause"].startswith("the built-in demo model's field of view"), event
 
     cloud = o3d.io.read_point_cloud(str(result.run_dir / "fused.ply"))

@@ -163,7 +163,7 @@ def test_worker_runs_the_queue_and_survives_a_failing_job(tmp_path):
     # (tests/test_export_readers.py leaves out frames of exact cameras and reads the rest back).
     run_dir = root / "good"
     events = [json.loads(line) for line in (run_dir / "events.jsonl").read_text().splitlines()]
-    warned = [e for e in events if e["event"] == "nonfinite_cameras"]
+    warned = [e for e in events if e["event"] == "unusable_cameras"]
     assert len(warned) == 1 and warned[0]["frames"] >= 1 and warned[0]["first_frames"][0] == 0
     assert warned[0]["cause"] == "wrong checkpoint, or untrained weights?"      # random weights, not built-in
     for fmt in ("colmap", "nerfstudio"):

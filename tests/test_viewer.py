@@ -379,3 +379,13 @@ def test_the_viewer_leaves_out_the_frames_the_exports_leave_out_and_says_so(orac
         assert result.exit_code == 0, result.output
         listed = (run / "export" / fmt / "skipped_frames.txt").read_text().splitlines()[1:]
         assert [int(line.split()[0]) for line in listed] == sorted(scene.left_out)
+    # The report and `results` count the same frames, by the same rule (stages/camera_check.py).
+    from ghost_pipe.report.data import load_run
+    from ghost_pipe.report.html import _summary
+    assert dict(_summary(load_run(run)))["unusable cameras"] == (
+        f"2 of {ORACLE_FRAMES} (3, 5; frame 3: non-finite fx): the exports and the viewer leave them out")
+    rows = cli("results", "--root", str(run.parent), "--format", "csv")
+    assert rows.exit_code == 0, rows.output
+    import csv
+    import io
+    assert [int(r["unusable_cameras"]) for r in csv.DictReader(io.StringIO(rows.output))] == [2]

@@ -50,7 +50,8 @@ def export_cmd(job: str, fmt: str, max_points: int, max_faces: int, out_dir: str
     <run>/export/<format>/ or --out. Frames whose camera is unusable (non-finite, or a field of
     view no lens has) refuse the export, each named with its reason; --skip-bad-frames leaves them out."""
     from ghost_pipe.jobs.queue import run_dir_of
-    from ghost_pipe.stages.export import SKIPPED_FILE, describe_frames, run_export
+    from ghost_pipe.stages.camera_check import describe_frames
+    from ghost_pipe.stages.export import SKIPPED_FILE, run_export
     if resolution is not None and resolution not in EXPORT_FORMATS[fmt].resolutions:
         takes = ", ".join(f.name for f in EXPORT_REGISTRY if f.resolutions)
         raise click.UsageError(f"--resolution chooses the images' and cameras' resolution of {takes}; {fmt} "

@@ -242,6 +242,8 @@ RESULTS_SCHEMA = pa.schema([
     column("nc", _F64, "normal consistency (higher is better)"),
     column("abs_rel", _F64, "depth absolute relative error (lower is better)"),
     column("ate_m", _F64, "absolute trajectory error, RMSE after Sim(3) alignment, metres (lower is better)"),
+    column("unusable_cameras", _I64, "frames whose camera (the one later stages use) no tool can use, which the "
+                                     "exports and the viewer leave out (stages/camera_check.py)"),
     column("fused_ply", _S, "absolute path of the fused point cloud"),
     column("mesh_ply", _S, "absolute path of the mesh"),
     column("metrics_json", _S, "absolute path of metrics.json: every metric"),

@@ -57,6 +57,7 @@ def job_row(run_dir: Path) -> dict[str, Any]:
         "model_fps": stream.get("model_fps"), "kv_peak_mib": _kv_peak_mib(run_dir) if stream else None,
         "acc_m": recon.get("acc"), "comp_m": recon.get("comp"), "nc": recon.get("nc"),
         "abs_rel": depth.get("abs_rel"), "ate_m": trajectory.get("ate_rmse"),
+        "unusable_cameras": _unusable_cameras(run_dir) if stream else None,
     }
     for column, name in (("fused_ply", FUSED_PLY), ("mesh_ply", MESH_PLY), ("metrics_json", METRICS_JSON)):
         # Absolute: a results table is read from elsewhere (a notebook, DuckDB) than the root it was made under.
@@ -65,6 +66,15 @@ def job_row(run_dir: Path) -> dict[str, Any]:
     subs = [Substitution(**s).message() for s in run_substitutions(run_dir, STAGE_NAMES)]
     row["substitutions"] = "; ".join(subs) or None
     return row
+
+
+def _unusable_cameras(run_dir: Path) -> int | None:
+    """The frames the exports and the viewer would leave out, by their rule (stages/camera_check.py)."""
+    from ghost_pipe.stages.camera_check import run_unusable_cameras
+    try:
+        return len(run_unusable_cameras(run_dir))
+    except (OSError, ValueError, KeyError):
+        return None
 
 
 def _kv_peak_mib(run_dir: Path) -> float | None:

@@ -15,6 +15,7 @@ from ghost_pipe.io.parquet_schemas import KNOWN_INTRINSICS_META
 from ghost_pipe.model.builtin import describe_weights
 from ghost_pipe.report.data import RunData
 from ghost_pipe.report.tracking import true_focal
+from ghost_pipe.stages.camera_check import describe_frames, run_unusable_cameras
 from ghost_pipe.stages.camera_outcomes import refine_outcome, track_outcome
 from ghost_pipe.stages.metrics.catalog import describe as describe_metric
 
@@ -118,6 +119,12 @@ def _summary(run: RunData) -> list[tuple[str, Any]]:
     refine = refine_outcome(run.run_dir, run.metrics)
     if refine:
         rows.append(("refine", refine))
+    # The frames the exports and the viewer leave out, by their one rule (stages/camera_check.py).
+    unusable = run_unusable_cameras(run.run_dir)
+    first = min(unusable) if unusable else None
+    rows.append(("unusable cameras", f"{len(unusable)} of {run.num_frames} ({describe_frames(sorted(unusable))}; "
+                 f"frame {first}: {unusable[first]}): the exports and the viewer leave them out" if unusable else
+                 "none: every frame's camera is usable"))
     if run.state.get("state"):
         rows.append(("job state", run.state["state"]))
     return rows

@@ -7,7 +7,7 @@ The scene, in the run's world (frame 0's camera, OpenCV axes: +y down, so "up" i
   camera-to-world pose (refined where refine corrected it), its field of view from the job's known intrinsics
   where it has them, else the predicted (stages/intrinsics.py, through refine_outputs.iter_frames), coloured
   by time (viridis: early dark blue, late yellow); the frames whose camera is unusable (the exports' rule:
-  stages/export.py unusable_frames) are not shown, and the log line and the panel say which;
+  stages/camera_check.py unusable_frames) are not shown, and the log line and the panel say which;
 The panel: a frame slider whose value is the frame number (frame_index, as in frames.parquet: it runs over
 the shown frames, its step their stride, and a number between two shown frames snaps to the nearer), showing
 that frame's image and its predicted depth (colourised over its 2-98 % range, with a colour bar labelled with
@@ -36,7 +36,7 @@ from ghost_pipe.report.data import ReportError, load_run
 from ghost_pipe.report.retention import share_matrix
 from ghost_pipe.stages.context import StageError
 from ghost_pipe.stages.decoded_frames import load_rgb
-from ghost_pipe.stages.export import describe_frames, unusable_frames
+from ghost_pipe.stages.camera_check import describe_frames, unusable_frames
 from ghost_pipe.stages.refine_outputs import iter_frames
 from ghost_pipe.stages.stream_outputs import open_chunk
 

@@ -9,9 +9,9 @@ frames' (COLMAP's default: the model-grid camera taken back through the crop and
 exactly as given; stages/source_frames.py writes the images) or the model's (the decoded frames; nerfstudio,
 with the source-resolution camera in its source_* keys).
 
-A frame whose camera no tool can use (a non-finite pose; for the formats that carry intrinsics, a non-finite
-focal length or principal point, or a field of view outside MIN_FOV_DEG..MAX_FOV_DEG: the model's
-prediction collapsing) refuses the export, with every such frame and its reason (the value) in the message;
+A frame whose camera no tool can use (stages/camera_check.py, the rule the viewer, the report and `results`
+count by: a non-finite pose; for the formats that carry intrinsics, a non-finite focal length or principal
+point, or a focal length far off the video's own: the model's prediction collapsing) refuses the export, with every such frame and its reason (the value) in the message;
 `skip_bad_frames` leaves those frames out of every file of the export instead, naming them with their
 reasons in `skipped_frames.txt` and in the returned summary. An export with no usable frame at all is refused
 either way. A format whose input a stage has not produced yet (no fused cloud, no mesh) is refused with the stage to run.
@@ -35,6 +35,7 @@ from ghost_pipe.io.output_check import changed_output, read_manifest
 from ghost_pipe.io.path_errors import PATH_ERRNOS, path_hint, short_path
 from ghost_pipe.io.run_folder import EXPORT_DIR, MANIFEST_DIR, PARTS_DIR, manifest_file
 from ghost_pipe.stages import refine_outputs
+from ghost_pipe.stages.camera_check import describe_frames, unusable_frames
 from ghost_pipe.stages.context import StageError
 from ghost_pipe.stages.export_formats import EXPORT_FORMATS, FORMAT_NAMES, MAX_FACES, MAX_POINTS
 from ghost_pipe.stages.export_writers import ExportSource
@@ -43,46 +44,8 @@ from ghost_pipe.stages.stream_outputs import image_paths, read_stream_table
 
 # A camera's plausible horizontal and vertical field of view. 2 deg is narrower than a 600 mm lens on full
 # frame (3.4 deg); the demo model's collapsing predictions reach fx = 1e4-2e5 px at 126 px wide (0.07-0.7 deg).
-MIN_FOV_DEG, MAX_FOV_DEG = 2.0, 175.0
 SKIPPED_FILE = "skipped_frames.txt"
 REFUSAL_LISTS = 20        # frames a refusal names with their reasons; the rest by number only
-
-
-def unusable_frames(frames: list[int], world_from_cam: np.ndarray, K: np.ndarray | None = None,
-                    sizes: list[tuple[int, int]] | None = None) -> dict[int, str]:
-    """{frame index: why its camera is unusable} over `frames`: a pose with a NaN or an infinity; with `K`
-    (and the model-resolution `sizes`, width x height), non-finite intrinsics or a field of view outside
-    MIN_FOV_DEG..MAX_FOV_DEG."""
-    out: dict[int, str] = {}
-    for i, frame in enumerate(frames):
-        if not np.isfinite(world_from_cam[i]).all():
-            out[frame] = "non-finite pose"
-            continue
-        if K is None:
-            continue
-        fx, fy, cx, cy = K[i, 0, 0], K[i, 1, 1], K[i, 0, 2], K[i, 1, 2]
-        bad = [name for name, v in (("fx", fx), ("fy", fy), ("cx", cx), ("cy", cy)) if not np.isfinite(v)]
-        if bad:
-            out[frame] = f"non-finite {', '.join(bad)}"
-            continue
-        width, height = sizes[i]
-        for axis, focal, extent in (("horizontal", fx, width), ("vertical", fy, height)):
-            fov = float(np.degrees(2 * np.arctan2(extent / 2, focal))) if focal > 0 else 180.0
-            if not MIN_FOV_DEG <= fov <= MAX_FOV_DEG:
-                out[frame] = f"{axis} field of view {fov:.3g} deg (f = {focal:.4g} px at {extent} px)"
-                break
-    return out
-
-
-def describe_frames(frames: list[int]) -> str:
-    """[146, 148, 149, 150] -> "146, 148-150"."""
-    runs: list[list[int]] = []
-    for f in sorted(frames):
-        if runs and f == runs[-1][-1] + 1:
-            runs[-1].append(f)
-        else:
-            runs.append([f])
-    return ", ".join(str(r[0]) if len(r) == 1 else f"{r[0]}-{r[-1]}" for r in runs)
 
 
 def _write_skipped(out: Path, fmt: str, skipped: dict[int, str]) -> None:

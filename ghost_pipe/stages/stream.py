@@ -55,15 +55,15 @@ from ghost_pipe.io.parquet_schemas import (ORACLE_SCALE_UNITS, RETENTION_SCHEMA,
 from ghost_pipe.io.snapshot import latest_valid_snapshot, prune_snapshots, write_snapshot
 from ghost_pipe.model.pose_encoding import rotation_to_quat
 from ghost_pipe.stages.context import CheckpointStop, StageContext, StageError
+from ghost_pipe.stages.camera_check import run_unusable_cameras
 from ghost_pipe.io.run_folder import (FRAMES_TABLE, PART_DIRS, PARTS_DIR, RETENTION_DIR, SIGNALS_DIR, SNAPSHOT_DIR,
                                       STREAM_DIR, chunk_dir, chunk_name, is_temporary, part_name)
 from ghost_pipe.stages.decoded_frames import load_frame
 from ghost_pipe.stages.host_frames import HostFrame, HostFrames, StepTimer
-from ghost_pipe.stages.intrinsics import known_camera
 from ghost_pipe.stages.params import check_choices, param
 from ghost_pipe.stages.predictor import ModelParams, load_predictor
 from ghost_pipe.stages.retrieval import DESCRIPTOR_DIM, token_descriptor
-from ghost_pipe.stages.stream_outputs import DESCRIPTOR_ARRAY, FRAME_ARRAYS, POSE_ARRAYS, nonfinite_camera_frames
+from ghost_pipe.stages.stream_outputs import DESCRIPTOR_ARRAY, FRAME_ARRAYS, POSE_ARRAYS
 from ghost_pipe.stages.stream_partial import (PartialChunk, discard_partials, load_partial, partial_name, save_partial,
                                               take_partial)
 
@@ -579,7 +579,7 @@ class _StreamRun:
                                "compute_dtype": self.model.compute_dtype},
                               self.step_total / session_frames, session_frames)
         # With known intrinsics (stages/intrinsics.py) only the predicted poses matter downstream.
-        bad = nonfinite_camera_frames(ctx.run_dir, intrinsics=known_camera(ctx.run_dir) is None)
+        bad = sorted(run_unusable_cameras(ctx.run_dir, upto="stream"))     # the one rule (camera_check.py)
         if bad:
             # Said where it first appears; fuse drops such points, and exports that carry cameras refuse them.
             from ghost_pipe.model.builtin import builtin_weights_run
@@ -590,12 +590,12 @@ class _StreamRun:
                      else "wrong checkpoint, or untrained weights?")
             # The track stage next puts its own cameras and intrinsics in their place when it tracks (the
             # default); only a run that keeps the camera head's carries them into the exports.
-            ctx.warn(f"{len(bad)} of {n} frames have a non-finite camera-head camera (first: frame {bad[0]}; "
+            ctx.warn(f"{len(bad)} of {n} frames have an unusable camera-head camera (first: frame {bad[0]}; "
                      f"{cause}): the track stage's cameras replace them; where it keeps the head's, exports with "
                      "cameras refuse them unless --skip-bad-frames")
-            ctx.emit("nonfinite_cameras", frames=len(bad), first_frames=bad[:10], cause=cause)
+            ctx.emit("unusable_cameras", frames=len(bad), first_frames=bad[:10], cause=cause)
         return {"frames": n, "chunks": self.n_chunks, "resumed_from_chunk": start_chunk if start_chunk else None,
-                "nonfinite_camera_frames": len(bad),
+                "unusable_camera_frames": len(bad),
                 "frames_this_session": session_frames,
                 "session_fps": round(session_frames / elapsed, 3) if elapsed > 0 and session_frames else None,
                 "model_fps": round(session_frames / self.step_total, 3) if self.step_total > 0 else None,

@@ -146,17 +146,6 @@ def unproject_depth(depth: np.ndarray, cam_from_world: np.ndarray, intrinsic: np
     return (cam - translation) @ rotation
 
 
-def nonfinite_camera_frames(run_dir: str | Path, intrinsics: bool = True) -> list[int]:
-    """Frame indices whose predicted pose or intrinsics hold a NaN or an infinity, in order (`intrinsics`
-    False: the pose only, for a job whose known intrinsics replace the predicted ones)."""
-    table = read_stream_table(run_dir, ["cam_from_world", "fx_px", "fy_px", "cx_px", "cy_px"])
-    poses = np.asarray(table.column("cam_from_world").to_pylist(), dtype=np.float64).reshape(len(table), -1)
-    K = np.stack([table.column(c).to_numpy() for c in ("fx_px", "fy_px", "cx_px", "cy_px")], axis=1)
-    ok = np.isfinite(poses).all(axis=1) & (np.isfinite(K).all(axis=1) if intrinsics else True)
-    frames = table.column("frame_index").to_numpy()
-    return [int(f) for f in frames[~ok]]
-
-
 def retention_profile(run_dir: str | Path, recent_frames: int) -> dict | None:
     """What the global layers' caches held at the end of the run, by age: the mean age (frames before the last
     frame, taken at each source-frame bin's centre) of the retained positions, and the share of them from bins

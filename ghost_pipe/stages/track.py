@@ -54,12 +54,12 @@ from ghost_pipe.io.atomic import commit_dir
 from ghost_pipe.io.parquet_schemas import TRACK_FRAMES_SCHEMA, make_table
 from ghost_pipe.io.run_folder import FRAMES_TABLE, TRACK_DIR
 from ghost_pipe.stages import intrinsics, odometry, self_calibration, sim3
+from ghost_pipe.stages.camera_check import run_unusable_cameras
 from ghost_pipe.stages.context import StageContext, StageError, throughput
 from ghost_pipe.stages.decoded_frames import load_rgb
 from ghost_pipe.stages.odometry import AlignFrame
 from ghost_pipe.stages.params import check_choices, param
-from ghost_pipe.stages.stream_outputs import (ROW_COLUMNS, iter_frames, nonfinite_camera_frames, read_stream_table,
-                                             scale_units)
+from ghost_pipe.stages.stream_outputs import ROW_COLUMNS, iter_frames, read_stream_table, scale_units
 
 SOURCES = ("auto", "odometry", "head")
 
@@ -357,9 +357,9 @@ def run_track(ctx: StageContext, p: TrackParams) -> dict:
     _write(ctx, edges, poses, sigmas, corrections, summary)
     ctx.emit("track_done", source=source, edges_failed=len(failed), focal_px=camera.get("focal_px"))
     if source == "head":
-        bad = nonfinite_camera_frames(ctx.run_dir, intrinsics=intrinsics.known_camera(ctx.run_dir) is None)
+        bad = sorted(run_unusable_cameras(ctx.run_dir, upto="track"))     # the one rule (camera_check.py)
         if bad:
-            ctx.warn(f"track: {why}; {len(bad)} of them are non-finite (first: frame {bad[0]}): exports with "
+            ctx.warn(f"track: {why}; {len(bad)} of them are unusable (first: frame {bad[0]}): exports with "
                      "cameras refuse those frames unless --skip-bad-frames")
     if failed:
         ctx.warn(f"track: {len(failed)} of {run.n} frames' edges failed their checks and took "
