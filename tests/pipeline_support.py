@@ -62,6 +62,24 @@ def uninterrupted_run(root: Path, data: dict, timeout: float = 120) -> Path:
     return root / "out" / name
 
 
+def oracle_scene_job(name: str, scene: Path, width: int, chunk_size: int, **sections: dict) -> dict:
+    """The oracle's job on a synthetic scene (refine's and track's tests): `sections` merged over its defaults."""
+    base = dict(decode={"width": width}, model={"predictor": "oracle"}, stream={"chunk_size": chunk_size},
+                fuse={"voxel_size": 0.03, "conf_percentile": 0.0}, mesh={"method": "none"},
+                evaluate={"max_frames": 8})
+    for section, values in sections.items():
+        base.setdefault(section, {}).update(values)
+    return job_dict(name, scene / "seq-01", kind="7scenes", **base)
+
+
+def run_job_data(tmp: Path, data: dict) -> Path:
+    """`ghost-pipe run` of a job dict written under `tmp`; its run folder under tmp/out, after checking it ran."""
+    job = write_job(tmp / f"{data['job']['name']}.toml", data)
+    result = cli("run", str(job), "--root", str(tmp / "out"))
+    assert result.exit_code == 0, result.output
+    return tmp / "out" / data["job"]["name"]
+
+
 def record_as_written(run_dir: Path, stage: str, *paths: Path) -> None:
     """Re-record rewritten outputs in the stage's manifest, as if the stage itself had written them (a test that
     poisons an output to stand for a bad model's; the runner and export otherwise refuse the changed file)."""

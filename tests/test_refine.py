@@ -13,27 +13,19 @@ import numpy as np
 import pyarrow.parquet as pq
 import pytest
 
-from tests.pipeline_support import (assert_same_outputs, cli, cli_subprocess, job_dict, uninterrupted_run,
-                                    write_job)
+from tests.pipeline_support import (assert_same_outputs, cli_subprocess, job_dict, oracle_scene_job, run_job_data,
+                                    uninterrupted_run, write_job)
 
 DRIFT = {"drift_rotation_deg": 2.0, "drift_translation": 0.02, "drift_scale": 0.02, "drift_seed": 1}
 SIZE = (84, 64)
 
 
 def _job(name: str, scene: Path, **sections) -> dict:
-    base = dict(decode={"width": SIZE[0]}, model={"predictor": "oracle"}, stream={"chunk_size": 128},
-                fuse={"voxel_size": 0.03, "conf_percentile": 0.0}, mesh={"method": "none"},
-                evaluate={"max_frames": 8})
-    for section, values in sections.items():
-        base.setdefault(section, {}).update(values)
-    return job_dict(name, scene / "seq-01", kind="7scenes", **base)
+    return oracle_scene_job(name, scene, SIZE[0], 128, **sections)
 
 
 def _run(tmp: Path, data: dict) -> Path:
-    job = write_job(tmp / f"{data['job']['name']}.toml", data)
-    result = cli("run", str(job), "--root", str(tmp / "out"))
-    assert result.exit_code == 0, result.output
-    return tmp / "out" / data["job"]["name"]
+    return run_job_data(tmp, data)
 
 
 def _fused_errors(run_dir: Path, scene: Path) -> tuple[float, float]:

@@ -25,7 +25,8 @@ import pytest
 
 from ghost_pipe.stages import odometry, self_calibration
 from ghost_pipe.stages.track import TrackParams, decide_source
-from tests.pipeline_support import assert_same_outputs, cli, job_dict, uninterrupted_run, write_job
+from tests.pipeline_support import (assert_same_outputs, cli, oracle_scene_job, run_job_data, uninterrupted_run,
+                                    write_job)
 
 SIZE = (126, 98)
 NOISE = {"head_noise_rotation_deg": 2.0, "head_noise_translation": 0.02, "drift_seed": 2}
@@ -105,19 +106,11 @@ def test_decide_source_keeps_a_head_as_good_as_the_alignment():
 
 
 def _job(name: str, scene: Path, **sections) -> dict:
-    base = dict(decode={"width": SIZE[0]}, model={"predictor": "oracle"}, stream={"chunk_size": 16},
-                fuse={"voxel_size": 0.03, "conf_percentile": 0.0}, mesh={"method": "none"},
-                evaluate={"max_frames": 8})
-    for section, values in sections.items():
-        base.setdefault(section, {}).update(values)
-    return job_dict(name, scene / "seq-01", kind="7scenes", **base)
+    return oracle_scene_job(name, scene, SIZE[0], 16, **sections)
 
 
 def _run(tmp: Path, data: dict) -> Path:
-    job = write_job(tmp / f"{data['job']['name']}.toml", data)
-    result = cli("run", str(job), "--root", str(tmp / "out"))
-    assert result.exit_code == 0, result.output
-    return tmp / "out" / data["job"]["name"]
+    return run_job_data(tmp, data)
 
 
 def test_an_exact_head_is_kept(room, tmp_path):
