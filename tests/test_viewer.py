@@ -179,14 +179,16 @@ def test_frame_slider_is_the_frame_number(served, oracle_dir):
     assert frame_index == list(range(ORACLE_FRAMES)) and served.frames == [0, 5, 10]
     slider = served.frame_slider
     assert (slider.min, slider.max, slider.step, slider.value, slider.label) == (0, 10, 5, 0, "frame")
-    for asked, shown in ((5, 5), (7, 5), (8, 10), (10, 10), (2, 0), (3, 5)):
+    for asked, shown in ((5, 5), (7, 5), (8, 10), (2, 0), (10, 10), (3, 5)):     # each a change of value
         slider.value = asked
         assert slider.value == shown, asked
         k = served.frames.index(shown)
         scales = [h.scale for h in served.frustums]
         assert scales[k] == pytest.approx(2.5 * scales[(k + 1) % 3]) and len(set(scales)) == 2, (asked, scales)
+        note = (f"; frame {asked} has no camera shown (its camera is not among those shown): this is the nearest that has"
+                if asked != shown else "")
         assert served.frame_caption.content == (f"frame **{shown}** (source frame {shown}): camera {k + 1} of 3 "
-                                                "shown, every 5 frames")
+                                                f"shown, every 5 frames{note}")
     depth = np.load(oracle_dir / "stream" / "chunk-00000" / "depth.npy")[0]
     slider.value = 0
     lo, hi = np.percentile(depth[np.isfinite(depth)], [2, 98])

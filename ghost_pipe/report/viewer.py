@@ -9,7 +9,8 @@ The scene, in the run's world (frame 0's camera, OpenCV axes: +y down, so "up" i
   by time (viridis: early dark blue, late yellow); the frames whose camera is unusable (the exports' rule:
   stages/camera_check.py unusable_frames) are not shown, and the log line and the panel say which;
 The panel: a frame slider whose value is the frame number (frame_index, as in frames.parquet: it runs over
-the shown frames, its step their stride, and a number between two shown frames snaps to the nearer), showing
+the shown frames, its step their stride, and a number between two shown frames snaps to the nearer, the
+caption saying which was asked and why it has no camera shown), showing
 that frame's image and its predicted depth (colourised over its 2-98 % range, with a colour bar labelled with
 that range in the run's units: metres for the oracle), its frustum drawn larger; a chunk slider showing the
 retention at that chunk's end (which source frames each global layer still holds: layers down, frame bins
@@ -337,13 +338,18 @@ def _panel(server, run, scene: ViewerScene, mesh_handle, cloud_handle, frustum_s
                               label=f"depth ({'m' if run.units == 'metres' else run.units}), 2-98 % range")
     scene.frame_slider, scene.frame_caption, scene.depth_image = slider, frame_caption, depth
 
-    def show_frame(i: int) -> None:
+    def show_frame(i: int, asked: int | None = None) -> None:
         frame = frames[i]
         for k, handle in enumerate(scene.frustums):
             handle.scale = frustum_scale * (2.5 if k == i else 1.0)
         row = int(np.searchsorted(run.stream["frame_index"], frame))
         frame_caption.content = (f"frame **{frame}** (source frame {int(run.stream['source_frame_index'][row])}): "
                                  f"camera {i + 1} of {len(frames)} shown{spacing}")
+        if asked is not None and asked != frame:
+            # Said, not snapped silently: the number typed has no camera shown, and why.
+            why = (f"its camera is unusable: {scene.left_out[asked]}" if asked in scene.left_out
+                   else "its camera is not among those shown")
+            frame_caption.content += f"; frame {asked} has no camera shown ({why}): this is the nearest that has"
         try:
             image.image = _fit_width(load_rgb(run.image_path(frame)))
         except StageError:
@@ -353,12 +359,15 @@ def _panel(server, run, scene: ViewerScene, mesh_handle, cloud_handle, frustum_s
                                                    np.float32), run.units)
         depth.image = scene.depth_panel.image
 
+    asked: list[int] = []
+
     def on_frame(_event) -> None:
         i = nearest_frame(frames, slider.value)
         if frames[i] != slider.value:
+            asked.append(int(round(slider.value)))
             slider.value = frames[i]      # a number between two shown frames: to the nearer (calls this again)
             return
-        show_frame(i)
+        show_frame(i, asked.pop() if asked else None)
 
     slider.on_update(on_frame)
     show_frame(0)
