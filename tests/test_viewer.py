@@ -141,7 +141,7 @@ def test_view_prints_its_url_only_once_the_scene_is_served(oracle_dir):
     faces = len(o3d.io.read_triangle_mesh(str(oracle_dir / "mesh.ply")).triangles)    # under the decimation
     assert printed == [f"loading {oracle_dir} ...",
                        f"viewer ready: http://localhost:{port}  ({points:,} points, 3 cameras, mesh {faces:,} faces); "
-                       "Ctrl-C stops it"]
+                       "a browser draws it within seconds after it connects; Ctrl-C stops it"]
     kinds = [m["type"] for m in messages]
     assert kinds.count("PointCloudMessage") == 1 and kinds.count("MeshMessage") == 1, sorted(set(kinds))
     assert sorted(m["name"] for m in messages if m["type"] == "CameraFrustumMessage") == [

@@ -89,12 +89,20 @@ def view_cmd(job: str, root: str | None, host: str, port: int, max_points: int, 
     shown = "localhost" if host in ("127.0.0.1", "0.0.0.0") else host
     click.echo(f"viewer ready: http://{shown}:{scene.server.get_port()}  ({scene.cloud_points:,} points, "
                f"{len(scene.frustums)} cameras{f', mesh {scene.mesh_faces:,} faces' if scene.mesh_faces else ''})"
-               "; Ctrl-C stops it")
+               # The server holds the whole scene now; a browser still has to receive and draw it.
+               f"; a browser draws it {_draw_time(scene.cloud_points)} after it connects; Ctrl-C stops it")
     try:
         while True:
             time.sleep(3600)
     except KeyboardInterrupt:
         scene.server.stop()
+
+
+def _draw_time(points: int) -> str:
+    """What to expect after connecting: the default 300,000 points took about 15 s to appear in Chromium on two
+    cores (issue 42's measurement), roughly in proportion to the points."""
+    seconds = 15 * points / 300_000
+    return "within seconds" if seconds < 3 else f"in about {round(seconds)} s"
 
 
 @main.command("report")
