@@ -18,6 +18,7 @@ from ghost_pipe.datasets.synthetic import write_scene  # noqa: E402
 from ghost_pipe.io.events import read_events  # noqa: E402
 from ghost_pipe.jobs.queue import run_job  # noqa: E402
 from ghost_pipe.jobs.spec import load_job  # noqa: E402
+from ghost_pipe.stages.registry import STAGE_NAMES  # noqa: E402
 
 from pipeline_support import BUILDING, TIMING_COLUMNS, assert_same_outputs, cli, job_dict, write_job  # noqa: E402
 
@@ -114,12 +115,12 @@ def test_two_jobs_on_ray_equal_the_local_backend(ray_cluster, jobs, local_runs, 
         assert not (run_dir / "progress.json").exists()
         # Stage events were written by the tasks, job events by the driver, into the same events.jsonl.
         assert len(_events(run_dir, "snapshot")) == len(_events(run_dir, "chunk_done")) > 0
-        assert [e["stage"] for e in _events(run_dir, "stage_done")] == ["decode", "stream", "refine", "fuse", "mesh", "evaluate"]
+        assert [e["stage"] for e in _events(run_dir, "stage_done")] == list(STAGE_NAMES)
         assert_same_run(local_runs[name], run_dir)
     assert "metrics.json" in _files(root / "room")
     # Each stage ran as a task in a Ray worker process, the stream stage asking for the (logical) GPU.
     starts = _events(root / "building", "task_start")
-    assert [e["stage"] for e in starts] == ["decode", "stream", "refine", "fuse", "mesh", "evaluate"]
+    assert [e["stage"] for e in starts] == list(STAGE_NAMES)
     assert all(e["pid"] != os.getpid() and e["attempt"] == 0 for e in starts)
     assert starts[1]["resources"] == {"num_cpus": 1.0, "num_gpus": 1.0} and starts[0]["resources"] == {"num_cpus": 1.0}
     table = cli("status", "--root", str(root)).output
