@@ -36,6 +36,21 @@ def test_tsdf_integrates_a_plane_where_it_is():
         np.testing.assert_array_equal(a, b)
 
 
+def test_a_frame_without_depth_in_range_adds_nothing_instead_of_aborting():
+    """A view whose every depth lies beyond depth_max (a tracked frame whose depth scale ran away, seen on a
+    2,000-frame walkthrough) touches no TSDF block, which Open3D aborts on; it is skipped, the others make the
+    same mesh as without it."""
+    H, W = 60, 80
+    K = np.array([[70.0, 0, 39.5], [0, 70.0, 29.5], [0, 0, 1]])
+    good = [(np.full((H, W), 2.0, np.float32), np.full((H, W, 3), 0.5, np.float32), K, np.eye(4)) for _ in range(2)]
+    far = (np.full((H, W), 50.0, np.float32), np.full((H, W, 3), 0.5, np.float32), K, np.eye(4))
+    *mesh, count = integrate_tsdf([good[0], far, good[1]], voxel=0.02, depth_max=4.0, weight_threshold=1.0)
+    *alone, alone_count = integrate_tsdf(good, voxel=0.02, depth_max=4.0, weight_threshold=1.0)
+    assert count == alone_count == 2 and len(mesh[2]) > 100
+    for a, b in zip(canonical_mesh(*mesh), canonical_mesh(*alone)):
+        np.testing.assert_array_equal(a, b)
+
+
 def test_canonical_mesh_keeps_geometry_and_orientation():
     v = np.array([[1, 0, 0], [0, 0, 0], [0, 1, 0], [0, 0, 0]], np.float32)   # vertex 3 duplicates vertex 1
     c = np.zeros((4, 3), np.float32)

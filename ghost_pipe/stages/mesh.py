@@ -126,9 +126,9 @@ def count_blocks(views: Iterable[tuple[np.ndarray, np.ndarray, np.ndarray]], vox
     pending_n = 0
     for depth, K, cam_from_world in views:
         depth_img = o3d.t.geometry.Image(o3d.core.Tensor(np.ascontiguousarray(depth, dtype=np.float32)))
-        blocks = probe.compute_unique_block_coordinates(
-            depth_img, o3d.core.Tensor(np.asarray(K, dtype=np.float64)),
-            o3d.core.Tensor(np.asarray(cam_from_world, dtype=np.float64)), 1.0, depth_max, trunc_voxels).numpy()
+        touched = _touched_blocks(probe, depth_img, o3d.core.Tensor(np.asarray(K, dtype=np.float64)),
+                                  o3d.core.Tensor(np.asarray(cam_from_world, dtype=np.float64)), depth_max, trunc_voxels)
+        blocks = touched.numpy() if touched is not None else np.empty((0, 3), np.int32)
         if len(blocks):
             keys = ((blocks[:, 0].astype(np.int64) & 0x1FFFFF) << 42 | (blocks[:, 1].astype(np.int64) & 0x1FFFFF) << 21
                     | (blocks[:, 2].astype(np.int64) & 0x1FFFFF))
@@ -143,6 +143,18 @@ def count_blocks(views: Iterable[tuple[np.ndarray, np.ndarray, np.ndarray]], vox
     if pending:
         seen = np.unique(np.concatenate([seen, *pending]))
     return int(len(seen))
+
+
+def _touched_blocks(grid, depth_img, intrinsic, extrinsic, depth_max: float, trunc_voxels: float):
+    """The blocks a view's depth touches, or None when it touches none: no depth within depth_max (a frame whose
+    depth scale ran away), which Open3D refuses with a RuntimeError rather than an empty answer."""
+    try:
+        blocks = grid.compute_unique_block_coordinates(depth_img, intrinsic, extrinsic, 1.0, depth_max, trunc_voxels)
+    except RuntimeError as exc:
+        if "No block is touched" in str(exc):
+            return None
+        raise
+    return blocks if len(blocks) else None
 
 
 def integrate_tsdf(views: Iterable[tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]], voxel: float,
@@ -164,7 +176,9 @@ def integrate_tsdf(views: Iterable[tuple[np.ndarray, np.ndarray, np.ndarray, np.
         extrinsic = o3d.core.Tensor(np.asarray(cam_from_world, dtype=np.float64))   # world -> camera
         depth_img = o3d.t.geometry.Image(o3d.core.Tensor(np.ascontiguousarray(depth, dtype=np.float32)))
         color_img = o3d.t.geometry.Image(o3d.core.Tensor(np.ascontiguousarray(color, dtype=np.float32)))
-        blocks = grid.compute_unique_block_coordinates(depth_img, intrinsic, extrinsic, 1.0, depth_max, trunc_voxels)
+        blocks = _touched_blocks(grid, depth_img, intrinsic, extrinsic, depth_max, trunc_voxels)
+        if blocks is None:
+            continue
         grid.integrate(blocks, depth_img, color_img, intrinsic, intrinsic, extrinsic, 1.0, depth_max, trunc_voxels)
         count += 1
     mesh = grid.extract_triangle_mesh(weight_threshold=weight_threshold)
@@ -229,8 +243,12 @@ def _tsdf(ctx: StageContext, p: MeshParams, scale: float) -> tuple[np.ndarray, n
         bar.close()
     info = {"voxel_size": voxel, "voxel_size_requested": requested, "blocks": blocks,
             "grid_bytes": grid_bytes(blocks, p.block_resolution), "depth_max": depth_max, "frames_integrated": done,
+            "frames_without_depth": n - done,
             **({"substitutions": substitutions} if substitutions else {}),
             **({"intrinsics": "known"} if known_camera(ctx.run_dir) is not None else {})}
+    if n - done:
+        ctx.warn(f"mesh: {n - done} of {n} frames have no depth within depth_max = {depth_max:.4g} and add nothing "
+                 "to the TSDF mesh")
     if len(faces) == 0:
         raise StageError(f"TSDF mesh is empty after integrating {done} frames (voxel {voxel:.4g}, depth_max "
                          f"{depth_max:.4g}, weight_threshold {p.weight_threshold}, conf_percentile "
