@@ -205,3 +205,18 @@ def test_a_known_camera_is_used_as_it_is(room, tmp_path):
     np.testing.assert_allclose(summary["intrinsics"]["K"], K, atol=1e-9)    # decode only resized: the same grid
     metrics = json.loads((run / "metrics.json").read_text())
     assert metrics["trajectory"]["ate_rmse"] <= metrics["trajectory_head"]["ate_rmse"] / 3
+
+
+def test_a_flat_calibration_curve_is_told_from_a_clear_minimum():
+    """Calibration.contrast: the demo's curve (a clear minimum: 0.0141 at 103 px, 0.0185 at 150 and 0.0197 at
+    60, the issue's figures, and higher beyond) is not flat; one whose far focals explain the pairs within 15 %
+    is, and the track stage then warns (FLAT_CONTRAST)."""
+    from ghost_pipe.stages.self_calibration import FLAT_CONTRAST, Calibration
+    clear = Calibration(focal=103.4, fov_deg=62.7, residual=0.0141,
+                        curve=[(40.0, 0.0260), (60.0, 0.0197), (103.4, 0.0141), (150.0, 0.0185), (220.0, 0.0240)])
+    assert clear.contrast() == pytest.approx(0.0240 / 0.0141 - 1.0)
+    assert clear.contrast() > FLAT_CONTRAST
+    flat = Calibration(focal=123.0, fov_deg=114.0, residual=0.02846,
+                       curve=[(109.1, 0.03061), (123.0, 0.02846), (233.7, 0.02935), (301.2, 0.03278)])
+    assert flat.contrast() == pytest.approx(0.03278 / 0.02846 - 1.0) and flat.contrast() < FLAT_CONTRAST
+    assert math.isnan(Calibration(focal=100.0, fov_deg=60.0, residual=0.01, curve=[(100.0, 0.01)]).contrast())

@@ -70,11 +70,24 @@ class Calibration:
     pairs: list[tuple[int, int]] = field(default_factory=list)
     model_focal: float = math.nan
 
+    def contrast(self) -> float:
+        """How much worse the best focal at least twice or at most half the one found explains the pairs
+        (residual ratio - 1): 0.66 and 0.71 on the demo's and the bench's rooms, 0.15 on a 2,000-frame
+        figure-eight walkthrough whose focal came out 60 % short. Below FLAT_CONTRAST the curve is flat."""
+        far = [r for f, r in self.curve if f >= 2.0 * self.focal or f <= 0.5 * self.focal]
+        return float(min(far) / self.residual - 1.0) if far and self.residual > 0 else math.nan
+
     def record(self) -> dict:
         return {"method": "self-calibrated (least photometric residual after alignment)",
                 "focal_px": self.focal, "fov_deg": self.fov_deg, "residual": self.residual,
+                "contrast": self.contrast(),
                 "model_median_focal_px": self.model_focal, "pairs": [list(p) for p in self.pairs],
                 "curve": [{"focal_px": f, "residual": r} for f, r in sorted(self.curve)]}
+
+
+# A curve whose focal found explains the pairs less than this much better than focals twice or half as long
+# says little: the depth does not tell the focal (Calibration.contrast).
+FLAT_CONTRAST = 0.3
 
 
 def pair_residual(pairs: Sequence[tuple[AlignFrame, AlignFrame]], K: np.ndarray) -> float:

@@ -187,7 +187,13 @@ class _TrackRun:
         record = {**cal.record(), "K": K.tolist(), "K_source": source_K.tolist(),
                   "source_size": [grid.width, grid.height]}
         self.ctx.emit("track_calibrated", focal_px=cal.focal, fov_deg=cal.fov_deg, residual=cal.residual,
-                      focals_tried=len(cal.curve))
+                      focals_tried=len(cal.curve), contrast=cal.contrast())
+        if cal.contrast() < self_calibration.FLAT_CONTRAST:
+            # Never silently wrong: a flat curve picks a focal the frames do not tell apart from others.
+            self.ctx.warn(f"track: the self-calibrated focal ({cal.focal:.1f} px, {cal.fov_deg:.0f} deg across) is "
+                          f"hardly better than twice or half of it (residual only {cal.contrast():+.0%} there): the "
+                          "depth does not tell the focal, so the tracked cameras may be wrong; give the camera "
+                          "with [input] intrinsics (docs/cameras.md)")
         return K, record
 
     def track(self, K: np.ndarray, bar) -> tuple[np.ndarray, np.ndarray, list[Edge]]:
