@@ -158,8 +158,10 @@ def figures(run: Path, scene: Path, wall: float, render_s: float, frames: int) -
 
 
 def markdown(f: dict) -> str:
+    stages_s = sum(v for v in f["stage_seconds"].values() if v)
     lines = [f"{f['frames']} frames (figure8, 378x294 rendered in {f['render_s']:.0f} s, streamed at 126x98); "
-             f"`ghost-pipe run` {f['run_wall_s'] / 60:.1f} min; {f['cpu']}", "",
+             f"the stages {stages_s / 60:.1f} min in all (this invocation of `ghost-pipe run` {f['run_wall_s'] / 60:.1f} "
+             f"min: a resumed run counts only what it ran); {f['cpu']}", "",
              "| stage | seconds | peak RSS MiB |", "|---|---:|---:|"]
     for s in STAGES:
         lines.append(f"| {s} | {f['stage_seconds'].get(s) or float('nan'):.1f} | "
