@@ -168,7 +168,7 @@ def test_an_export_will_not_replace_a_folder_it_did_not_write(tmp_path, referenc
 
 
 @pytest.mark.slow        # real faults in real processes: CI's slow run
-@pytest.mark.parametrize("stage", ["track", "refine"])
+@pytest.mark.parametrize("stage", ["track", "refine", "fuse", "mesh"])
 def test_disk_full_in_a_later_stage_is_one_line_with_the_state_recorded(tmp_path, mount_point, stage):
     """The disk fills between the stream and `stage` (refine forced on the short run): one line, the state
     `failed` naming the stage, no temporary folder left; with room, the run finishes."""
@@ -176,7 +176,7 @@ def test_disk_full_in_a_later_stage_is_one_line_with_the_state_recorded(tmp_path
     data = job_dict("disk", BUILDING, decode={"max_frames": 6}, refine={"min_frames": 2})
     job = write_job(tmp_path / "disk.toml", data)
     _mount(mount_point, "64m")
-    before = "stream" if stage == "track" else "track"
+    before = {"track": "stream", "refine": "track", "fuse": "refine", "mesh": "fuse"}[stage]
     assert cli_subprocess("run", str(job), "--root", str(mount_point), "--until", before).returncode == 0
     st = os.statvfs(mount_point)
     used = (st.f_blocks - st.f_bfree) * st.f_frsize
