@@ -69,7 +69,7 @@ def test_the_fixed_choices_are_literal():
             ("stream", "array_dtype"): ("float32", "float16"), ("fuse", "source"): ("auto", "points", "depth"),
             ("fuse", "conf_filter"): ("percentile", "absolute"), ("mesh", "method"): ("tsdf", "poisson", "none"),
             ("evaluate", "run"): ("auto", "on", "off"), ("evaluate", "source"): ("auto", "points", "depth"),
-            ("track", "source"): ("auto", "odometry", "head")}
+            ("track", "source"): ("auto", "odometry", "head"), ("track", "depth_scale"): ("measured", "stream")}
     found = {(section, k.name): choices(k.type) for section, cls in ALL_TABLES.items() for k in keys(cls)
              if choices(k.type) is not None}
     assert found == want

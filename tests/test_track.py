@@ -123,6 +123,20 @@ def test_an_exact_head_is_kept(room, tmp_path):
     assert metrics["source"] == "points"        # auto: the head's cameras, so the point head's points
 
 
+@pytest.mark.slow     # two runs, 24 s; CI runs it in its slow pass
+def test_the_streams_depth_scale_kept_as_it_is_gives_rigid_edges(room, tmp_path):
+    """[track] depth_scale = "stream": every frame keeps the stream's depth scale (1 in track's table), and on
+    the oracle's exact depth (one scale throughout) the tracked cameras are as good as measured scales make
+    them: ATE within 1.2x of the default's and under a tenth of the noisy head's."""
+    measured = _run(tmp_path / "m", _job("measured", room, oracle=NOISE))
+    rigid = _run(tmp_path / "r", _job("rigid", room, oracle=NOISE, track={"depth_scale": "stream", "source": "odometry"}))
+    import pyarrow.parquet as pq
+    assert set(pq.read_table(rigid / "track" / "frames.parquet").column("depth_scale").to_pylist()) == {1.0}
+    a, b = (json.loads((r / "metrics.json").read_text())["trajectory"]["ate_rmse"] for r in (measured, rigid))
+    head = json.loads((rigid / "metrics.json").read_text())["trajectory_head"]["ate_rmse"]
+    assert b <= 1.2 * a + 1e-4 and b < head / 10, (a, b, head)
+
+
 def test_a_noisy_head_is_replaced_by_the_tracked_cameras(room, tmp_path):
     run = _run(tmp_path, _job("noise", room, oracle=NOISE))
     summary = json.loads((run / "track" / "track.json").read_text())

@@ -78,6 +78,9 @@ class TrackParams:
     max_residual: float = param(0.06, "most mean absolute intensity difference (0-1) after alignment")
     min_depth_agreement: float = param(0.5, "least share of the seen pixels whose depths agree within 10 %")
     max_depth_ratio: float = param(1.5, "most change of the depth scale from keyframe to frame (either way)")
+    depth_scale: Literal["measured", "stream"] = param(
+        "measured", "measured: each edge rescales the frame's depth by its median ratio to the keyframe's (Sim(3) "
+                    "edges, chained); stream: the stream's depth scale as it is (rigid edges, nothing compounds)")
     calibration_pairs: int = param(8, "frame pairs the self-calibration aligns (spread over the video)")
     # Aligned from the identity: 4 frames on the demo (3.6 deg) found 301.2 px (true 310.1), 8 the same;
     # 8 fail on a faster path (the tests' oracle room: 215 px against 103), 12 fail on the demo.
@@ -275,7 +278,7 @@ def track_frames(frames: Iterable[AlignFrame], K: np.ndarray, head: np.ndarray, 
         head_motion = _head_motion(head, kf.index, t)
         if edge.ok:
             poses[t] = _scaled(motion, kf_sigma) @ kf_pose
-            sigmas[t] = kf_sigma / e.depth_ratio
+            sigmas[t] = kf_sigma / e.depth_ratio if p.depth_scale == "measured" else 1.0
             if head_motion is not None:
                 edge.head_residual = odometry.check(kf, current, head_K[kf.index], head_motion).residual
             last_good, good_motion = t, motion
