@@ -156,7 +156,7 @@ def _say_what_does_nothing(stages: list[dict], spec: JobSpec, frames: int, kind:
     """A stage planned to run that will only record that it had nothing to do (refine on a run shorter than
     its min_frames, evaluate on an input without ground truth) says so beside its reason."""
     from ghost_pipe.stages.evaluate import wants_evaluation
-    idle = {"refine": spec.params("refine").wants(frames),
+    idle = {"refine": spec.params("refine").wants(frames) if isinstance(frames, int) else None,
             "evaluate": None if wants_evaluation(spec.params("evaluate"), kind) else
             f"the input ({kind}) has no ground truth"}
     return [{**s, "reason": f"{s['reason']}; it will do nothing: {idle[s['stage']]}"}
