@@ -23,7 +23,7 @@ import numpy as np
 import pyarrow.parquet as pq
 import pytest
 
-from ghost_pipe.stages import odometry, self_calibration
+from ghost_pipe.stages import rgbd_alignment, self_calibration
 from ghost_pipe.stages.track import TrackParams, decide_source
 from tests.pipeline_support import (assert_same_outputs, cli, oracle_scene_job, run_job_data, uninterrupted_run,
                                     write_job)
@@ -32,11 +32,11 @@ SIZE = (126, 98)
 NOISE = {"head_noise_rotation_deg": 2.0, "head_noise_translation": 0.02, "drift_seed": 2}
 
 
-def _frame(seq: Path, i: int, index: int | None = None, depth_scale: float = 1.0) -> odometry.AlignFrame:
+def _frame(seq: Path, i: int, index: int | None = None, depth_scale: float = 1.0) -> rgbd_alignment.AlignFrame:
     rgb = cv2.cvtColor(cv2.imread(str(seq / f"frame-{i:06d}.color.png")), cv2.COLOR_BGR2RGB)
     depth = cv2.imread(str(seq / f"frame-{i:06d}.depth.png"), cv2.IMREAD_UNCHANGED).astype(np.float32)
     depth = np.where(depth == 65535, 0.0, depth / 1000.0).astype(np.float32) * depth_scale
-    return odometry.align_frame(i if index is None else index, rgb, depth, np.ones_like(depth), 0.0)
+    return rgbd_alignment.align_frame(i if index is None else index, rgb, depth, np.ones_like(depth), 0.0)
 
 
 def _pose(seq: Path, i: int) -> np.ndarray:
@@ -56,20 +56,20 @@ def test_odometry_finds_the_gt_motion_and_the_depth_ratio(room):
     K = np.loadtxt(seq / "intrinsics.txt")
     source, target = _frame(seq, 0), _frame(seq, 4)
     truth = np.linalg.inv(_pose(seq, 4)) @ _pose(seq, 0)            # X_4 = M X_0
-    motion, info = odometry.align(source, target, K, np.eye(4))
+    motion, info = rgbd_alignment.align(source, target, K, np.eye(4))
     error = np.linalg.inv(truth) @ motion
-    assert odometry.rotation_deg(error) < 0.1, odometry.rotation_deg(error)
+    assert rgbd_alignment.rotation_deg(error) < 0.1, rgbd_alignment.rotation_deg(error)
     assert np.linalg.norm(error[:3, 3]) < 0.1 * np.linalg.norm(truth[:3, 3]) + 1e-3
     assert info.shape == (6, 6) and np.all(np.isfinite(info))
     # The target's depth 1.25x larger: the check measures that ratio on the pixels both frames see.
     scaled = _frame(seq, 4, depth_scale=1.25)
-    e = odometry.check(source, scaled, K, truth)
+    e = rgbd_alignment.check(source, scaled, K, truth)
     assert e.depth_ratio == pytest.approx(1.25, rel=0.01) and e.depth_agreement > 0.9 and e.overlap > 0.8
     assert e.residual < 0.03
     # A wrong motion (10 degrees off) shows in the residual and the depth agreement.
     wrong = truth.copy()
     wrong[:3, :3] = cv2.Rodrigues(np.array([0.0, math.radians(10.0), 0.0]))[0] @ truth[:3, :3]
-    bad = odometry.check(source, target, K, wrong)
+    bad = rgbd_alignment.check(source, target, K, wrong)
     assert bad.residual > 2 * e.residual and bad.depth_agreement < e.depth_agreement
 
 
@@ -95,7 +95,7 @@ def test_self_calibration_finds_the_focal_of_another_aspect(tmp_path, hfov):
 
 def test_decide_source_keeps_a_head_as_good_as_the_alignment():
     from ghost_pipe.stages.track import Edge
-    check = odometry.EdgeCheck(0.9, 0.01, 1.0, 0.95, 1000)
+    check = rgbd_alignment.EdgeCheck(0.9, 0.01, 1.0, 0.95, 1000)
     as_good = [Edge(t, 0, True, "ok", check, head_residual=0.0104) for t in range(1, 9)]
     worse = [Edge(t, 0, True, "ok", check, head_residual=0.03) for t in range(1, 9)]
     assert decide_source(TrackParams(), as_good)[0] == "head"

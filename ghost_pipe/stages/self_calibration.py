@@ -1,5 +1,5 @@
 """One pinhole for a whole video, self-calibrated from the video: the focal length whose photometric residual,
-after aligning sampled frame pairs with the model's depth (stages/odometry.py), is least.
+after aligning sampled frame pairs with the model's depth (stages/rgbd_alignment.py), is least.
 
 Why it works: the warp of a frame pair through depth and a rigid motion is only consistent for the right
 focal length (a rotation moves a pixel by f tan(angle), a translation by f t / Z); with a wrong one no
@@ -22,8 +22,8 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from ghost_pipe.datasets.calibration import map_intrinsics
-from ghost_pipe.stages import odometry
-from ghost_pipe.stages.odometry import AlignFrame
+from ghost_pipe.stages import rgbd_alignment
+from ghost_pipe.stages.rgbd_alignment import AlignFrame
 
 FOV_RANGE_DEG = (20.0, 120.0)     # horizontal field of view searched: a long lens to a wide action camera
 # 18 focals tried in all (~1.5 s on the demo's 8 pairs, AMD EPYC): within the track stage's budget of 15 % of
@@ -94,8 +94,8 @@ def pair_residual(pairs: Sequence[tuple[AlignFrame, AlignFrame]], K: np.ndarray)
     """The mean photometric residual of the pairs, each aligned from the identity with camera K."""
     values = []
     for source, target in pairs:
-        motion, _ = odometry.align(source, target, K, np.eye(4))
-        edge = odometry.check(source, target, K, motion)
+        motion, _ = rgbd_alignment.align(source, target, K, np.eye(4))
+        edge = rgbd_alignment.check(source, target, K, motion)
         if math.isfinite(edge.residual):
             values.append(edge.residual)
     return float(np.mean(values)) if values else math.inf

@@ -8,7 +8,7 @@ turns 0.9) makes a blob of a room, while the same model's depth, aligned frame t
    self-calibrated (stages/self_calibration.py: the focal whose photometric residual after aligning sampled
    frame pairs is least), in the source's pixels and seen through the decode's pixel map.
 2. Frame to keyframe: each frame aligned to the current keyframe by Open3D's colour-term RGB-D odometry
-   (stages/odometry.py) on the model's depth (its `mask_share` least-confident pixels left out) and the
+   (stages/rgbd_alignment.py) on the model's depth (its `mask_share` least-confident pixels left out) and the
    decoded frames' intensity, initialised from the last motion. A new keyframe after `keyframe_frames`
    frames or `keyframe_rotation_deg` of rotation.
 3. Sim(3), not rigid: the model's depth scale wanders from frame to frame, so every edge also measures the
@@ -53,12 +53,12 @@ import pyarrow.parquet as pq
 from ghost_pipe.io.atomic import commit_dir
 from ghost_pipe.io.parquet_schemas import TRACK_FRAMES_SCHEMA, make_table
 from ghost_pipe.io.run_folder import FRAMES_TABLE, TRACK_DIR
-from ghost_pipe.stages import intrinsics, odometry, self_calibration, sim3
+from ghost_pipe.stages import intrinsics, rgbd_alignment, self_calibration, sim3
 from ghost_pipe.stages.camera_check import run_unusable_cameras
 from ghost_pipe.stages.context import StageContext, StageError, throughput
 from ghost_pipe.stages.decoded_frames import load_rgb
-from ghost_pipe.stages.odometry import AlignFrame
 from ghost_pipe.stages.params import check_choices, param
+from ghost_pipe.stages.rgbd_alignment import AlignFrame
 from ghost_pipe.stages.stream_outputs import ROW_COLUMNS, iter_frames, read_stream_table, scale_units
 
 SOURCES = ("auto", "odometry", "head")
@@ -109,7 +109,7 @@ class Edge:
     keyframe: int
     ok: bool
     reason: str
-    check: odometry.EdgeCheck | None
+    check: rgbd_alignment.EdgeCheck | None
     head_residual: float = math.nan
     fallback: str = ""              # "", "head" or "constant velocity"
 
@@ -126,7 +126,7 @@ def _rigid(cam_from_world: np.ndarray) -> np.ndarray | None:
     return sim3.matrix(1.0, sim3.orthonormalize(cam_from_world[:3, :3]), cam_from_world[:3, 3])
 
 
-def edge_verdict(kf: AlignFrame, frame: AlignFrame, e: odometry.EdgeCheck, p: TrackParams) -> str:
+def edge_verdict(kf: AlignFrame, frame: AlignFrame, e: rgbd_alignment.EdgeCheck, p: TrackParams) -> str:
     """'' when the edge passes every check (module docstring, step 4), else why not."""
     for name, f in (("keyframe", kf), ("frame", frame)):
         if f.texture < p.min_texture:
@@ -158,7 +158,7 @@ class _TrackRun:
 
     def align_frame(self, frame) -> AlignFrame:
         rgb = load_rgb(self.ctx.path(self.frames_rows[frame.frame_index]["image_path"]))
-        return odometry.align_frame(frame.frame_index, rgb, frame.arrays["depth"], frame.arrays["depth_conf"],
+        return rgbd_alignment.align_frame(frame.frame_index, rgb, frame.arrays["depth"], frame.arrays["depth_conf"],
                                     self.p.mask_share)
 
     def grid(self) -> self_calibration.SourceGrid:
@@ -226,10 +226,10 @@ def _velocity(poses: np.ndarray, t: int) -> np.ndarray:
 
 
 def _align_checked(kf: AlignFrame, frame: AlignFrame, K: np.ndarray, p: TrackParams,
-                   start: np.ndarray) -> tuple[np.ndarray, odometry.EdgeCheck, str]:
+                   start: np.ndarray) -> tuple[np.ndarray, rgbd_alignment.EdgeCheck, str]:
     """Align `frame` to `kf` from `start`: (motion, its check, "" or why it fails the checks)."""
-    motion, _info = odometry.align(kf, frame, K, start)
-    e = odometry.check(kf, frame, K, motion)
+    motion, _info = rgbd_alignment.align(kf, frame, K, start)
+    e = rgbd_alignment.check(kf, frame, K, motion)
     return motion, e, edge_verdict(kf, frame, e, p)
 
 
@@ -280,7 +280,7 @@ def track_frames(frames: Iterable[AlignFrame], K: np.ndarray, head: np.ndarray, 
             poses[t] = _scaled(motion, kf_sigma) @ kf_pose
             sigmas[t] = kf_sigma / e.depth_ratio if p.depth_scale == "measured" else 1.0
             if head_motion is not None:
-                edge.head_residual = odometry.check(kf, current, head_K[kf.index], head_motion).residual
+                edge.head_residual = rgbd_alignment.check(kf, current, head_K[kf.index], head_motion).residual
             last_good, good_motion = t, motion
         else:
             if head_motion is not None:
@@ -290,7 +290,7 @@ def track_frames(frames: Iterable[AlignFrame], K: np.ndarray, head: np.ndarray, 
                 poses[t], edge.fallback = _velocity(poses, t) @ poses[t - 1], "constant velocity"
             sigmas[t] = sigmas[t - 1]
         edges.append(edge)
-        turned = odometry.rotation_deg(motion) >= p.keyframe_rotation_deg
+        turned = rgbd_alignment.rotation_deg(motion) >= p.keyframe_rotation_deg
         if edge.ok and (t - kf.index >= p.keyframe_frames or turned):
             # The next frame's guess from the new keyframe: the last frame-to-frame motion.
             step = poses[t] @ np.linalg.inv(poses[t - 1])

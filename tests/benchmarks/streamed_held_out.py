@@ -37,12 +37,12 @@ def tracked(clip, outs) -> dict:
     frames are the model's grid: the pixel map is the identity), tracked frame to keyframe."""
     import numpy as np
 
-    from ghost_pipe.stages import odometry, self_calibration
+    from ghost_pipe.stages import rgbd_alignment, self_calibration
     from ghost_pipe.stages.metrics.pose import relative_rotation_errors
     from ghost_pipe.stages.track import TrackParams, track_frames
     p = TrackParams()
     rgb = (clip.images.permute(0, 2, 3, 1).clamp(0, 1) * 255).round().to(torch.uint8).cpu().numpy()
-    frames = [odometry.align_frame(t, rgb[t], o.depth.float().cpu().numpy(), o.depth_conf.float().cpu().numpy(),
+    frames = [rgbd_alignment.align_frame(t, rgb[t], o.depth.float().cpu().numpy(), o.depth_conf.float().cpu().numpy(),
                                    p.mask_share) for t, o in enumerate(outs)]
     h, w = rgb.shape[1:3]
     grid = self_calibration.SourceGrid(w, h, 1.0, 1.0, 0.0, 0.0)
