@@ -13,7 +13,8 @@ import re
 from collections import Counter
 from pathlib import Path
 
-from ghost_pipe.io.run_folder import TRACK_SUMMARY, manifest_file
+from ghost_pipe.io.output_check import read_manifest
+from ghost_pipe.io.run_folder import TRACK_SUMMARY
 from ghost_pipe.stages.refine_outputs import read_loops
 
 
@@ -62,7 +63,7 @@ def _reason_kind(reason: str) -> str:
 def refine_outcome(run_dir: str | Path, metrics: dict | None = None) -> str | None:
     """"5 loop candidates: 3 accepted, 2 rejected (inlier ratio: 2); ATE 0.1210 -> 0.0412 m, RPE 0.84 -> 0.31
     deg", "skipped: 240 frames, fewer than [refine] min_frames = 300", or None when refine has not run."""
-    manifest = _read_json(Path(run_dir) / manifest_file("refine"))
+    manifest = read_manifest(Path(run_dir), "refine")
     if manifest is None:
         return None
     summary = manifest.get("summary") or {}

@@ -46,13 +46,6 @@ def events(run: Path) -> list[dict]:
     return [json.loads(line) for line in path.read_text().splitlines()] if path.is_file() else []
 
 
-def state(run: Path) -> str | None:
-    try:
-        return json.loads((run / "state.json").read_text()).get("state")
-    except (OSError, ValueError):
-        return None
-
-
 def render(scene: Path, frames: int, seed: int) -> float:
     if (scene / "scene.json").is_file():
         return json.loads((scene / "render.json").read_text())["seconds"]
